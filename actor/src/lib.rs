@@ -1,0 +1,1 @@
+//! boxpush-actor: placeholder crate, filled by later issues.

@@ -1,0 +1,1 @@
+//! boxpush-proto: placeholder crate, filled by later issues.

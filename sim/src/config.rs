@@ -1,0 +1,405 @@
+//! Typed scenario configuration and `--set key=value` overrides.
+//!
+//! One struct, [`ScenarioConfig`], describes every scenario; the named scenarios are presets of
+//! it (see `scenarios/`). Overrides go through serde: the config is turned into a JSON tree, the
+//! dotted path is set, and the tree is parsed back with `deny_unknown_fields`, so an unknown key
+//! or a value of the wrong type is caught by the same code that parses config files.
+
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+
+use crate::error::{Result, SimError};
+
+/// How a robot turns its 2-D action into forces.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Drive {
+    /// The action is a 2-D force in world axes (an omni-wheel base).
+    Holonomic,
+    /// The action is (forward force, turning torque); the robot can only push along its heading,
+    /// and sideways slip is damped as wheels would.
+    DiffDrive,
+}
+
+/// Physical and sensing parameters of one robot.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RobotConfig {
+    /// Disc radius in metres.
+    pub radius: f32,
+    /// Mass in kg.
+    pub mass: f32,
+    /// Force limit in newtons: the action 1.0 means this force.
+    pub max_force: f32,
+    /// Speed cap in m/s (motor limit).
+    pub max_speed: f32,
+    /// Torque limit for differential drive, N·m.
+    pub max_torque: f32,
+    /// Viscous drag (rapier linear damping, 1/s).
+    pub linear_damping: f32,
+    /// Robots and boxes farther than this (m) are invisible to the robot.
+    pub sensing_radius: f32,
+    /// Drive model.
+    pub drive: Drive,
+}
+
+impl Default for RobotConfig {
+    fn default() -> Self {
+        Self {
+            radius: 0.15,
+            mass: 1.0,
+            max_force: 8.0,
+            max_speed: 1.0,
+            max_torque: 1.0,
+            linear_damping: 0.5,
+            sensing_radius: 3.0,
+            drive: Drive::Holonomic,
+        }
+    }
+}
+
+/// One box class (small or large).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BoxConfig {
+    /// Side length of the square box, metres.
+    pub size: f32,
+    /// Mass in kg.
+    pub mass: f32,
+    /// Coulomb floor-friction coefficient μ: the box stays put until the net push exceeds
+    /// μ·m·g. This number, against the robots' force limit, is what makes a box "large".
+    pub friction: f32,
+}
+
+/// Weights of the reward components of seed 001. Each component is also reported on its own.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RewardConfig {
+    /// Weight of R_dist = −Σ_b (δ_b^t − δ_b^{t−1}), per metre of progress.
+    pub dist: f32,
+    /// β of R_coop: paid per large box touched by ≥ 2 robots, per step.
+    pub coop: f32,
+    /// γ_b of R_goal: paid once when box b is delivered.
+    pub goal: f32,
+    /// α of R_explore (occlusion-based contact heuristic, see `scenarios::boxpush`).
+    pub explore: f32,
+    /// Cost per step (the objective is total delivery time); subtracted each step.
+    pub time: f32,
+}
+
+impl Default for RewardConfig {
+    fn default() -> Self {
+        Self {
+            dist: 10.0,
+            coop: 0.05,
+            goal: 5.0,
+            explore: 0.02,
+            time: 0.01,
+        }
+    }
+}
+
+/// Rectangular arena, centred on the origin, with walls.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ArenaConfig {
+    /// Inner width, metres.
+    pub width: f32,
+    /// Inner height, metres.
+    pub height: f32,
+}
+
+/// Everything a scenario needs. Named scenarios are presets; `--set` changes any field.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScenarioConfig {
+    /// Number of robots.
+    pub agents: usize,
+    /// Number of small boxes.
+    pub small_boxes: usize,
+    /// Number of large boxes.
+    pub large_boxes: usize,
+    /// Parameters shared by all robots unless `robot_variants` is non-empty.
+    pub robot: RobotConfig,
+    /// Heterogeneous teams: robot i uses `robot_variants[i % len]`.
+    pub robot_variants: Vec<RobotConfig>,
+    /// Small box class.
+    pub small_box: BoxConfig,
+    /// Large box class.
+    pub large_box: BoxConfig,
+    /// Arena size.
+    pub arena: ArenaConfig,
+    /// A box is delivered when its centre is within this distance of its goal (m).
+    pub goal_tolerance: f32,
+    /// Goals closer than this to their box's start are re-drawn (m).
+    pub min_goal_distance: f32,
+    /// Fixed goal positions (one per box, small boxes first); empty means random goals.
+    pub goals: Vec<[f32; 2]>,
+    /// Episode length in env steps (truncation).
+    pub max_steps: u32,
+    /// Control period in seconds (one env step).
+    pub dt: f32,
+    /// Physics sub-steps per env step.
+    pub substeps: u32,
+    /// Gravity used for the floor's normal force in μ·m·g (the world itself has zero gravity).
+    pub gravity: f32,
+    /// Observation: nearest k boxes within the sensing radius (padded and masked).
+    pub obs_boxes: usize,
+    /// Observation: nearest k other robots within the sensing radius (padded and masked).
+    pub obs_robots: usize,
+    /// Reward weights.
+    pub reward: RewardConfig,
+}
+
+impl Default for ScenarioConfig {
+    fn default() -> Self {
+        Self {
+            agents: 4,
+            small_boxes: 3,
+            large_boxes: 3,
+            robot: RobotConfig::default(),
+            robot_variants: Vec::new(),
+            small_box: BoxConfig {
+                size: 0.4,
+                mass: 1.0,
+                friction: 0.5,
+            },
+            large_box: BoxConfig {
+                size: 0.7,
+                mass: 2.5,
+                friction: 0.5,
+            },
+            arena: ArenaConfig {
+                width: 6.0,
+                height: 6.0,
+            },
+            goal_tolerance: 0.2,
+            min_goal_distance: 1.0,
+            goals: Vec::new(),
+            max_steps: 400,
+            dt: 0.1,
+            substeps: 2,
+            gravity: 9.81,
+            obs_boxes: 3,
+            obs_robots: 3,
+            reward: RewardConfig::default(),
+        }
+    }
+}
+
+impl ScenarioConfig {
+    /// Parameters of robot `i` (heterogeneous teams cycle through `robot_variants`).
+    pub fn robot_params(&self, i: usize) -> &RobotConfig {
+        if self.robot_variants.is_empty() {
+            &self.robot
+        } else {
+            &self.robot_variants[i % self.robot_variants.len()]
+        }
+    }
+
+    /// Total number of boxes.
+    pub fn boxes(&self) -> usize {
+        self.small_boxes + self.large_boxes
+    }
+
+    /// Checks that the config describes a world that can exist, before anything runs.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |msg: String| Err(SimError::InvalidConfig { msg });
+        if self.agents == 0 {
+            return bad("agents must be at least 1".into());
+        }
+        if self.agents > 32 {
+            return bad(format!("agents = {} exceeds the limit of 32", self.agents));
+        }
+        if self.boxes() == 0 {
+            return bad("the scenario needs at least one box".into());
+        }
+        let pos = |name: &str, v: f32| -> Result<()> {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(SimError::InvalidConfig {
+                    msg: format!("{name} must be positive and finite, got {v}"),
+                })
+            }
+        };
+        let nonneg = |name: &str, v: f32| -> Result<()> {
+            if v.is_finite() && v >= 0.0 {
+                Ok(())
+            } else {
+                Err(SimError::InvalidConfig {
+                    msg: format!("{name} must be non-negative and finite, got {v}"),
+                })
+            }
+        };
+        pos("arena.width", self.arena.width)?;
+        pos("arena.height", self.arena.height)?;
+        pos("dt", self.dt)?;
+        pos("gravity", self.gravity)?;
+        pos("goal_tolerance", self.goal_tolerance)?;
+        nonneg("min_goal_distance", self.min_goal_distance)?;
+        if self.substeps == 0 || self.max_steps == 0 {
+            return bad("substeps and max_steps must be at least 1".into());
+        }
+        for (name, b) in [("small_box", &self.small_box), ("large_box", &self.large_box)] {
+            pos(&format!("{name}.size"), b.size)?;
+            pos(&format!("{name}.mass"), b.mass)?;
+            nonneg(&format!("{name}.friction"), b.friction)?;
+        }
+        let robots: Vec<&RobotConfig> = if self.robot_variants.is_empty() {
+            vec![&self.robot]
+        } else {
+            self.robot_variants.iter().collect()
+        };
+        for (i, r) in robots.iter().enumerate() {
+            let p = if self.robot_variants.is_empty() {
+                "robot".to_string()
+            } else {
+                format!("robot_variants.{i}")
+            };
+            pos(&format!("{p}.radius"), r.radius)?;
+            pos(&format!("{p}.mass"), r.mass)?;
+            pos(&format!("{p}.max_force"), r.max_force)?;
+            pos(&format!("{p}.max_speed"), r.max_speed)?;
+            nonneg(&format!("{p}.max_torque"), r.max_torque)?;
+            nonneg(&format!("{p}.linear_damping"), r.linear_damping)?;
+            pos(&format!("{p}.sensing_radius"), r.sensing_radius)?;
+        }
+        if !self.goals.is_empty() && self.goals.len() != self.boxes() {
+            return bad(format!(
+                "goals lists {} positions but the scenario has {} boxes",
+                self.goals.len(),
+                self.boxes()
+            ));
+        }
+        let (hw, hh) = (self.arena.width / 2.0, self.arena.height / 2.0);
+        for (b, g) in self.goals.iter().enumerate() {
+            if !(g[0].abs() < hw && g[1].abs() < hh) {
+                return bad(format!(
+                    "goal {b} at ({}, {}) is outside the arena (|x| < {hw}, |y| < {hh})",
+                    g[0], g[1]
+                ));
+            }
+        }
+        // Area check: boxes and robots (with clearance) must fit in well under the arena area,
+        // otherwise rejection sampling of the start state cannot succeed.
+        let mut need = 0.0f32;
+        need += self.small_boxes as f32 * (self.small_box.size + 0.2).powi(2);
+        need += self.large_boxes as f32 * (self.large_box.size + 0.2).powi(2);
+        for i in 0..self.agents {
+            need += (2.0 * self.robot_params(i).radius + 0.1).powi(2);
+        }
+        let area = self.arena.width * self.arena.height;
+        if need > 0.5 * area {
+            return bad(format!(
+                "{} boxes and {} robots need about {need:.2} m² but the {}x{} arena only fits {:.2} m² of objects",
+                self.boxes(),
+                self.agents,
+                self.arena.width,
+                self.arena.height,
+                0.5 * area
+            ));
+        }
+        let biggest = self.small_box.size.max(self.large_box.size);
+        if biggest * std::f32::consts::SQRT_2 + 0.1 >= self.arena.width.min(self.arena.height) {
+            return bad("a box does not fit in the arena".into());
+        }
+        Ok(())
+    }
+
+    /// Applies `key=value` overrides (dotted keys, list indices as numbers: `robot_variants.0.mass`).
+    /// The value is parsed as JSON when it can be (numbers, booleans, lists), else as a string.
+    pub fn apply_overrides<S: AsRef<str>>(&mut self, overrides: &[S]) -> Result<()> {
+        if overrides.is_empty() {
+            return Ok(());
+        }
+        let mut tree = serde_json::to_value(&*self).map_err(|e| SimError::BadValue {
+            key: "<config>".into(),
+            msg: e.to_string(),
+        })?;
+        for arg in overrides {
+            let (key, value) = parse_override(arg.as_ref())?;
+            set_path(&mut tree, &key, value)?;
+            // Parse after each override so the error names the key that broke it.
+            *self = serde_json::from_value(tree.clone()).map_err(|e| SimError::BadValue {
+                key: key.clone(),
+                msg: e.to_string(),
+            })?;
+        }
+        Ok(())
+    }
+}
+
+/// Splits `key=value` and parses the value as JSON, falling back to a plain string.
+pub fn parse_override(arg: &str) -> Result<(String, Value)> {
+    let (k, v) = arg.split_once('=').ok_or_else(|| SimError::MalformedOverride {
+        arg: arg.to_string(),
+    })?;
+    let value = serde_json::from_str(v).unwrap_or_else(|_| Value::String(v.to_string()));
+    Ok((k.trim().to_string(), value))
+}
+
+/// Sets a dotted path in a JSON tree; fails on unknown keys, naming the valid ones.
+pub fn set_path(tree: &mut Value, key: &str, value: Value) -> Result<()> {
+    let mut node = tree;
+    let parts: Vec<&str> = key.split('.').collect();
+    for (depth, part) in parts.iter().enumerate() {
+        let last = depth + 1 == parts.len();
+        node = match node {
+            Value::Object(map) => {
+                if !map.contains_key(*part) {
+                    let mut valid: Vec<&String> = map.keys().collect();
+                    valid.sort();
+                    let prefix = parts[..depth].join(".");
+                    let valid = valid
+                        .iter()
+                        .map(|k| {
+                            if prefix.is_empty() {
+                                k.to_string()
+                            } else {
+                                format!("{prefix}.{k}")
+                            }
+                        })
+                        .collect::<Vec<_>>()
+                        .join(", ");
+                    return Err(SimError::UnknownKey {
+                        key: key.to_string(),
+                        valid,
+                    });
+                }
+                let slot = map.get_mut(*part).ok_or_else(|| SimError::UnknownKey {
+                    key: key.to_string(),
+                    valid: String::new(),
+                })?;
+                if last {
+                    *slot = value;
+                    return Ok(());
+                }
+                slot
+            }
+            Value::Array(items) => {
+                let idx: usize = part.parse().map_err(|_| SimError::BadValue {
+                    key: key.to_string(),
+                    msg: format!("`{part}` is not a list index"),
+                })?;
+                let len = items.len();
+                let slot = items.get_mut(idx).ok_or_else(|| SimError::BadValue {
+                    key: key.to_string(),
+                    msg: format!("index {idx} out of range (list has {len} items)"),
+                })?;
+                if last {
+                    *slot = value;
+                    return Ok(());
+                }
+                slot
+            }
+            _ => {
+                return Err(SimError::UnknownKey {
+                    key: key.to_string(),
+                    valid: format!("`{}` is a value, not a section", parts[..depth].join(".")),
+                });
+            }
+        };
+    }
+    Ok(())
+}

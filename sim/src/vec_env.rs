@@ -1,0 +1,429 @@
+//! `VecEnv`: B independent envs in one process, stepped in a tight loop.
+//!
+//! Buffers are flat and time-step-major friendly: `obs` is `[B, N, obs_dim]`, `state` is
+//! `[B, state_dim]`, rewards `[B]` (team) and `[B, N]` (per agent). `terminated` and `truncated`
+//! are separate flags. When an env finishes, its last observation is copied to `final_obs` /
+//! `final_state` (what a learner bootstraps from at truncation) and the env auto-resets, so `obs`
+//! already holds the next episode's first observation.
+//!
+//! Seeding: env i draws its start states from its own ChaCha8 stream seeded with `seed + i`.
+//! Group reset (`group_size = G > 1`): envs `[gG, (g+1)G)` form a group that starts every episode
+//! from the same state, drawn from the group leader's stream. A member whose episode ends waits
+//! (inactive, zero reward, not stepped) until the whole group has ended; then the group resets
+//! together. GRPO and TGRPO need exactly this: G complete episodes from one start state.
+
+use std::sync::Arc;
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::error::{Result, SimError};
+use crate::scenario::{EnvSpec, Info, Scenario};
+use crate::world::{FNV_OFFSET, Layout, World, fnv};
+
+/// How a `VecEnv` is laid out.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct VecEnvConfig {
+    /// Number of envs B.
+    pub num_envs: usize,
+    /// Base seed; env i uses `seed + i`.
+    pub seed: u64,
+    /// 1 for independent envs; G > 1 for group reset (B must be a multiple of G).
+    pub group_size: usize,
+    /// Worker threads for stepping (1 = the calling thread only).
+    pub threads: usize,
+}
+
+impl Default for VecEnvConfig {
+    fn default() -> Self {
+        Self {
+            num_envs: 1,
+            seed: 0,
+            group_size: 1,
+            threads: 1,
+        }
+    }
+}
+
+/// Summary of one finished episode.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct EpisodeStats {
+    /// Env index.
+    pub env: usize,
+    /// Group index (`env / group_size`).
+    pub group: usize,
+    /// Undiscounted team return.
+    pub ret: f32,
+    /// Steps taken.
+    pub length: u32,
+    /// All boxes delivered (terminated, not truncated).
+    pub success: bool,
+    /// Fraction of boxes delivered.
+    pub delivered_frac: f32,
+    /// Return per reward component.
+    pub components: [f32; 5],
+}
+
+struct Slot {
+    world: World,
+    rng: ChaCha8Rng,
+    prev_dist: Vec<f32>,
+    ret: f32,
+    comps: [f32; 5],
+    hash: u64,
+    active: bool,
+}
+
+/// Per-env output buffers for one step, borrowed disjointly so envs can step on threads.
+struct Out<'a> {
+    obs: &'a mut [f32],
+    state: &'a mut [f32],
+    reward: &'a mut f32,
+    agent_reward: &'a mut [f32],
+    components: &'a mut [f32; 5],
+    terminated: &'a mut bool,
+    truncated: &'a mut bool,
+    final_obs: &'a mut [f32],
+    final_state: &'a mut [f32],
+}
+
+/// B envs of one scenario.
+pub struct VecEnv {
+    scenario: Arc<dyn Scenario>,
+    cfg: VecEnvConfig,
+    slots: Vec<Slot>,
+    clipped: Vec<f32>,
+    /// Observations `[B, N, obs_dim]`.
+    pub obs: Vec<f32>,
+    /// Global states `[B, state_dim]`.
+    pub state: Vec<f32>,
+    /// Team reward of the last step `[B]`.
+    pub reward: Vec<f32>,
+    /// Per-agent rewards `[B, N]`.
+    pub agent_reward: Vec<f32>,
+    /// Reward components of the last step `[B]`.
+    pub components: Vec<[f32; 5]>,
+    /// Episode ended because the task was done.
+    pub terminated: Vec<bool>,
+    /// Episode ended at the step limit.
+    pub truncated: Vec<bool>,
+    /// Last observation of an episode that just ended (valid where terminated or truncated).
+    pub final_obs: Vec<f32>,
+    /// Last global state of an episode that just ended.
+    pub final_state: Vec<f32>,
+    /// Whether each env took part in the last step (always true without group reset).
+    pub was_active: Vec<bool>,
+    finished: Vec<EpisodeStats>,
+}
+
+impl VecEnv {
+    /// Builds B envs and resets them all.
+    pub fn new(scenario: Arc<dyn Scenario>, cfg: VecEnvConfig) -> Result<Self> {
+        if cfg.num_envs == 0 {
+            return Err(SimError::InvalidConfig {
+                msg: "num_envs must be at least 1".into(),
+            });
+        }
+        if cfg.group_size == 0 || cfg.num_envs % cfg.group_size != 0 {
+            return Err(SimError::InvalidConfig {
+                msg: format!(
+                    "num_envs ({}) must be a positive multiple of group_size ({})",
+                    cfg.num_envs, cfg.group_size
+                ),
+            });
+        }
+        let spec = scenario.spec().clone();
+        let (b, n) = (cfg.num_envs, spec.agents);
+        let mut slots = Vec::with_capacity(b);
+        for i in 0..b {
+            let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_add(i as u64));
+            let world = scenario.reset(&mut rng)?;
+            slots.push(Slot {
+                world,
+                rng,
+                prev_dist: vec![0.0; spec.boxes],
+                ret: 0.0,
+                comps: [0.0; 5],
+                hash: FNV_OFFSET,
+                active: true,
+            });
+        }
+        let mut v = Self {
+            scenario,
+            clipped: vec![0.0; b * n * spec.action_dim],
+            obs: vec![0.0; b * n * spec.obs_dim],
+            state: vec![0.0; b * spec.state_dim],
+            reward: vec![0.0; b],
+            agent_reward: vec![0.0; b * n],
+            components: vec![[0.0; 5]; b],
+            terminated: vec![false; b],
+            truncated: vec![false; b],
+            final_obs: vec![0.0; b * n * spec.obs_dim],
+            final_state: vec![0.0; b * spec.state_dim],
+            was_active: vec![true; b],
+            finished: Vec::new(),
+            slots,
+            cfg,
+        };
+        if v.cfg.group_size > 1 {
+            for g in 0..v.num_groups() {
+                v.reset_group(g)?;
+            }
+        }
+        for i in 0..b {
+            v.after_reset(i);
+        }
+        Ok(v)
+    }
+
+    /// The scenario's spec.
+    pub fn spec(&self) -> &EnvSpec {
+        self.scenario.spec()
+    }
+
+    /// The scenario.
+    pub fn scenario(&self) -> &Arc<dyn Scenario> {
+        &self.scenario
+    }
+
+    /// Number of envs.
+    pub fn num_envs(&self) -> usize {
+        self.cfg.num_envs
+    }
+
+    /// Number of groups (`num_envs / group_size`).
+    pub fn num_groups(&self) -> usize {
+        self.cfg.num_envs / self.cfg.group_size
+    }
+
+    /// Layout config.
+    pub fn config(&self) -> &VecEnvConfig {
+        &self.cfg
+    }
+
+    /// World of env `i` (read-only: scripted policies and renderers look at it).
+    pub fn world(&self, i: usize) -> &World {
+        &self.slots[i].world
+    }
+
+    /// Progress of env `i`.
+    pub fn info(&self, i: usize) -> Info {
+        self.scenario.info(&self.slots[i].world)
+    }
+
+    /// Whether env `i` will be stepped (false while it waits for its group).
+    pub fn active(&self, i: usize) -> bool {
+        self.slots[i].active
+    }
+
+    /// Takes the episodes finished since the last call, in the order they finished.
+    pub fn drain_episodes(&mut self) -> Vec<EpisodeStats> {
+        std::mem::take(&mut self.finished)
+    }
+
+    /// Combined fingerprint of every env's trajectory so far (positions, velocities, contacts and
+    /// rewards at every step, in env order).
+    pub fn state_hash(&self) -> u64 {
+        let mut h = FNV_OFFSET;
+        for s in &self.slots {
+            fnv(&mut h, s.hash);
+        }
+        h
+    }
+
+    fn reset_group(&mut self, g: usize) -> Result<()> {
+        let gs = self.cfg.group_size;
+        let leader = g * gs;
+        let cfg = self.scenario.config().clone();
+        let layout = Layout::sample(&cfg, &mut self.slots[leader].rng)?;
+        for i in leader..leader + gs {
+            self.slots[i].world = World::new(&cfg, &layout);
+            self.slots[i].active = true;
+        }
+        Ok(())
+    }
+
+    /// Refreshes bookkeeping and observations of env `i` after its world was rebuilt.
+    fn after_reset(&mut self, i: usize) {
+        let spec = self.scenario.spec();
+        let (n, od, sd) = (spec.agents, spec.obs_dim, spec.state_dim);
+        let s = &mut self.slots[i];
+        for (b, d) in s.prev_dist.iter_mut().enumerate() {
+            let p = s.world.box_states[b].pos;
+            let g = s.world.boxes[b].goal;
+            *d = ((p[0] - g[0]).powi(2) + (p[1] - g[1]).powi(2)).sqrt();
+        }
+        s.ret = 0.0;
+        s.comps = [0.0; 5];
+        for a in 0..n {
+            let at = (i * n + a) * od;
+            self.scenario.observe(&s.world, a, &mut self.obs[at..at + od]);
+        }
+        self.scenario
+            .global_state(&s.world, &mut self.state[i * sd..(i + 1) * sd]);
+    }
+
+    /// Steps every active env with `actions` (`[B, N, action_dim]`). Out-of-range values are
+    /// clipped to the declared bounds; a non-finite value rejects the whole call before any env
+    /// moves, so no state is corrupted.
+    pub fn step(&mut self, actions: &[f32]) -> Result<()> {
+        let spec = self.scenario.spec().clone();
+        let (b, n, ad) = (self.cfg.num_envs, spec.agents, spec.action_dim);
+        if actions.len() != b * n * ad {
+            return Err(SimError::ActionShape {
+                got: actions.len(),
+                expected: b * n * ad,
+                agents: b * n,
+                dim: ad,
+            });
+        }
+        for (k, &a) in actions.iter().enumerate() {
+            if !a.is_finite() {
+                return Err(SimError::NonFiniteAction {
+                    agent: k / ad,
+                    dim: k % ad,
+                    value: a,
+                });
+            }
+            let j = k % (n * ad);
+            self.clipped[k] = a.clamp(spec.action_low[j], spec.action_high[j]);
+        }
+        let threads = self.cfg.threads.clamp(1, b);
+        let (od, sd) = (spec.obs_dim, spec.state_dim);
+        let scenario = &*self.scenario;
+        // Disjoint per-env views of every buffer.
+        let outs = self
+            .obs
+            .chunks_mut(n * od)
+            .zip(self.state.chunks_mut(sd))
+            .zip(self.reward.iter_mut())
+            .zip(self.agent_reward.chunks_mut(n))
+            .zip(self.components.iter_mut())
+            .zip(self.terminated.iter_mut())
+            .zip(self.truncated.iter_mut())
+            .zip(self.final_obs.chunks_mut(n * od))
+            .zip(self.final_state.chunks_mut(sd))
+            .map(
+                |((((((((obs, state), reward), agent_reward), components), terminated), truncated), final_obs), final_state)| Out {
+                    obs,
+                    state,
+                    reward,
+                    agent_reward,
+                    components,
+                    terminated,
+                    truncated,
+                    final_obs,
+                    final_state,
+                },
+            );
+        let mut work: Vec<(&mut Slot, &[f32], Out, &mut bool)> = self
+            .slots
+            .iter_mut()
+            .zip(self.clipped.chunks(n * ad))
+            .zip(outs)
+            .zip(self.was_active.iter_mut())
+            .map(|(((s, a), o), w)| (s, a, o, w))
+            .collect();
+        let mut results: Vec<Option<EpisodeStats>> = vec![None; b];
+        if threads == 1 {
+            for (i, ((s, a, o, w), r)) in work.iter_mut().zip(results.iter_mut()).enumerate() {
+                *r = step_one(scenario, i, s, a, o, w, self.cfg.group_size);
+            }
+        } else {
+            let per = b.div_ceil(threads);
+            let gs = self.cfg.group_size;
+            std::thread::scope(|sc| {
+                for (c, (wchunk, rchunk)) in work.chunks_mut(per).zip(results.chunks_mut(per)).enumerate() {
+                    sc.spawn(move || {
+                        for (k, ((s, a, o, w), r)) in wchunk.iter_mut().zip(rchunk.iter_mut()).enumerate() {
+                            *r = step_one(scenario, c * per + k, s, a, o, w, gs);
+                        }
+                    });
+                }
+            });
+        }
+        drop(work);
+        // Resets happen after the parallel part so RNG use stays in env order.
+        for (i, r) in results.into_iter().enumerate() {
+            if let Some(ep) = r {
+                self.finished.push(ep);
+                if self.cfg.group_size == 1 {
+                    let s = &mut self.slots[i];
+                    s.world = self.scenario.reset(&mut s.rng)?;
+                    self.after_reset(i);
+                }
+            }
+        }
+        if self.cfg.group_size > 1 {
+            let gs = self.cfg.group_size;
+            for g in 0..self.num_groups() {
+                if self.slots[g * gs..(g + 1) * gs].iter().all(|s| !s.active) {
+                    self.reset_group(g)?;
+                    for i in g * gs..(g + 1) * gs {
+                        self.after_reset(i);
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Steps one env and fills its outputs; returns the episode summary if it just ended.
+fn step_one(
+    scenario: &dyn Scenario,
+    i: usize,
+    s: &mut Slot,
+    actions: &[f32],
+    o: &mut Out,
+    was_active: &mut bool,
+    group_size: usize,
+) -> Option<EpisodeStats> {
+    *o.terminated = false;
+    *o.truncated = false;
+    *was_active = s.active;
+    if !s.active {
+        *o.reward = 0.0;
+        o.agent_reward.fill(0.0);
+        *o.components = [0.0; 5];
+        return None;
+    }
+    let spec = scenario.spec();
+    let (n, od, sd) = (spec.agents, spec.obs_dim, spec.state_dim);
+    s.world.step(actions);
+    let r = scenario.reward(&mut s.world, &mut s.prev_dist, o.agent_reward);
+    *o.reward = r.team;
+    *o.components = r.components;
+    s.ret += r.team;
+    for (c, v) in s.comps.iter_mut().zip(r.components) {
+        *c += v;
+    }
+    s.world.hash_into(&mut s.hash);
+    fnv(&mut s.hash, r.team.to_bits() as u64);
+    for a in 0..n {
+        scenario.observe(&s.world, a, &mut o.obs[a * od..(a + 1) * od]);
+    }
+    scenario.global_state(&s.world, &mut o.state[..sd]);
+    let term = scenario.terminated(&s.world);
+    let trunc = !term && s.world.t >= spec.max_steps;
+    *o.terminated = term;
+    *o.truncated = trunc;
+    if !(term || trunc) {
+        return None;
+    }
+    o.final_obs.copy_from_slice(o.obs);
+    o.final_state.copy_from_slice(o.state);
+    let info = scenario.info(&s.world);
+    if group_size > 1 {
+        s.active = false;
+    }
+    Some(EpisodeStats {
+        env: i,
+        group: i / group_size,
+        ret: s.ret,
+        length: s.world.t,
+        success: term,
+        delivered_frac: info.delivered as f32 / info.boxes.max(1) as f32,
+        components: s.comps,
+    })
+}

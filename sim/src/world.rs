@@ -1,0 +1,425 @@
+//! The rapier2d world: an arena with walls, disc robots and square boxes on a frictional floor.
+//!
+//! The world is top-down with zero gravity, so rapier has no floor contact to compute friction
+//! from. Coulomb floor friction is modelled the way Box2D's friction joint does it: every box is
+//! tied to a fixed, collider-less ground body by a free joint whose velocity motors target zero
+//! with a force limit of μ·m·g (and a torque limit for spin). The constraint solver then holds a
+//! box still until the contact forces from robots exceed that limit, which is exactly the
+//! static-friction threshold. Whether one robot can move a box is therefore decided by the physics
+//! (μ·m·g against the robot's force limit), not by a rule.
+
+use rapier2d::math::Vector;
+use rapier2d::prelude::*;
+use rand::Rng;
+
+use crate::config::{Drive, RobotConfig, ScenarioConfig};
+use crate::error::{Result, SimError};
+
+/// Collider user-data tags, so a contact pair can be traced back to a robot or a box.
+const TAG_WALL: u128 = 0;
+const TAG_ROBOT: u128 = 1 << 32;
+const TAG_BOX: u128 = 2 << 32;
+/// Wall thickness (m); thick walls plus CCD on robots keep anything from tunnelling.
+const WALL: f32 = 0.5;
+
+/// Start state of an episode: everything that randomness decides.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Layout {
+    /// Robot positions and headings (rad).
+    pub robots: Vec<([f32; 2], f32)>,
+    /// Box centre positions and rotations (rad); small boxes first.
+    pub boxes: Vec<([f32; 2], f32)>,
+    /// One goal per box.
+    pub goals: Vec<[f32; 2]>,
+}
+
+impl Layout {
+    /// Draws a non-overlapping start state by rejection sampling.
+    pub fn sample(cfg: &ScenarioConfig, rng: &mut impl Rng) -> Result<Self> {
+        let (hw, hh) = (cfg.arena.width / 2.0, cfg.arena.height / 2.0);
+        // Each placed object is a (centre, clearance radius).
+        let mut placed: Vec<([f32; 2], f32)> = Vec::new();
+        let draw = |r: f32, placed: &mut Vec<([f32; 2], f32)>, rng: &mut dyn FnMut() -> [f32; 2]| {
+            for _ in 0..2000 {
+                let p = rng();
+                if p[0].abs() > hw - r || p[1].abs() > hh - r {
+                    continue;
+                }
+                if placed
+                    .iter()
+                    .all(|(q, rq)| dist(p, *q) > r + rq + 0.05)
+                {
+                    placed.push((p, r));
+                    return Some(p);
+                }
+            }
+            None
+        };
+        let mut uniform = || [rng.random_range(-hw..hw), rng.random_range(-hh..hh)];
+        let too_full = || SimError::InvalidConfig {
+            msg: format!(
+                "could not place {} boxes and {} robots without overlap in a {}x{} arena",
+                cfg.boxes(),
+                cfg.agents,
+                cfg.arena.width,
+                cfg.arena.height
+            ),
+        };
+        let mut boxes = Vec::new();
+        for b in 0..cfg.boxes() {
+            let size = box_size(cfg, b);
+            // Keep boxes off the walls by a robot diameter so they can be pushed from every side.
+            let clear = size * std::f32::consts::FRAC_1_SQRT_2 + 2.0 * cfg.robot.radius;
+            let p = draw(clear, &mut placed, &mut uniform).ok_or_else(too_full)?;
+            boxes.push((p, 0.0));
+        }
+        let mut robots = Vec::new();
+        for i in 0..cfg.agents {
+            let r = cfg.robot_params(i).radius;
+            let p = draw(r, &mut placed, &mut uniform).ok_or_else(too_full)?;
+            robots.push((p, 0.0));
+        }
+        let mut goals = Vec::new();
+        if cfg.goals.is_empty() {
+            for (b, (start, _)) in boxes.iter().enumerate() {
+                let size = box_size(cfg, b);
+                let m = size * std::f32::consts::FRAC_1_SQRT_2 + 0.05;
+                let mut goal = None;
+                for _ in 0..2000 {
+                    let g = [
+                        rng.random_range(-hw + m..hw - m),
+                        rng.random_range(-hh + m..hh - m),
+                    ];
+                    if dist(g, *start) >= cfg.min_goal_distance
+                        && goals.iter().all(|q: &[f32; 2]| dist(g, *q) > 2.0 * cfg.goal_tolerance)
+                    {
+                        goal = Some(g);
+                        break;
+                    }
+                }
+                goals.push(goal.ok_or_else(|| SimError::InvalidConfig {
+                    msg: format!(
+                        "could not draw a goal at least min_goal_distance={} from box {b}",
+                        cfg.min_goal_distance
+                    ),
+                })?);
+            }
+        } else {
+            goals = cfg.goals.clone();
+        }
+        // Headings matter for differential-drive robots only, but are drawn for all so the RNG
+        // stream does not depend on the drive mix.
+        for r in robots.iter_mut() {
+            r.1 = rng.random_range(-std::f32::consts::PI..std::f32::consts::PI);
+        }
+        Ok(Self {
+            robots,
+            boxes,
+            goals,
+        })
+    }
+}
+
+/// Side length of box `b` (small boxes come first).
+pub fn box_size(cfg: &ScenarioConfig, b: usize) -> f32 {
+    if b < cfg.small_boxes {
+        cfg.small_box.size
+    } else {
+        cfg.large_box.size
+    }
+}
+
+fn dist(a: [f32; 2], b: [f32; 2]) -> f32 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
+}
+
+/// A robot's handles and parameters.
+#[derive(Clone, Debug)]
+pub struct Robot {
+    /// Rapier body.
+    pub body: RigidBodyHandle,
+    /// Its disc collider.
+    pub collider: ColliderHandle,
+    /// Physical parameters.
+    pub params: RobotConfig,
+}
+
+/// A box's handles and task state.
+#[derive(Clone, Debug)]
+pub struct BoxObj {
+    /// Rapier body.
+    pub body: RigidBodyHandle,
+    /// Its cuboid collider.
+    pub collider: ColliderHandle,
+    /// Large boxes need two robots.
+    pub large: bool,
+    /// Side length.
+    pub size: f32,
+    /// Goal position.
+    pub goal: [f32; 2],
+    /// Latched once the box has reached its goal (R_goal is paid once).
+    pub delivered: bool,
+}
+
+/// Kinematic snapshot of one body, in plain arrays so observation code need not touch rapier.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct BodyState {
+    /// Position.
+    pub pos: [f32; 2],
+    /// Linear velocity.
+    pub vel: [f32; 2],
+    /// Heading angle (rad).
+    pub angle: f32,
+    /// Angular velocity.
+    pub angvel: f32,
+}
+
+/// One environment's physical world.
+pub struct World {
+    physics: PhysicsWorld,
+    /// Robots, in agent order.
+    pub robots: Vec<Robot>,
+    /// Boxes, small first.
+    pub boxes: Vec<BoxObj>,
+    /// Per box, a bitmask of the robots touching it after the last step (from the contact graph).
+    pub touching: Vec<u32>,
+    /// Cached body states, refreshed after every step.
+    pub robot_states: Vec<BodyState>,
+    /// Cached box states, refreshed after every step.
+    pub box_states: Vec<BodyState>,
+    /// Half extents of the arena.
+    pub half: [f32; 2],
+    /// Env steps taken since reset.
+    pub t: u32,
+    substeps: u32,
+}
+
+impl World {
+    /// Builds the rapier world for a layout.
+    pub fn new(cfg: &ScenarioConfig, layout: &Layout) -> Self {
+        let mut physics = PhysicsWorld::new();
+        physics.gravity = Vector::ZERO;
+        physics.integration_parameters.dt = cfg.dt / cfg.substeps as f32;
+        let (hw, hh) = (cfg.arena.width / 2.0, cfg.arena.height / 2.0);
+
+        // Walls: four thick fixed cuboids outside the inner rectangle.
+        let walls = [
+            (0.0, hh + WALL, hw + 2.0 * WALL, WALL),
+            (0.0, -hh - WALL, hw + 2.0 * WALL, WALL),
+            (hw + WALL, 0.0, WALL, hh + 2.0 * WALL),
+            (-hw - WALL, 0.0, WALL, hh + 2.0 * WALL),
+        ];
+        for (x, y, ex, ey) in walls {
+            let body = physics.insert_body(RigidBodyBuilder::fixed().translation(Vector::new(x, y)));
+            physics.insert_collider(
+                ColliderBuilder::cuboid(ex, ey).friction(0.3).user_data(TAG_WALL),
+                Some(body),
+            );
+        }
+        let ground = physics.insert_body(RigidBodyBuilder::fixed());
+
+        let mut boxes = Vec::with_capacity(layout.boxes.len());
+        for (b, ((p, angle), goal)) in layout.boxes.iter().zip(&layout.goals).enumerate() {
+            let large = b >= cfg.small_boxes;
+            let bc = if large { &cfg.large_box } else { &cfg.small_box };
+            let half = bc.size / 2.0;
+            let (body, collider) = physics.insert(
+                RigidBodyBuilder::dynamic()
+                    .translation(Vector::new(p[0], p[1]))
+                    .rotation(*angle)
+                    // A trace of damping keeps a frictionless (transport) box from drifting forever.
+                    .linear_damping(0.05)
+                    .angular_damping(0.5),
+                ColliderBuilder::cuboid(half, half)
+                    .mass(bc.mass)
+                    .friction(0.4)
+                    .user_data(TAG_BOX | b as u128),
+            );
+            if bc.friction > 0.0 {
+                let f = bc.friction * bc.mass * cfg.gravity;
+                // Friction torque of a uniformly loaded square patch ≈ μ·m·g·0.38·side.
+                let t = f * 0.38 * bc.size;
+                let joint = GenericJointBuilder::new(JointAxesMask::empty())
+                    .motor_velocity(JointAxis::LinX, 0.0, 1.0e5)
+                    .motor_max_force(JointAxis::LinX, f)
+                    .motor_velocity(JointAxis::LinY, 0.0, 1.0e5)
+                    .motor_max_force(JointAxis::LinY, f)
+                    .motor_velocity(JointAxis::AngX, 0.0, 1.0e5)
+                    .motor_max_force(JointAxis::AngX, t)
+                    .build();
+                physics.insert_impulse_joint(ground, body, joint);
+            }
+            boxes.push(BoxObj {
+                body,
+                collider,
+                large,
+                size: bc.size,
+                goal: *goal,
+                delivered: false,
+            });
+        }
+
+        let mut robots = Vec::with_capacity(layout.robots.len());
+        for (i, (p, heading)) in layout.robots.iter().enumerate() {
+            let rc = cfg.robot_params(i).clone();
+            let mut rb = RigidBodyBuilder::dynamic()
+                .translation(Vector::new(p[0], p[1]))
+                .linear_damping(rc.linear_damping)
+                .ccd_enabled(true)
+                .can_sleep(false);
+            rb = match rc.drive {
+                Drive::Holonomic => rb.lock_rotations(),
+                Drive::DiffDrive => rb.rotation(*heading).angular_damping(4.0),
+            };
+            let (body, collider) = physics.insert(
+                rb,
+                ColliderBuilder::ball(rc.radius)
+                    .mass(rc.mass)
+                    .friction(0.2)
+                    .user_data(TAG_ROBOT | i as u128),
+            );
+            robots.push(Robot {
+                body,
+                collider,
+                params: rc,
+            });
+        }
+        let mut w = Self {
+            physics,
+            touching: vec![0; boxes.len()],
+            robot_states: vec![BodyState::default(); robots.len()],
+            box_states: vec![BodyState::default(); boxes.len()],
+            robots,
+            boxes,
+            half: [hw, hh],
+            t: 0,
+            substeps: cfg.substeps,
+        };
+        w.refresh();
+        w
+    }
+
+    /// Advances one control period. `actions` holds 2 values per robot, already clipped to
+    /// [-1, 1]; they are scaled by each robot's force (and torque) limit.
+    pub fn step(&mut self, actions: &[f32]) {
+        for _ in 0..self.substeps {
+            for (i, r) in self.robots.iter().enumerate() {
+                let (a0, a1) = (actions[2 * i], actions[2 * i + 1]);
+                let Some(rb) = self.physics.bodies.get_mut(r.body) else {
+                    continue;
+                };
+                rb.reset_forces(true);
+                rb.reset_torques(true);
+                let p = &r.params;
+                match p.drive {
+                    Drive::Holonomic => {
+                        // The action is a force in a disc of radius max_force (seed 001: ‖u‖ ≤ u_max).
+                        let mut f = Vector::new(a0, a1);
+                        let n = f.length();
+                        if n > 1.0 {
+                            f /= n;
+                        }
+                        rb.add_force(f * p.max_force, true);
+                    }
+                    Drive::DiffDrive => {
+                        let angle = rb.rotation().angle();
+                        let fwd = Vector::new(angle.cos(), angle.sin());
+                        let side = Vector::new(-fwd.y, fwd.x);
+                        // Wheels resist sideways slip: a stiff lateral damper.
+                        let v_side = rb.linvel().dot(side);
+                        let lateral = side * (-v_side * p.mass * 20.0);
+                        rb.add_force(fwd * (a0 * p.max_force) + lateral, true);
+                        rb.add_torque(a1 * p.max_torque, true);
+                    }
+                }
+            }
+            self.physics.step();
+            // Motor speed limit.
+            for r in &self.robots {
+                if let Some(rb) = self.physics.bodies.get_mut(r.body) {
+                    let v = rb.linvel();
+                    let s = v.length();
+                    if s > r.params.max_speed {
+                        rb.set_linvel(v * (r.params.max_speed / s), true);
+                    }
+                }
+            }
+        }
+        self.t += 1;
+        self.refresh();
+    }
+
+    /// Re-reads body states and the robot–box contact graph.
+    fn refresh(&mut self) {
+        for (s, r) in self.robot_states.iter_mut().zip(&self.robots) {
+            *s = body_state(&self.physics, r.body);
+        }
+        for (s, b) in self.box_states.iter_mut().zip(&self.boxes) {
+            *s = body_state(&self.physics, b.body);
+        }
+        for (mask, b) in self.touching.iter_mut().zip(&self.boxes) {
+            *mask = 0;
+            for pair in self.physics.contact_pairs_with(b.collider) {
+                if !pair.has_any_active_contact() {
+                    continue;
+                }
+                let other = if pair.collider1 == b.collider {
+                    pair.collider2
+                } else {
+                    pair.collider1
+                };
+                if let Some(c) = self.physics.colliders.get(other) {
+                    let tag = c.user_data;
+                    if tag >> 32 == TAG_ROBOT >> 32 {
+                        *mask |= 1 << (tag & 0xffff_ffff) as u32;
+                    }
+                }
+            }
+        }
+    }
+
+    /// Number of robots touching box `b`.
+    pub fn contacts(&self, b: usize) -> u32 {
+        self.touching[b].count_ones()
+    }
+
+    /// Bit-exact fingerprint of the dynamic state (positions, velocities, angles), for determinism
+    /// checks. FNV-1a over the raw float bits.
+    pub fn hash_into(&self, h: &mut u64) {
+        for s in self.robot_states.iter().chain(&self.box_states) {
+            for v in [s.pos[0], s.pos[1], s.vel[0], s.vel[1], s.angle, s.angvel] {
+                fnv(h, v.to_bits() as u64);
+            }
+        }
+        for m in &self.touching {
+            fnv(h, *m as u64);
+        }
+    }
+}
+
+/// One FNV-1a round over a 64-bit word.
+pub fn fnv(h: &mut u64, word: u64) {
+    for byte in word.to_le_bytes() {
+        *h ^= byte as u64;
+        *h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+}
+
+/// FNV-1a offset basis.
+pub const FNV_OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
+
+fn body_state(p: &PhysicsWorld, h: RigidBodyHandle) -> BodyState {
+    match p.bodies.get(h) {
+        Some(rb) => {
+            let t = rb.translation();
+            let v = rb.linvel();
+            BodyState {
+                pos: [t.x, t.y],
+                vel: [v.x, v.y],
+                angle: rb.rotation().angle(),
+                angvel: rb.angvel(),
+            }
+        }
+        None => BodyState::default(),
+    }
+}

@@ -1,0 +1,230 @@
+//! `boxpush sim …` and `boxpush bench sim`.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Result;
+use boxpush_sim::policy::Baseline;
+use boxpush_sim::rollout::rollout;
+use boxpush_sim::scenarios::{self, DEFAULT_SCENARIO, REGISTRY};
+use boxpush_sim::{VecEnv, VecEnvConfig};
+use clap::{Args, Subcommand};
+use serde_json::json;
+
+/// Simulator subcommands.
+#[derive(Subcommand)]
+pub enum SimCmd {
+    /// List every scenario with its agents, observation and action dimensions.
+    Scenarios {
+        /// Print JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Run a scripted policy for E episodes and print a summary.
+    Rollout(RolloutArgs),
+    /// Draw one episode as an animated .svg or .gif.
+    Render {
+        #[command(flatten)]
+        scen: ScenarioArgs,
+        /// random, zero or heuristic.
+        #[arg(long, default_value = "heuristic")]
+        policy: String,
+        /// Seed of the episode.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Output file (.svg or .gif).
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+/// Which scenario, with overrides.
+#[derive(Args, Clone)]
+pub struct ScenarioArgs {
+    /// Scenario name (see `boxpush sim scenarios`).
+    #[arg(long, default_value = DEFAULT_SCENARIO)]
+    pub scenario: String,
+    /// Override a scenario config field, e.g. `--set agents=1 --set large_box.mass=40`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+}
+
+/// `sim rollout` arguments.
+#[derive(Args)]
+pub struct RolloutArgs {
+    #[command(flatten)]
+    scen: ScenarioArgs,
+    /// random, zero or heuristic.
+    #[arg(long, default_value = "heuristic")]
+    policy: String,
+    /// Episodes to summarise.
+    #[arg(long, default_value_t = 20)]
+    episodes: usize,
+    /// Base seed (env i uses seed + i).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Envs stepped together.
+    #[arg(long, default_value_t = 8)]
+    envs: usize,
+    /// Worker threads.
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Benchmark subcommands.
+#[derive(Subcommand)]
+pub enum BenchCmd {
+    /// Raw simulator throughput with zero actions.
+    Sim {
+        #[command(flatten)]
+        scen: ScenarioArgs,
+        /// Envs.
+        #[arg(long, default_value_t = 64)]
+        envs: usize,
+        /// Steps of the whole VecEnv.
+        #[arg(long, default_value_t = 1000)]
+        steps: usize,
+        /// Worker threads.
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+        /// Policy driving the envs (random keeps every body moving).
+        #[arg(long, default_value = "random")]
+        policy: String,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+/// Runs a `sim` subcommand.
+pub fn run_sim(cmd: SimCmd) -> Result<()> {
+    match cmd {
+        SimCmd::Scenarios { json } => {
+            let mut rows = Vec::new();
+            for e in REGISTRY {
+                let s = scenarios::make::<&str>(e.name, &[])?;
+                let spec = s.spec();
+                rows.push(json!({
+                    "name": e.name,
+                    "about": e.about,
+                    "agents": spec.agents,
+                    "boxes": spec.boxes,
+                    "obs_dim": spec.obs_dim,
+                    "state_dim": spec.state_dim,
+                    "action_dim": spec.action_dim,
+                    "max_steps": spec.max_steps,
+                    "drives": spec.drives,
+                    "obs_layout": spec.obs_layout,
+                }));
+            }
+            if json {
+                println!("{}", serde_json::to_string_pretty(&rows)?);
+            } else {
+                println!(
+                    "{:<14} {:>6} {:>5} {:>7} {:>9} {:>10}  about",
+                    "scenario", "agents", "boxes", "obs_dim", "state_dim", "action_dim"
+                );
+                for r in rows {
+                    println!(
+                        "{:<14} {:>6} {:>5} {:>7} {:>9} {:>10}  {}",
+                        r["name"].as_str().unwrap_or(""),
+                        r["agents"],
+                        r["boxes"],
+                        r["obs_dim"],
+                        r["state_dim"],
+                        r["action_dim"],
+                        r["about"].as_str().unwrap_or("")
+                    );
+                }
+            }
+        }
+        SimCmd::Rollout(a) => {
+            let scenario = scenarios::make(&a.scen.scenario, &a.scen.set)?;
+            let mut policy = a.policy.parse::<Baseline>()?.build(a.seed);
+            let report = rollout(
+                scenario,
+                policy.as_mut(),
+                a.episodes,
+                VecEnvConfig {
+                    num_envs: a.envs,
+                    seed: a.seed,
+                    group_size: 1,
+                    threads: a.threads,
+                },
+            )?;
+            if a.json {
+                println!("{}", serde_json::to_string(&report)?);
+            } else {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            }
+        }
+        SimCmd::Render {
+            scen,
+            policy,
+            seed,
+            out,
+        } => {
+            let scenario = scenarios::make(&scen.scenario, &scen.set)?;
+            let mut policy = policy.parse::<Baseline>()?.build(seed);
+            let frames = boxpush_sim::render::record(scenario, policy.as_mut(), seed)?;
+            boxpush_sim::render::write(&frames, &out)?;
+            eprintln!("wrote {} frames to {}", frames.frames.len(), out.display());
+        }
+    }
+    Ok(())
+}
+
+/// Runs a `bench` subcommand.
+pub fn run_bench(cmd: BenchCmd) -> Result<()> {
+    match cmd {
+        BenchCmd::Sim {
+            scen,
+            envs,
+            steps,
+            threads,
+            policy,
+            json,
+        } => {
+            let scenario = scenarios::make(&scen.scenario, &scen.set)?;
+            let agents = scenario.spec().agents;
+            let mut policy = policy.parse::<Baseline>()?.build(0);
+            let mut env = VecEnv::new(
+                scenario,
+                VecEnvConfig {
+                    num_envs: envs,
+                    seed: 0,
+                    group_size: 1,
+                    threads,
+                },
+            )?;
+            let mut actions = vec![0.0; envs * agents * env.spec().action_dim];
+            // Policy time is excluded: actions are drawn once per step outside the timed region.
+            let mut sim_secs = 0.0;
+            for _ in 0..steps {
+                policy.act(&env, &mut actions);
+                let t = Instant::now();
+                env.step(&actions)?;
+                sim_secs += t.elapsed().as_secs_f64();
+            }
+            let env_steps = (envs * steps) as f64;
+            let out = json!({
+                "scenario": scen.scenario,
+                "envs": envs,
+                "steps": steps,
+                "threads": threads,
+                "env_steps_per_s": env_steps / sim_secs,
+                "agent_steps_per_s": env_steps * agents as f64 / sim_secs,
+                "ns_per_env_step": sim_secs * 1e9 / env_steps,
+            });
+            if json {
+                println!("{out}");
+            } else {
+                println!("{}", serde_json::to_string_pretty(&out)?);
+            }
+        }
+    }
+    Ok(())
+}
