@@ -1,0 +1,224 @@
+//! VecEnv, determinism, reward bookkeeping, scripted baselines and bad input.
+#![allow(clippy::unwrap_used)]
+
+use boxpush_sim::policy::Baseline;
+use boxpush_sim::rollout::rollout;
+use boxpush_sim::scenarios::{self, REGISTRY};
+use boxpush_sim::{SimError, VecEnv, VecEnvConfig};
+
+fn cfg(envs: usize, seed: u64) -> VecEnvConfig {
+    VecEnvConfig {
+        num_envs: envs,
+        seed,
+        group_size: 1,
+        threads: 1,
+    }
+}
+
+fn run(name: &str, policy: &str, episodes: usize, seed: u64, overrides: &[&str]) -> boxpush_sim::rollout::RolloutReport {
+    let s = scenarios::make(name, overrides).unwrap();
+    let mut p = policy.parse::<Baseline>().unwrap().build(seed);
+    rollout(s, p.as_mut(), episodes, cfg(16, seed)).unwrap()
+}
+
+#[test]
+fn same_seed_same_hash_different_seed_different_hash() {
+    let a = run("warehouse", "random", 16, 7, &[]);
+    let b = run("warehouse", "random", 16, 7, &[]);
+    let c = run("warehouse", "random", 16, 8, &[]);
+    assert_eq!(a.state_hash, b.state_hash);
+    assert_ne!(a.state_hash, c.state_hash);
+}
+
+#[test]
+fn threads_do_not_change_the_trajectory() {
+    let s = scenarios::make::<&str>("warehouse-het", &[]).unwrap();
+    let mut hashes = Vec::new();
+    for threads in [1, 2] {
+        let mut p = Baseline::Random.build(3);
+        let c = VecEnvConfig {
+            threads,
+            ..cfg(6, 3)
+        };
+        hashes.push(rollout(s.clone(), p.as_mut(), 6, c).unwrap().state_hash);
+    }
+    assert_eq!(hashes[0], hashes[1]);
+}
+
+#[test]
+fn r_dist_sums_to_initial_minus_final_distance() {
+    let s = scenarios::make::<&str>("warehouse", &[]).unwrap();
+    let mut env = VecEnv::new(s, cfg(2, 11)).unwrap();
+    let initial: Vec<f32> = (0..2).map(|e| env.info(e).total_distance).collect();
+    let w_dist = env.scenario().config().reward.dist;
+    let mut p = Baseline::Heuristic.build(0);
+    let spec = env.spec().clone();
+    let mut actions = vec![0.0; 2 * spec.agents * 2];
+    let mut sum = [0.0f64; 2];
+    for _ in 0..150 {
+        p.act(&env, &mut actions);
+        env.step(&actions).unwrap();
+        for (e, s) in sum.iter_mut().enumerate() {
+            *s += env.components[e][0] as f64 / w_dist as f64;
+        }
+    }
+    for e in 0..2 {
+        let fin = env.info(e).total_distance;
+        assert!(
+            (sum[e] - (initial[e] - fin) as f64).abs() < 1e-3,
+            "env {e}: sum R_dist {} vs initial-final {}",
+            sum[e],
+            initial[e] - fin
+        );
+        assert!(sum[e] > 0.1, "the heuristic should make progress");
+    }
+}
+
+#[test]
+fn heuristic_solves_push_one_and_pair_large() {
+    let one = run("push-one", "heuristic", 100, 0, &[]);
+    assert!(one.success_rate >= 0.95, "push-one success {}", one.success_rate);
+    let pair = run("pair-large", "heuristic", 100, 0, &[]);
+    assert!(pair.success_rate >= 0.9, "pair-large success {}", pair.success_rate);
+    let random = run("pair-large", "random", 100, 0, &[]);
+    assert!(random.success_rate <= 0.05 && random.mean_return < pair.mean_return - 10.0);
+    let random_one = run("push-one", "random", 100, 0, &[]);
+    assert!(random_one.success_rate + 0.5 < one.success_rate);
+}
+
+#[test]
+fn a_single_robot_fails_pair_large() {
+    let r = run("pair-large", "heuristic", 50, 0, &["agents=1"]);
+    assert_eq!(r.success_rate, 0.0);
+}
+
+#[test]
+fn heuristic_makes_progress_on_warehouse() {
+    let r = run("warehouse", "heuristic", 16, 0, &[]);
+    let random = run("warehouse", "random", 16, 0, &[]);
+    assert!(r.boxes_delivered_frac > 0.1, "{}", r.boxes_delivered_frac);
+    assert!(r.boxes_delivered_frac > random.boxes_delivered_frac + 0.1);
+}
+
+#[test]
+fn shapes_match_the_spec_for_every_scenario() {
+    for e in REGISTRY {
+        let s = scenarios::make::<&str>(e.name, &[]).unwrap();
+        let spec = s.spec().clone();
+        let mut env = VecEnv::new(s, cfg(3, 0)).unwrap();
+        assert_eq!(env.obs.len(), 3 * spec.agents * spec.obs_dim, "{}", e.name);
+        assert_eq!(env.state.len(), 3 * spec.state_dim, "{}", e.name);
+        assert_eq!(spec.action_low.len(), spec.agents * spec.action_dim);
+        let layout_len: usize = spec.obs_layout.iter().map(|s| s.len).sum();
+        assert_eq!(layout_len, spec.obs_dim);
+        let state_len: usize = spec.state_layout.iter().map(|s| s.len).sum();
+        assert_eq!(state_len, spec.state_dim);
+        let mut p = Baseline::Random.build(0);
+        let mut a = vec![0.0; 3 * spec.agents * spec.action_dim];
+        p.act(&env, &mut a);
+        env.step(&a).unwrap();
+        assert!(env.obs.iter().all(|v| v.is_finite()));
+        assert_eq!(env.agent_reward.len(), 3 * spec.agents);
+    }
+}
+
+#[test]
+fn non_finite_actions_are_rejected_without_touching_state() {
+    let s = scenarios::make::<&str>("pair-large", &[]).unwrap();
+    let mut env = VecEnv::new(s, cfg(2, 0)).unwrap();
+    let before_hash = env.state_hash();
+    let before_obs = env.obs.clone();
+    let mut a = vec![0.5; 2 * 2 * 2];
+    a[5] = f32::NAN;
+    let err = env.step(&a).unwrap_err();
+    assert!(matches!(err, SimError::NonFiniteAction { .. }), "{err}");
+    assert_eq!(env.state_hash(), before_hash);
+    assert_eq!(env.obs, before_obs);
+    assert!(matches!(env.step(&[0.0; 3]).unwrap_err(), SimError::ActionShape { .. }));
+    // Out-of-range actions are clipped, not rejected.
+    env.step(&[5.0; 8]).unwrap();
+}
+
+#[test]
+fn clipped_actions_equal_bounds() {
+    let s = scenarios::make::<&str>("push-one", &[]).unwrap();
+    let mut a = VecEnv::new(s.clone(), cfg(1, 4)).unwrap();
+    let mut b = VecEnv::new(s, cfg(1, 4)).unwrap();
+    for _ in 0..20 {
+        a.step(&[7.0, -9.0]).unwrap();
+        b.step(&[1.0, -1.0]).unwrap();
+    }
+    assert_eq!(a.state_hash(), b.state_hash());
+}
+
+#[test]
+fn group_reset_gives_identical_starts_and_waits_for_the_group() {
+    let s = scenarios::make::<&str>("push-one", &[]).unwrap();
+    let mut env = VecEnv::new(
+        s,
+        VecEnvConfig {
+            num_envs: 8,
+            seed: 5,
+            group_size: 4,
+            threads: 1,
+        },
+    )
+    .unwrap();
+    let od = env.spec().obs_dim;
+    for g in 0..2 {
+        for i in 1..4 {
+            assert_eq!(env.obs[(g * 4) * od..(g * 4 + 1) * od], env.obs[(g * 4 + i) * od..(g * 4 + i + 1) * od]);
+        }
+    }
+    assert_ne!(env.obs[..od], env.obs[4 * od..5 * od]);
+    // Heuristic in env 0 finishes early; the others stand still until truncation.
+    let mut p = Baseline::Heuristic.build(0);
+    let mut a = vec![0.0; 8 * 2];
+    let mut saw_waiting = false;
+    let mut episodes = Vec::new();
+    for _ in 0..200 {
+        p.act(&env, &mut a);
+        for v in a[2..8].iter_mut() {
+            *v = 0.0;
+        }
+        env.step(&a).unwrap();
+        saw_waiting |= !env.active(0) && env.active(1);
+        episodes.extend(env.drain_episodes());
+    }
+    assert!(saw_waiting);
+    let first_group: Vec<_> = episodes.iter().filter(|e| e.group == 0).collect();
+    assert_eq!(first_group.len(), 4);
+    assert!(first_group.iter().any(|e| e.success) && first_group.iter().any(|e| !e.success));
+    // After the whole group ended it restarted together from one new state.
+    for i in 1..4 {
+        assert_eq!(env.obs[..od], env.obs[i * od..(i + 1) * od]);
+    }
+}
+
+#[test]
+fn bad_configs_get_clear_errors() {
+    let e = scenarios::make::<&str>("no-such", &[]).err().unwrap().to_string();
+    assert!(e.contains("push-one") && e.contains("warehouse"), "{e}");
+    let e = scenarios::make("warehouse", &["agentz=1"]).err().unwrap().to_string();
+    assert!(e.contains("agentz") && e.contains("agents"), "{e}");
+    let e = scenarios::make("warehouse", &["large_box.weight=1"]).err().unwrap().to_string();
+    assert!(e.contains("large_box.mass"), "{e}");
+    let e = scenarios::make("warehouse", &["agents=many"]).err().unwrap().to_string();
+    assert!(e.contains("agents"), "{e}");
+    for bad in [
+        "agents=0",
+        "large_box.mass=-1",
+        "small_boxes=200",
+        "goals=[[9,9],[0,0],[0,0],[0,0],[0,0],[0,0]]",
+        "dt=0",
+    ] {
+        let r = scenarios::make("warehouse", &[bad]);
+        assert!(matches!(r, Err(SimError::InvalidConfig { .. })), "{bad}: {:?}", r.err());
+    }
+    assert!(scenarios::make("warehouse", &["noequals"]).is_err());
+    assert!("greedy".parse::<Baseline>().unwrap_err().to_string().contains("heuristic"));
+    // Valid overrides work, including nested and list values.
+    let s = scenarios::make("pair-large", &["agents=1", "large_box.mass=40"]).unwrap();
+    assert_eq!(s.config().agents, 1);
+    assert_eq!(s.config().large_box.mass, 40.0);
+}
