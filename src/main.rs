@@ -1,6 +1,7 @@
 //! The `boxpush` command line: thin parsing over the workspace crates.
 
 mod sim_cmd;
+mod train_cmd;
 
 use clap::{Parser, Subcommand};
 
@@ -20,13 +21,36 @@ enum Cmd {
     /// Benchmarks (JSON output).
     #[command(subcommand)]
     Bench(sim_cmd::BenchCmd),
+    /// Train a policy.
+    Train(train_cmd::TrainArgs),
+    /// Evaluate a checkpoint.
+    Eval(train_cmd::EvalArgs),
+    /// Config tools.
+    #[command(subcommand)]
+    Config(ConfigCmd),
+}
+
+#[derive(Subcommand)]
+enum ConfigCmd {
+    /// Print the effective training config as TOML.
+    Show(train_cmd::ConfigArgs),
 }
 
 fn main() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
     let cli = Cli::parse();
     let result = match cli.cmd {
         Cmd::Sim(c) => sim_cmd::run_sim(c),
         Cmd::Bench(c) => sim_cmd::run_bench(c),
+        Cmd::Train(a) => train_cmd::train(a),
+        Cmd::Eval(a) => train_cmd::eval(a),
+        Cmd::Config(ConfigCmd::Show(c)) => train_cmd::config_show(c),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

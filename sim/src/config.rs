@@ -83,6 +83,10 @@ pub struct RewardConfig {
     pub goal: f32,
     /// α of R_explore (occlusion-based contact heuristic, see `scenarios::boxpush`).
     pub explore: f32,
+    /// Weight of R_approach: potential-based shaping (Ng et al. 1999) on each robot's distance to
+    /// its nearest undelivered box, per metre of progress. Not in seed 001; without it a robot
+    /// that never touches a box sees no signal but the time cost.
+    pub approach: f32,
     /// Cost per step (the objective is total delivery time); subtracted each step.
     pub time: f32,
 }
@@ -94,6 +98,7 @@ impl Default for RewardConfig {
             coop: 0.05,
             goal: 5.0,
             explore: 0.02,
+            approach: 1.0,
             time: 0.01,
         }
     }
@@ -241,7 +246,10 @@ impl ScenarioConfig {
         if self.substeps == 0 || self.max_steps == 0 {
             return bad("substeps and max_steps must be at least 1".into());
         }
-        for (name, b) in [("small_box", &self.small_box), ("large_box", &self.large_box)] {
+        for (name, b) in [
+            ("small_box", &self.small_box),
+            ("large_box", &self.large_box),
+        ] {
             pos(&format!("{name}.size"), b.size)?;
             pos(&format!("{name}.mass"), b.mass)?;
             nonneg(&format!("{name}.friction"), b.friction)?;
@@ -332,9 +340,11 @@ impl ScenarioConfig {
 
 /// Splits `key=value` and parses the value as JSON, falling back to a plain string.
 pub fn parse_override(arg: &str) -> Result<(String, Value)> {
-    let (k, v) = arg.split_once('=').ok_or_else(|| SimError::MalformedOverride {
-        arg: arg.to_string(),
-    })?;
+    let (k, v) = arg
+        .split_once('=')
+        .ok_or_else(|| SimError::MalformedOverride {
+            arg: arg.to_string(),
+        })?;
     let value = serde_json::from_str(v).unwrap_or_else(|_| Value::String(v.to_string()));
     Ok((k.trim().to_string(), value))
 }

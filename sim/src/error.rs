@@ -31,8 +31,14 @@ pub enum SimError {
         dim: usize,
     },
     /// A NaN or infinite action; the env refuses the whole step and its state is unchanged.
-    #[error("non-finite action value {value} for agent {agent}, dim {dim}; env state left unchanged")]
-    NonFiniteAction { agent: usize, dim: usize, value: f32 },
+    #[error(
+        "non-finite action value {value} for agent {agent}, dim {dim}; env state left unchanged"
+    )]
+    NonFiniteAction {
+        agent: usize,
+        dim: usize,
+        value: f32,
+    },
     /// Rendering output failed.
     #[error("render: {msg}")]
     Render { msg: String },

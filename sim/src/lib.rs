@@ -10,6 +10,7 @@
 //! - [`policy`]: scripted baselines (`random`, `zero`, `heuristic`).
 //! - [`rollout`]: runs a policy for E episodes and reports success and speed.
 //! - [`render`]: animated SVG / GIF of one episode.
+//! - [`trajectory`]: the time-major rollout record shared by actor, wire and learner.
 
 pub mod config;
 pub mod error;
@@ -18,10 +19,12 @@ pub mod render;
 pub mod rollout;
 pub mod scenario;
 pub mod scenarios;
+pub mod trajectory;
 pub mod vec_env;
 pub mod world;
 
 pub use config::{Drive, ScenarioConfig};
 pub use error::{Result, SimError};
 pub use scenario::{EnvSpec, Info, REWARD_COMPONENTS, RewardBreakdown, Scenario};
+pub use trajectory::Trajectory;
 pub use vec_env::{EpisodeStats, VecEnv, VecEnvConfig};

@@ -71,7 +71,9 @@ impl ScriptedPolicy for RandomPolicy {
         let per = spec.agents * spec.action_dim;
         for (k, a) in actions.iter_mut().enumerate() {
             let j = k % per;
-            *a = self.rng.random_range(spec.action_low[j]..=spec.action_high[j]);
+            *a = self
+                .rng
+                .random_range(spec.action_low[j]..=spec.action_high[j]);
         }
     }
 }
@@ -120,7 +122,11 @@ fn len(a: V2) -> f32 {
 }
 fn unit(a: V2) -> V2 {
     let l = len(a);
-    if l > 1e-6 { scale(a, 1.0 / l) } else { [0.0, 0.0] }
+    if l > 1e-6 {
+        scale(a, 1.0 / l)
+    } else {
+        [0.0, 0.0]
+    }
 }
 
 /// Outward normal of face `k` of a box rotated by `angle`, as the direction a robot behind that
@@ -146,7 +152,9 @@ impl Heuristic {
         for (b, face) in plan.face.iter_mut().enumerate() {
             let d = unit(sub(w.boxes[b].goal, w.box_states[b].pos));
             let score = |k: usize| dot(face_normal(w.box_states[b].angle, k), d);
-            let best = (0..4).max_by(|&i, &j| score(i).total_cmp(&score(j))).unwrap_or(0);
+            let best = (0..4)
+                .max_by(|&i, &j| score(i).total_cmp(&score(j)))
+                .unwrap_or(0);
             *face = match *face {
                 Some(cur) if score(cur) + 0.35 >= score(best) => Some(cur),
                 _ => Some(best),
@@ -154,13 +162,13 @@ impl Heuristic {
         }
         plan.last_t = w.t;
         for a in plan.assign.iter_mut() {
-            if let Some((b, _)) = *a {
-                if w.boxes[b].delivered {
-                    *a = None;
-                }
+            if matches!(*a, Some((b, _)) if w.boxes[b].delivered) {
+                *a = None;
             }
         }
-        let mut order: Vec<usize> = (0..w.boxes.len()).filter(|&b| !w.boxes[b].delivered).collect();
+        let mut order: Vec<usize> = (0..w.boxes.len())
+            .filter(|&b| !w.boxes[b].delivered)
+            .collect();
         order.sort_by_key(|&b| (!w.boxes[b].large, b));
         for b in order {
             let need = if w.boxes[b].large { 2 } else { 1 };

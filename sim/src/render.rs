@@ -39,7 +39,11 @@ pub struct Recording {
 }
 
 /// Runs one episode of env 0 with `policy` and records every frame.
-pub fn record(scenario: Arc<dyn Scenario>, policy: &mut dyn ScriptedPolicy, seed: u64) -> Result<Recording> {
+pub fn record(
+    scenario: Arc<dyn Scenario>,
+    policy: &mut dyn ScriptedPolicy,
+    seed: u64,
+) -> Result<Recording> {
     let dt = scenario.config().dt;
     let mut env = VecEnv::new(
         scenario,
@@ -108,12 +112,17 @@ pub fn write(rec: &Recording, path: &Path) -> Result<()> {
         Some("svg") => Ok(std::fs::write(path, svg(rec))?),
         Some("gif") => gif(rec, path),
         other => Err(SimError::Render {
-            msg: format!("unsupported output `{}`; use .svg or .gif", other.unwrap_or("")),
+            msg: format!(
+                "unsupported output `{}`; use .svg or .gif",
+                other.unwrap_or("")
+            ),
         }),
     }
 }
 
-const ROBOT_COLORS: [&str; 6] = ["#7b3fb5", "#2f6fd0", "#d07a2f", "#2fa36b", "#c23b7a", "#5b5b5b"];
+const ROBOT_COLORS: [&str; 6] = [
+    "#7b3fb5", "#2f6fd0", "#d07a2f", "#2fa36b", "#c23b7a", "#5b5b5b",
+];
 
 fn svg(rec: &Recording) -> String {
     use std::fmt::Write;
@@ -221,12 +230,13 @@ fn gif(rec: &Recording, path: &Path) -> Result<()> {
     let px = W as f32 / (2.0 * hw);
     // Palette: 0 floor, 1 wall, 2 goal, 3 small box, 4 large box, 5 contact, 6 delivered, 7 heading, 8.. robots
     let palette: Vec<u8> = vec![
-        0xf4, 0xf1, 0xea, 0x33, 0x33, 0x33, 0x9f, 0xd8, 0xa5, 0xe0, 0x70, 0x70, 0xb0, 0x30, 0x30, 0xff,
-        0x20, 0x20, 0x3c, 0xb4, 0x4b, 0x99, 0xcc, 0xff, 0x7b, 0x3f, 0xb5, 0x2f, 0x6f, 0xd0, 0xd0, 0x7a,
-        0x2f, 0x2f, 0xa3, 0x6b, 0xc2, 0x3b, 0x7a, 0x5b, 0x5b, 0x5b,
+        0xf4, 0xf1, 0xea, 0x33, 0x33, 0x33, 0x9f, 0xd8, 0xa5, 0xe0, 0x70, 0x70, 0xb0, 0x30, 0x30,
+        0xff, 0x20, 0x20, 0x3c, 0xb4, 0x4b, 0x99, 0xcc, 0xff, 0x7b, 0x3f, 0xb5, 0x2f, 0x6f, 0xd0,
+        0xd0, 0x7a, 0x2f, 0x2f, 0xa3, 0x6b, 0xc2, 0x3b, 0x7a, 0x5b, 0x5b, 0x5b,
     ];
     let file = std::fs::File::create(path)?;
-    let mut enc = gif::Encoder::new(file, W, h, &palette).map_err(|e| SimError::Render { msg: e.to_string() })?;
+    let mut enc = gif::Encoder::new(file, W, h, &palette)
+        .map_err(|e| SimError::Render { msg: e.to_string() })?;
     enc.set_repeat(gif::Repeat::Infinite)
         .map_err(|e| SimError::Render { msg: e.to_string() })?;
     let to_px = |p: [f32; 2]| ((p[0] + hw) * px, (hh - p[1]) * px);
@@ -234,8 +244,14 @@ fn gif(rec: &Recording, path: &Path) -> Result<()> {
         let mut buf = vec![0u8; W as usize * h as usize];
         let mut paint = |inside: &dyn Fn(f32, f32) -> bool, c: u8, bbox: (f32, f32, f32)| {
             let (cx, cy, r) = bbox;
-            let (x0, x1) = (((cx - r).floor().max(0.0)) as usize, ((cx + r).ceil() as usize).min(W as usize));
-            let (y0, y1) = (((cy - r).floor().max(0.0)) as usize, ((cy + r).ceil() as usize).min(h as usize));
+            let (x0, x1) = (
+                ((cx - r).floor().max(0.0)) as usize,
+                ((cx + r).ceil() as usize).min(W as usize),
+            );
+            let (y0, y1) = (
+                ((cy - r).floor().max(0.0)) as usize,
+                ((cy + r).ceil() as usize).min(h as usize),
+            );
             for y in y0..y1 {
                 for x in x0..x1 {
                     if inside(x as f32 + 0.5, y as f32 + 0.5) {
@@ -247,7 +263,11 @@ fn gif(rec: &Recording, path: &Path) -> Result<()> {
         for (b, g) in rec.goals.iter().enumerate() {
             let (cx, cy) = to_px(*g);
             let r = rec.boxes[b].0 * 0.35 * px;
-            paint(&|x, y| (x - cx).powi(2) + (y - cy).powi(2) <= r * r, 2, (cx, cy, r));
+            paint(
+                &|x, y| (x - cx).powi(2) + (y - cy).powi(2) <= r * r,
+                2,
+                (cx, cy, r),
+            );
         }
         for (b, p) in f.1.iter().enumerate() {
             let (size, large) = rec.boxes[b];
@@ -279,7 +299,11 @@ fn gif(rec: &Recording, path: &Path) -> Result<()> {
         for (i, p) in f.0.iter().enumerate() {
             let (cx, cy) = to_px(p.pos);
             let r = rec.radii[i] * px;
-            paint(&|x, y| (x - cx).powi(2) + (y - cy).powi(2) <= r * r, 8 + (i % 6) as u8, (cx, cy, r));
+            paint(
+                &|x, y| (x - cx).powi(2) + (y - cy).powi(2) <= r * r,
+                8 + (i % 6) as u8,
+                (cx, cy, r),
+            );
             let (hx, hy) = (p.angle.cos(), -p.angle.sin());
             paint(
                 &|x, y| {
@@ -294,7 +318,8 @@ fn gif(rec: &Recording, path: &Path) -> Result<()> {
         }
         let mut frame = gif::Frame::from_indexed_pixels(W, h, buf, None);
         frame.delay = (rec.dt * 100.0).round() as u16;
-        enc.write_frame(&frame).map_err(|e| SimError::Render { msg: e.to_string() })?;
+        enc.write_frame(&frame)
+            .map_err(|e| SimError::Render { msg: e.to_string() })?;
     }
     Ok(())
 }

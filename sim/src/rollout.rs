@@ -7,7 +7,7 @@ use serde::Serialize;
 
 use crate::error::Result;
 use crate::policy::ScriptedPolicy;
-use crate::scenario::Scenario;
+use crate::scenario::{NUM_COMPONENTS, Scenario};
 use crate::vec_env::{EpisodeStats, VecEnv, VecEnvConfig};
 
 /// Summary printed by `boxpush sim rollout --json`.
@@ -25,8 +25,8 @@ pub struct RolloutReport {
     pub boxes_delivered_frac: f32,
     /// Mean episode length.
     pub mean_episode_steps: f32,
-    /// Mean return per reward component (dist, coop, goal, explore, time).
-    pub mean_components: [f32; 5],
+    /// Mean return per reward component (see `REWARD_COMPONENTS`).
+    pub mean_components: [f32; NUM_COMPONENTS],
     /// Fingerprint of every env's whole trajectory (hex).
     pub state_hash: String,
     /// Env steps taken.
@@ -36,9 +36,9 @@ pub struct RolloutReport {
 }
 
 /// Summarises finished episodes.
-pub fn summarize(eps: &[EpisodeStats]) -> (f32, f32, f32, f32, [f32; 5]) {
+pub fn summarize(eps: &[EpisodeStats]) -> (f32, f32, f32, f32, [f32; NUM_COMPONENTS]) {
     let k = eps.len().max(1) as f32;
-    let mut comps = [0.0; 5];
+    let mut comps = [0.0; NUM_COMPONENTS];
     for e in eps {
         for (c, v) in comps.iter_mut().zip(e.components) {
             *c += v / k;

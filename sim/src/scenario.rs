@@ -11,7 +11,11 @@ use crate::error::Result;
 use crate::world::World;
 
 /// Names of the reward components, in the order of [`RewardBreakdown::components`].
-pub const REWARD_COMPONENTS: [&str; 5] = ["dist", "coop", "goal", "explore", "time"];
+pub const REWARD_COMPONENTS: [&str; NUM_COMPONENTS] =
+    ["dist", "coop", "goal", "explore", "approach", "time"];
+
+/// Number of reward components.
+pub const NUM_COMPONENTS: usize = 6;
 
 /// One named, contiguous block of an observation or state vector.
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]
@@ -59,7 +63,7 @@ pub struct RewardBreakdown {
     /// Sum of the components.
     pub team: f32,
     /// Weighted components, in [`REWARD_COMPONENTS`] order.
-    pub components: [f32; 5],
+    pub components: [f32; NUM_COMPONENTS],
 }
 
 /// Task progress of one env.
@@ -87,10 +91,19 @@ pub trait Scenario: Send + Sync {
     fn observe(&self, world: &World, agent: usize, out: &mut [f32]);
     /// Writes the global state into `out` (`state_dim` floats).
     fn global_state(&self, world: &World, out: &mut [f32]);
-    /// Computes the reward of the step just taken and latches deliveries. `prev_dist` holds each
-    /// box's distance to goal before the step and is updated; `per_agent` receives each robot's
-    /// own reward.
-    fn reward(&self, world: &mut World, prev_dist: &mut [f32], per_agent: &mut [f32]) -> RewardBreakdown;
+    /// Length of the per-env reward memory (e.g. last distances for progress terms).
+    fn memory_len(&self) -> usize;
+    /// Fills the reward memory for a freshly reset world.
+    fn init_memory(&self, world: &World, memory: &mut [f32]);
+    /// Computes the reward of the step just taken and latches deliveries. `memory` holds what
+    /// [`Scenario::init_memory`] or the previous step left and is updated; `per_agent` receives
+    /// each robot's own reward.
+    fn reward(
+        &self,
+        world: &mut World,
+        memory: &mut [f32],
+        per_agent: &mut [f32],
+    ) -> RewardBreakdown;
     /// True once the task is complete (every box delivered).
     fn terminated(&self, world: &World) -> bool;
     /// Progress counters.

@@ -18,7 +18,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::error::{Result, SimError};
-use crate::scenario::{EnvSpec, Info, Scenario};
+use crate::scenario::{EnvSpec, Info, NUM_COMPONENTS, Scenario};
 use crate::world::{FNV_OFFSET, Layout, World, fnv};
 
 /// How a `VecEnv` is laid out.
@@ -61,7 +61,7 @@ pub struct EpisodeStats {
     /// Fraction of boxes delivered.
     pub delivered_frac: f32,
     /// Return per reward component.
-    pub components: [f32; 5],
+    pub components: [f32; NUM_COMPONENTS],
 }
 
 struct Slot {
@@ -69,9 +69,10 @@ struct Slot {
     rng: ChaCha8Rng,
     prev_dist: Vec<f32>,
     ret: f32,
-    comps: [f32; 5],
+    comps: [f32; NUM_COMPONENTS],
     hash: u64,
     active: bool,
+    held: bool,
 }
 
 /// Per-env output buffers for one step, borrowed disjointly so envs can step on threads.
@@ -80,7 +81,7 @@ struct Out<'a> {
     state: &'a mut [f32],
     reward: &'a mut f32,
     agent_reward: &'a mut [f32],
-    components: &'a mut [f32; 5],
+    components: &'a mut [f32; NUM_COMPONENTS],
     terminated: &'a mut bool,
     truncated: &'a mut bool,
     final_obs: &'a mut [f32],
@@ -102,7 +103,7 @@ pub struct VecEnv {
     /// Per-agent rewards `[B, N]`.
     pub agent_reward: Vec<f32>,
     /// Reward components of the last step `[B]`.
-    pub components: Vec<[f32; 5]>,
+    pub components: Vec<[f32; NUM_COMPONENTS]>,
     /// Episode ended because the task was done.
     pub terminated: Vec<bool>,
     /// Episode ended at the step limit.
@@ -124,7 +125,7 @@ impl VecEnv {
                 msg: "num_envs must be at least 1".into(),
             });
         }
-        if cfg.group_size == 0 || cfg.num_envs % cfg.group_size != 0 {
+        if cfg.group_size == 0 || !cfg.num_envs.is_multiple_of(cfg.group_size) {
             return Err(SimError::InvalidConfig {
                 msg: format!(
                     "num_envs ({}) must be a positive multiple of group_size ({})",
@@ -141,11 +142,12 @@ impl VecEnv {
             slots.push(Slot {
                 world,
                 rng,
-                prev_dist: vec![0.0; spec.boxes],
+                prev_dist: vec![0.0; scenario.memory_len()],
                 ret: 0.0,
-                comps: [0.0; 5],
+                comps: [0.0; NUM_COMPONENTS],
                 hash: FNV_OFFSET,
                 active: true,
+                held: false,
             });
         }
         let mut v = Self {
@@ -155,7 +157,7 @@ impl VecEnv {
             state: vec![0.0; b * spec.state_dim],
             reward: vec![0.0; b],
             agent_reward: vec![0.0; b * n],
-            components: vec![[0.0; 5]; b],
+            components: vec![[0.0; NUM_COMPONENTS]; b],
             terminated: vec![false; b],
             truncated: vec![false; b],
             final_obs: vec![0.0; b * n * spec.obs_dim],
@@ -216,6 +218,12 @@ impl VecEnv {
         self.slots[i].active
     }
 
+    /// Holds env `i`: it is not stepped (and reports `was_active = false`) until released.
+    /// Group rollouts use this to stop a group after one episode per chunk.
+    pub fn set_held(&mut self, i: usize, held: bool) {
+        self.slots[i].held = held;
+    }
+
     /// Takes the episodes finished since the last call, in the order they finished.
     pub fn drain_episodes(&mut self) -> Vec<EpisodeStats> {
         std::mem::take(&mut self.finished)
@@ -248,16 +256,13 @@ impl VecEnv {
         let spec = self.scenario.spec();
         let (n, od, sd) = (spec.agents, spec.obs_dim, spec.state_dim);
         let s = &mut self.slots[i];
-        for (b, d) in s.prev_dist.iter_mut().enumerate() {
-            let p = s.world.box_states[b].pos;
-            let g = s.world.boxes[b].goal;
-            *d = ((p[0] - g[0]).powi(2) + (p[1] - g[1]).powi(2)).sqrt();
-        }
+        self.scenario.init_memory(&s.world, &mut s.prev_dist);
         s.ret = 0.0;
-        s.comps = [0.0; 5];
+        s.comps = [0.0; NUM_COMPONENTS];
         for a in 0..n {
             let at = (i * n + a) * od;
-            self.scenario.observe(&s.world, a, &mut self.obs[at..at + od]);
+            self.scenario
+                .observe(&s.world, a, &mut self.obs[at..at + od]);
         }
         self.scenario
             .global_state(&s.world, &mut self.state[i * sd..(i + 1) * sd]);
@@ -304,7 +309,16 @@ impl VecEnv {
             .zip(self.final_obs.chunks_mut(n * od))
             .zip(self.final_state.chunks_mut(sd))
             .map(
-                |((((((((obs, state), reward), agent_reward), components), terminated), truncated), final_obs), final_state)| Out {
+                |(
+                    (
+                        (
+                            (((((obs, state), reward), agent_reward), components), terminated),
+                            truncated,
+                        ),
+                        final_obs,
+                    ),
+                    final_state,
+                )| Out {
                     obs,
                     state,
                     reward,
@@ -333,9 +347,15 @@ impl VecEnv {
             let per = b.div_ceil(threads);
             let gs = self.cfg.group_size;
             std::thread::scope(|sc| {
-                for (c, (wchunk, rchunk)) in work.chunks_mut(per).zip(results.chunks_mut(per)).enumerate() {
+                for (c, (wchunk, rchunk)) in work
+                    .chunks_mut(per)
+                    .zip(results.chunks_mut(per))
+                    .enumerate()
+                {
                     sc.spawn(move || {
-                        for (k, ((s, a, o, w), r)) in wchunk.iter_mut().zip(rchunk.iter_mut()).enumerate() {
+                        for (k, ((s, a, o, w), r)) in
+                            wchunk.iter_mut().zip(rchunk.iter_mut()).enumerate()
+                        {
                             *r = step_one(scenario, c * per + k, s, a, o, w, gs);
                         }
                     });
@@ -381,11 +401,11 @@ fn step_one(
 ) -> Option<EpisodeStats> {
     *o.terminated = false;
     *o.truncated = false;
-    *was_active = s.active;
-    if !s.active {
+    *was_active = s.active && !s.held;
+    if !*was_active {
         *o.reward = 0.0;
         o.agent_reward.fill(0.0);
-        *o.components = [0.0; 5];
+        *o.components = [0.0; NUM_COMPONENTS];
         return None;
     }
     let spec = scenario.spec();

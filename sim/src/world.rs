@@ -8,9 +8,9 @@
 //! static-friction threshold. Whether one robot can move a box is therefore decided by the physics
 //! (μ·m·g against the robot's force limit), not by a rule.
 
+use rand::Rng;
 use rapier2d::math::Vector;
 use rapier2d::prelude::*;
-use rand::Rng;
 
 use crate::config::{Drive, RobotConfig, ScenarioConfig};
 use crate::error::{Result, SimError};
@@ -39,22 +39,20 @@ impl Layout {
         let (hw, hh) = (cfg.arena.width / 2.0, cfg.arena.height / 2.0);
         // Each placed object is a (centre, clearance radius).
         let mut placed: Vec<([f32; 2], f32)> = Vec::new();
-        let draw = |r: f32, placed: &mut Vec<([f32; 2], f32)>, rng: &mut dyn FnMut() -> [f32; 2]| {
-            for _ in 0..2000 {
-                let p = rng();
-                if p[0].abs() > hw - r || p[1].abs() > hh - r {
-                    continue;
+        let draw =
+            |r: f32, placed: &mut Vec<([f32; 2], f32)>, rng: &mut dyn FnMut() -> [f32; 2]| {
+                for _ in 0..2000 {
+                    let p = rng();
+                    if p[0].abs() > hw - r || p[1].abs() > hh - r {
+                        continue;
+                    }
+                    if placed.iter().all(|(q, rq)| dist(p, *q) > r + rq + 0.05) {
+                        placed.push((p, r));
+                        return Some(p);
+                    }
                 }
-                if placed
-                    .iter()
-                    .all(|(q, rq)| dist(p, *q) > r + rq + 0.05)
-                {
-                    placed.push((p, r));
-                    return Some(p);
-                }
-            }
-            None
-        };
+                None
+            };
         let mut uniform = || [rng.random_range(-hw..hw), rng.random_range(-hh..hh)];
         let too_full = || SimError::InvalidConfig {
             msg: format!(
@@ -91,7 +89,9 @@ impl Layout {
                         rng.random_range(-hh + m..hh - m),
                     ];
                     if dist(g, *start) >= cfg.min_goal_distance
-                        && goals.iter().all(|q: &[f32; 2]| dist(g, *q) > 2.0 * cfg.goal_tolerance)
+                        && goals
+                            .iter()
+                            .all(|q: &[f32; 2]| dist(g, *q) > 2.0 * cfg.goal_tolerance)
                     {
                         goal = Some(g);
                         break;
@@ -210,9 +210,12 @@ impl World {
             (-hw - WALL, 0.0, WALL, hh + 2.0 * WALL),
         ];
         for (x, y, ex, ey) in walls {
-            let body = physics.insert_body(RigidBodyBuilder::fixed().translation(Vector::new(x, y)));
+            let body =
+                physics.insert_body(RigidBodyBuilder::fixed().translation(Vector::new(x, y)));
             physics.insert_collider(
-                ColliderBuilder::cuboid(ex, ey).friction(0.3).user_data(TAG_WALL),
+                ColliderBuilder::cuboid(ex, ey)
+                    .friction(0.3)
+                    .user_data(TAG_WALL),
                 Some(body),
             );
         }
@@ -221,7 +224,11 @@ impl World {
         let mut boxes = Vec::with_capacity(layout.boxes.len());
         for (b, ((p, angle), goal)) in layout.boxes.iter().zip(&layout.goals).enumerate() {
             let large = b >= cfg.small_boxes;
-            let bc = if large { &cfg.large_box } else { &cfg.small_box };
+            let bc = if large {
+                &cfg.large_box
+            } else {
+                &cfg.small_box
+            };
             let half = bc.size / 2.0;
             let (body, collider) = physics.insert(
                 RigidBodyBuilder::dynamic()

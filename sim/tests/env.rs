@@ -15,7 +15,13 @@ fn cfg(envs: usize, seed: u64) -> VecEnvConfig {
     }
 }
 
-fn run(name: &str, policy: &str, episodes: usize, seed: u64, overrides: &[&str]) -> boxpush_sim::rollout::RolloutReport {
+fn run(
+    name: &str,
+    policy: &str,
+    episodes: usize,
+    seed: u64,
+    overrides: &[&str],
+) -> boxpush_sim::rollout::RolloutReport {
     let s = scenarios::make(name, overrides).unwrap();
     let mut p = policy.parse::<Baseline>().unwrap().build(seed);
     rollout(s, p.as_mut(), episodes, cfg(16, seed)).unwrap()
@@ -77,9 +83,17 @@ fn r_dist_sums_to_initial_minus_final_distance() {
 #[test]
 fn heuristic_solves_push_one_and_pair_large() {
     let one = run("push-one", "heuristic", 100, 0, &[]);
-    assert!(one.success_rate >= 0.95, "push-one success {}", one.success_rate);
+    assert!(
+        one.success_rate >= 0.95,
+        "push-one success {}",
+        one.success_rate
+    );
     let pair = run("pair-large", "heuristic", 100, 0, &[]);
-    assert!(pair.success_rate >= 0.9, "pair-large success {}", pair.success_rate);
+    assert!(
+        pair.success_rate >= 0.9,
+        "pair-large success {}",
+        pair.success_rate
+    );
     let random = run("pair-large", "random", 100, 0, &[]);
     assert!(random.success_rate <= 0.05 && random.mean_return < pair.mean_return - 10.0);
     let random_one = run("push-one", "random", 100, 0, &[]);
@@ -134,7 +148,10 @@ fn non_finite_actions_are_rejected_without_touching_state() {
     assert!(matches!(err, SimError::NonFiniteAction { .. }), "{err}");
     assert_eq!(env.state_hash(), before_hash);
     assert_eq!(env.obs, before_obs);
-    assert!(matches!(env.step(&[0.0; 3]).unwrap_err(), SimError::ActionShape { .. }));
+    assert!(matches!(
+        env.step(&[0.0; 3]).unwrap_err(),
+        SimError::ActionShape { .. }
+    ));
     // Out-of-range actions are clipped, not rejected.
     env.step(&[5.0; 8]).unwrap();
 }
@@ -167,7 +184,10 @@ fn group_reset_gives_identical_starts_and_waits_for_the_group() {
     let od = env.spec().obs_dim;
     for g in 0..2 {
         for i in 1..4 {
-            assert_eq!(env.obs[(g * 4) * od..(g * 4 + 1) * od], env.obs[(g * 4 + i) * od..(g * 4 + i + 1) * od]);
+            assert_eq!(
+                env.obs[(g * 4) * od..(g * 4 + 1) * od],
+                env.obs[(g * 4 + i) * od..(g * 4 + i + 1) * od]
+            );
         }
     }
     assert_ne!(env.obs[..od], env.obs[4 * od..5 * od]);
@@ -197,13 +217,25 @@ fn group_reset_gives_identical_starts_and_waits_for_the_group() {
 
 #[test]
 fn bad_configs_get_clear_errors() {
-    let e = scenarios::make::<&str>("no-such", &[]).err().unwrap().to_string();
+    let e = scenarios::make::<&str>("no-such", &[])
+        .err()
+        .unwrap()
+        .to_string();
     assert!(e.contains("push-one") && e.contains("warehouse"), "{e}");
-    let e = scenarios::make("warehouse", &["agentz=1"]).err().unwrap().to_string();
+    let e = scenarios::make("warehouse", &["agentz=1"])
+        .err()
+        .unwrap()
+        .to_string();
     assert!(e.contains("agentz") && e.contains("agents"), "{e}");
-    let e = scenarios::make("warehouse", &["large_box.weight=1"]).err().unwrap().to_string();
+    let e = scenarios::make("warehouse", &["large_box.weight=1"])
+        .err()
+        .unwrap()
+        .to_string();
     assert!(e.contains("large_box.mass"), "{e}");
-    let e = scenarios::make("warehouse", &["agents=many"]).err().unwrap().to_string();
+    let e = scenarios::make("warehouse", &["agents=many"])
+        .err()
+        .unwrap()
+        .to_string();
     assert!(e.contains("agents"), "{e}");
     for bad in [
         "agents=0",
@@ -213,10 +245,20 @@ fn bad_configs_get_clear_errors() {
         "dt=0",
     ] {
         let r = scenarios::make("warehouse", &[bad]);
-        assert!(matches!(r, Err(SimError::InvalidConfig { .. })), "{bad}: {:?}", r.err());
+        assert!(
+            matches!(r, Err(SimError::InvalidConfig { .. })),
+            "{bad}: {:?}",
+            r.err()
+        );
     }
     assert!(scenarios::make("warehouse", &["noequals"]).is_err());
-    assert!("greedy".parse::<Baseline>().unwrap_err().to_string().contains("heuristic"));
+    assert!(
+        "greedy"
+            .parse::<Baseline>()
+            .unwrap_err()
+            .to_string()
+            .contains("heuristic")
+    );
     // Valid overrides work, including nested and list values.
     let s = scenarios::make("pair-large", &["agents=1", "large_box.mass=40"]).unwrap();
     assert_eq!(s.config().agents, 1);

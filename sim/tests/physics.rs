@@ -42,7 +42,10 @@ fn one_robot_cannot_move_a_large_box_two_can() {
     let two = push(2, true, 100);
     eprintln!("large box: one robot {one} m, two robots {two} m");
     assert!(one < 0.01 * width, "one robot moved the large box {one} m");
-    assert!(two > 0.1 * width, "two robots moved the large box only {two} m");
+    assert!(
+        two > 0.1 * width,
+        "two robots moved the large box only {two} m"
+    );
     assert!(two > 10.0 * one.max(1e-4), "two={two} one={one}");
 }
 
@@ -85,7 +88,10 @@ fn nothing_tunnels_through_walls() {
         for _ in 0..150 {
             w.step(&actions);
             for s in w.robot_states.iter().chain(&w.box_states) {
-                assert!(s.pos[0].abs() < hw + 0.05 && s.pos[1].abs() < hh + 0.05, "{s:?}");
+                assert!(
+                    s.pos[0].abs() < hw + 0.05 && s.pos[1].abs() < hh + 0.05,
+                    "{s:?}"
+                );
             }
         }
     }

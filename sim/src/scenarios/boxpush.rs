@@ -21,14 +21,19 @@
 //! large flag, delivered flag, robots touching / agents; then elapsed-time fraction (1).
 //!
 //! # Reward (team, seed 001)
-//! `R = w_dist·R_dist + β·R_coop + γ·R_goal + α·R_explore − time`, where R_dist is the decrease
+//! `R = w_dist·R_dist + β·R_coop + γ·R_goal + α·R_explore + w_approach·R_approach − time`, where R_dist is the decrease
 //! of Σ_b‖y_b − g_b‖, R_coop counts large boxes touched by ≥ 2 robots, R_goal counts boxes
 //! delivered this step (paid once), and R_explore is an **occlusion-based contact heuristic**
 //! (after Chen et al. 2015): each robot touching an undelivered box scores
 //! `max(0, cos∠(box − robot, goal − box))`, i.e. 1 when it pushes from the side occluded from the
 //! goal and 0 when it pushes from the side or the front. Summed over robots, it rewards distinct
 //! robots spreading over the useful face of boxes, without rewarding pushing the wrong way.
-//! Per-agent rewards share every team component except R_explore, which is each robot's own term.
+//! R_approach (not in seed 001) is potential-based shaping on each robot's distance to its
+//! nearest undelivered box: it only adds γΦ(s′) − Φ(s)-style progress, so it cannot change which
+//! policy is optimal (Ng et al. 1999), but it gives a robot that has not yet touched a box a
+//! signal other than the time cost.
+//! Per-agent rewards share every team component except R_explore and R_approach, which are each
+//! robot's own terms.
 
 use rand_chacha::ChaCha8Rng;
 
@@ -121,6 +126,18 @@ fn norm(a: [f32; 2]) -> f32 {
     (a[0] * a[0] + a[1] * a[1]).sqrt()
 }
 
+/// Distance from robot `i` to the surface region of its nearest undelivered box (0 if none).
+fn nearest_box(w: &World, i: usize) -> f32 {
+    let p = w.robot_states[i].pos;
+    w.boxes
+        .iter()
+        .zip(&w.box_states)
+        .filter(|(b, _)| !b.delivered)
+        .map(|(b, s)| (norm(sub(s.pos, p)) - b.size / 2.0 - w.robots[i].params.radius).max(0.0))
+        .fold(None, |m: Option<f32>, d| Some(m.map_or(d, |m| m.min(d))))
+        .unwrap_or(0.0)
+}
+
 impl Scenario for BoxPush {
     fn spec(&self) -> &EnvSpec {
         &self.spec
@@ -149,7 +166,11 @@ impl Scenario for BoxPush {
         };
         out[4] = c;
         out[5] = s;
-        out[6] = if p.drive == Drive::DiffDrive { 1.0 } else { 0.0 };
+        out[6] = if p.drive == Drive::DiffDrive {
+            1.0
+        } else {
+            0.0
+        };
         out[7] = p.max_force / 10.0;
         out[8] = p.max_speed;
         out[9] = p.sensing_radius / 5.0;
@@ -245,11 +266,26 @@ impl Scenario for BoxPush {
         out[o] = w.t as f32 / self.cfg.max_steps as f32;
     }
 
-    fn reward(&self, w: &mut World, prev_dist: &mut [f32], per_agent: &mut [f32]) -> RewardBreakdown {
+    fn memory_len(&self) -> usize {
+        self.spec.boxes + self.spec.agents
+    }
+
+    fn init_memory(&self, w: &World, memory: &mut [f32]) {
+        let (boxes, robots) = memory.split_at_mut(self.spec.boxes);
+        for (b, d) in boxes.iter_mut().enumerate() {
+            *d = norm(sub(w.box_states[b].pos, w.boxes[b].goal));
+        }
+        for (i, d) in robots.iter_mut().enumerate() {
+            *d = nearest_box(w, i);
+        }
+    }
+
+    fn reward(&self, w: &mut World, memory: &mut [f32], per_agent: &mut [f32]) -> RewardBreakdown {
         let rw = &self.cfg.reward;
         let mut dist = 0.0;
         let mut coop = 0.0;
         let mut goal = 0.0;
+        let (prev_dist, prev_near) = memory.split_at_mut(self.spec.boxes);
         for (b, prev) in prev_dist.iter_mut().enumerate() {
             let d = norm(sub(w.box_states[b].pos, w.boxes[b].goal));
             dist += *prev - d;
@@ -263,8 +299,15 @@ impl Scenario for BoxPush {
             }
         }
         let mut explore_total = 0.0;
+        let mut approach_total = 0.0;
         let shared = rw.dist * dist + rw.coop * coop + rw.goal * goal - rw.time;
         for (i, slot) in per_agent.iter_mut().enumerate() {
+            // Deliveries this step change which box is nearest; the potential is re-based then
+            // (no reward for a box disappearing from the candidate set).
+            let near = nearest_box(w, i);
+            let approach = if goal > 0.0 { 0.0 } else { prev_near[i] - near };
+            prev_near[i] = near;
+            approach_total += approach;
             let mut best = 0.0f32;
             for (b, bx) in w.boxes.iter().enumerate() {
                 if bx.delivered || w.touching[b] & (1 << i) == 0 {
@@ -279,13 +322,14 @@ impl Scenario for BoxPush {
                 }
             }
             explore_total += best;
-            *slot = shared + rw.explore * best;
+            *slot = shared + rw.explore * best + rw.approach * approach;
         }
         let components = [
             rw.dist * dist,
             rw.coop * coop,
             rw.goal * goal,
             rw.explore * explore_total,
+            rw.approach * approach_total,
             -rw.time,
         ];
         RewardBreakdown {

@@ -55,7 +55,11 @@ pub const DEFAULT_SCENARIO: &str = "warehouse";
 
 /// Comma-separated list of scenario names, for error messages.
 pub fn names() -> String {
-    REGISTRY.iter().map(|e| e.name).collect::<Vec<_>>().join(", ")
+    REGISTRY
+        .iter()
+        .map(|e| e.name)
+        .collect::<Vec<_>>()
+        .join(", ")
 }
 
 /// Looks up a scenario's preset config by name.
@@ -165,6 +169,7 @@ fn transport() -> ScenarioConfig {
             coop: 0.0,
             goal: 0.0,
             explore: 0.0,
+            approach: 0.0,
             time: 0.0,
         },
         ..ScenarioConfig::default()

@@ -1,0 +1,550 @@
+//! Advantage estimation on the host.
+//!
+//! Rollout buffers are small (`T × E` floats) and the recursions are sequential in time, so
+//! these run on plain `f32` slices (accumulating in f64) rather than as tensor ops. Layout is
+//! **time-major**: element `(t, e)` of a `[T, E]` buffer is at index `t * E + e`.
+//!
+//! * [`gae`]: Generalized Advantage Estimation (Schulman et al. 2016, "High-dimensional
+//!   continuous control using generalized advantage estimation", eq. 16), with cleanrl's
+//!   separation of *termination* (no bootstrap) from *truncation* (bootstrap from the real
+//!   final observation) — see Pardo et al. 2018, "Time limits in reinforcement learning".
+//! * [`normalize`]: per-minibatch advantage normalisation (cleanrl `norm_adv`).
+//! * [`group_relative`], [`step_relative`], [`fuse`], [`tgrpo`]: critic-free group-relative
+//!   advantages — GRPO (Shao et al. 2024, "DeepSeekMath", outcome supervision) and TGRPO's
+//!   step-level + trajectory-level fusion.
+//! * [`RunningMeanStd`]: running statistics for value-target normalisation (OpenAI baselines'
+//!   `RunningMeanStd`, as used by MAPPO's value normaliser, Yu et al. 2022).
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{LearnerError, Result};
+
+/// Threshold below which a group's standard deviation counts as zero (all members equal):
+/// the group-relative advantage is then 0 rather than a division by ~0 that would amplify
+/// rounding noise into huge advantages.
+pub const ZERO_STD: f64 = 1e-6;
+
+fn check_len(what: &str, got: usize, want: usize) -> Result<()> {
+    if got != want {
+        return Err(LearnerError::shape(
+            what,
+            format!("length {want}"),
+            format!("length {got}"),
+        ));
+    }
+    Ok(())
+}
+
+/// Generalized Advantage Estimation over a time-major `[T, E]` rollout.
+///
+/// For each env `e`, backwards in `t`:
+/// * `δ_t = r_t + γ · V(s_{t+1}) · (1 − term_t) − V(s_t)`
+/// * `A_t = δ_t + γλ · (1 − done_t) · A_{t+1}`, with `done_t = term_t ∨ trunc_t` and
+///   `A_T = 0` (the rollout's end is bootstrapped through `next_values` of the last step).
+///
+/// `next_values[t]` is `V(s_{t+1})`; for a truncated step `s_{t+1}` must be the real final
+/// observation *before* the auto-reset, so truncation bootstraps while termination does not
+/// (cleanrl `ppo_continuous_action.py` computes `nextvalues`/`nextnonterminal` the same way,
+/// except that it cannot tell truncation apart and treats it as termination).
+///
+/// Returns `(advantages, returns)`, both `[T, E]` time-major, with `returns = A + V` (the
+/// TD(λ) targets for the critic).
+#[allow(clippy::too_many_arguments)]
+pub fn gae(
+    rewards: &[f32],
+    values: &[f32],
+    next_values: &[f32],
+    terminated: &[bool],
+    truncated: &[bool],
+    gamma: f32,
+    gae_lambda: f32,
+    t_len: usize,
+    n_envs: usize,
+) -> Result<(Vec<f32>, Vec<f32>)> {
+    let n = t_len * n_envs;
+    check_len("gae rewards", rewards.len(), n)?;
+    check_len("gae values", values.len(), n)?;
+    check_len("gae next_values", next_values.len(), n)?;
+    check_len("gae terminated", terminated.len(), n)?;
+    check_len("gae truncated", truncated.len(), n)?;
+    let (gamma, gl) = (f64::from(gamma), f64::from(gamma) * f64::from(gae_lambda));
+    let mut adv = vec![0f32; n];
+    let mut ret = vec![0f32; n];
+    for e in 0..n_envs {
+        let mut next_adv = 0f64;
+        for t in (0..t_len).rev() {
+            let i = t * n_envs + e;
+            let not_term = if terminated[i] { 0.0 } else { 1.0 };
+            let not_done = if terminated[i] || truncated[i] {
+                0.0
+            } else {
+                1.0
+            };
+            let delta = f64::from(rewards[i]) + gamma * f64::from(next_values[i]) * not_term
+                - f64::from(values[i]);
+            next_adv = delta + gl * not_done * next_adv;
+            adv[i] = next_adv as f32;
+            ret[i] = (next_adv + f64::from(values[i])) as f32;
+        }
+    }
+    Ok((adv, ret))
+}
+
+/// Normalises `x` in place to mean 0 and (sample) std 1: `(x − mean) / (std + 1e-8)`.
+///
+/// Uses the unbiased (n − 1) std, as cleanrl does with `torch.Tensor.std()` for its per-minibatch
+/// `norm_adv`. A slice shorter than 2 has no spread and is left unchanged.
+pub fn normalize(x: &mut [f32]) {
+    if x.len() < 2 {
+        return;
+    }
+    let n = x.len() as f64;
+    let mean = x.iter().map(|&v| f64::from(v)).sum::<f64>() / n;
+    let var = x
+        .iter()
+        .map(|&v| (f64::from(v) - mean).powi(2))
+        .sum::<f64>()
+        / (n - 1.0);
+    let denom = var.sqrt() + 1e-8;
+    for v in x.iter_mut() {
+        *v = ((f64::from(*v) - mean) / denom) as f32;
+    }
+}
+
+/// Mean and population std of an iterator of values.
+fn mean_pop_std(vals: impl Iterator<Item = f64> + Clone) -> (f64, f64) {
+    let n = vals.clone().count() as f64;
+    let mean = vals.clone().sum::<f64>() / n;
+    let var = vals.map(|v| (v - mean).powi(2)).sum::<f64>() / n;
+    (mean, var.sqrt())
+}
+
+/// GRPO outcome advantage: `(R_i − mean(R)) / std(R)` over one group of `G` episodes that
+/// share a start state (Shao et al. 2024), with the *population* std. If the std is below
+/// [`ZERO_STD`] (including `G ≤ 1`) every advantage is 0: a group whose members all scored
+/// the same carries no relative signal.
+pub fn group_relative(returns: &[f32]) -> Vec<f32> {
+    if returns.is_empty() {
+        return Vec::new();
+    }
+    let (mean, std) = mean_pop_std(returns.iter().map(|&v| f64::from(v)));
+    if std < ZERO_STD {
+        return vec![0.0; returns.len()];
+    }
+    returns
+        .iter()
+        .map(|&r| ((f64::from(r) - mean) / std) as f32)
+        .collect()
+}
+
+/// TGRPO step-level advantage `S_{i,t}`: for `G` episodes of possibly different lengths,
+/// normalise `r_{i,t}` across the episodes still alive at step `t` (population std, same
+/// zero-variance guard as [`group_relative`]; a step where only one episode is alive gets 0).
+pub fn step_relative(rewards: &[Vec<f32>]) -> Vec<Vec<f32>> {
+    let mut out: Vec<Vec<f32>> = rewards.iter().map(|ep| vec![0.0; ep.len()]).collect();
+    let max_len = rewards.iter().map(Vec::len).max().unwrap_or(0);
+    for t in 0..max_len {
+        let alive = rewards
+            .iter()
+            .filter_map(|ep| ep.get(t))
+            .map(|&r| f64::from(r));
+        if alive.clone().count() < 2 {
+            continue;
+        }
+        let (mean, std) = mean_pop_std(alive);
+        if std < ZERO_STD {
+            continue;
+        }
+        for (ep, o) in rewards.iter().zip(out.iter_mut()) {
+            if let Some(&r) = ep.get(t) {
+                o[t] = ((f64::from(r) - mean) / std) as f32;
+            }
+        }
+    }
+    out
+}
+
+/// TGRPO's fused advantage `A_{i,t} = α₁ · S_{i,t} + α₂ · T_i`.
+#[inline]
+pub fn fuse(step: f32, traj: f32, alpha1: f32, alpha2: f32) -> f32 {
+    alpha1 * step + alpha2 * traj
+}
+
+/// TGRPO advantages for one group: step-level [`step_relative`] fused with the
+/// trajectory-level [`group_relative`] of each episode's undiscounted return `Σ_t r_{i,t}`.
+/// Output has the same ragged shape as `rewards`.
+pub fn tgrpo(rewards: &[Vec<f32>], alpha1: f32, alpha2: f32) -> Vec<Vec<f32>> {
+    let returns: Vec<f32> = rewards
+        .iter()
+        .map(|ep| ep.iter().map(|&r| f64::from(r)).sum::<f64>() as f32)
+        .collect();
+    let traj = group_relative(&returns);
+    step_relative(rewards)
+        .into_iter()
+        .zip(traj)
+        .map(|(steps, ti)| {
+            steps
+                .into_iter()
+                .map(|s| fuse(s, ti, alpha1, alpha2))
+                .collect()
+        })
+        .collect()
+}
+
+/// Running per-feature mean and variance, merged batch by batch with the parallel
+/// (Chan et al.) update, counts and moments in f64 — OpenAI baselines' `RunningMeanStd`, the
+/// statistics behind MAPPO's value normalisation (returns are normalised for the critic loss
+/// and predictions de-normalised for GAE).
+///
+/// Starts, as in baselines, from mean 0, variance 1 and a pseudo-count of `1e-4` so that the
+/// first `normalize` before any update is the identity and the prior washes out immediately.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunningMeanStd {
+    mean: Vec<f64>,
+    var: Vec<f64>,
+    count: f64,
+}
+
+/// Added to the variance before the square root in [`RunningMeanStd::normalize`].
+pub const RMS_EPS: f64 = 1e-8;
+
+impl RunningMeanStd {
+    /// Fresh statistics for `dim` features.
+    pub fn new(dim: usize) -> Self {
+        Self {
+            mean: vec![0.0; dim],
+            var: vec![1.0; dim],
+            count: 1e-4,
+        }
+    }
+
+    /// Number of features.
+    pub fn dim(&self) -> usize {
+        self.mean.len()
+    }
+
+    /// Per-feature running mean.
+    pub fn mean(&self) -> &[f64] {
+        &self.mean
+    }
+
+    /// Per-feature running (population) variance.
+    pub fn var(&self) -> &[f64] {
+        &self.var
+    }
+
+    /// Samples seen (plus the 1e-4 prior).
+    pub fn count(&self) -> f64 {
+        self.count
+    }
+
+    fn rows(&self, what: &str, len: usize) -> Result<usize> {
+        let d = self.dim();
+        if d == 0 || !len.is_multiple_of(d) {
+            return Err(LearnerError::shape(
+                what,
+                format!("a multiple of dim {d}"),
+                format!("length {len}"),
+            ));
+        }
+        Ok(len / d)
+    }
+
+    /// Merges a batch `x` of shape `[n, dim]` (row-major, flattened). An empty batch is a no-op.
+    pub fn update(&mut self, x: &[f32]) -> Result<()> {
+        let n = self.rows("running mean/std batch", x.len())?;
+        if n == 0 {
+            return Ok(());
+        }
+        let d = self.dim();
+        let nf = n as f64;
+        let tot = self.count + nf;
+        for k in 0..d {
+            let col = x.iter().skip(k).step_by(d).map(|&v| f64::from(v));
+            let b_mean = col.clone().sum::<f64>() / nf;
+            let b_var = col.map(|v| (v - b_mean).powi(2)).sum::<f64>() / nf;
+            let delta = b_mean - self.mean[k];
+            let m2 = self.var[k] * self.count + b_var * nf + delta * delta * self.count * nf / tot;
+            self.mean[k] += delta * nf / tot;
+            self.var[k] = m2 / tot;
+        }
+        self.count = tot;
+        Ok(())
+    }
+
+    /// In place: `x ← (x − mean) / sqrt(var + 1e-8)`, `x` is `[n, dim]` flattened.
+    pub fn normalize(&self, x: &mut [f32]) -> Result<()> {
+        self.rows("running mean/std normalize", x.len())?;
+        let d = self.dim();
+        for (i, v) in x.iter_mut().enumerate() {
+            let k = i % d;
+            *v = ((f64::from(*v) - self.mean[k]) / (self.var[k] + RMS_EPS).sqrt()) as f32;
+        }
+        Ok(())
+    }
+
+    /// In place, the inverse of [`normalize`](Self::normalize): `x ← x · sqrt(var + 1e-8) + mean`.
+    pub fn denormalize(&self, x: &mut [f32]) -> Result<()> {
+        self.rows("running mean/std denormalize", x.len())?;
+        let d = self.dim();
+        for (i, v) in x.iter_mut().enumerate() {
+            let k = i % d;
+            *v = (f64::from(*v) * (self.var[k] + RMS_EPS).sqrt() + self.mean[k]) as f32;
+        }
+        Ok(())
+    }
+
+    /// Serialises to f32s for a safetensors checkpoint: the f64 values `[count, mean.., var..]`
+    /// each as a `(hi, lo)` pair with `hi = x as f32`, `lo = (x − hi) as f32`, so about 48
+    /// significant bits survive (counts are exact below 2⁴⁸). Length `2 + 4·dim`.
+    pub fn to_vec(&self) -> Vec<f32> {
+        std::iter::once(self.count)
+            .chain(self.mean.iter().copied())
+            .chain(self.var.iter().copied())
+            .flat_map(|x| {
+                let hi = x as f32;
+                [hi, (x - f64::from(hi)) as f32]
+            })
+            .collect()
+    }
+
+    /// Inverse of [`to_vec`](Self::to_vec).
+    pub fn from_vec(v: &[f32]) -> Result<Self> {
+        if v.len() < 2 || !(v.len() - 2).is_multiple_of(4) {
+            return Err(LearnerError::shape(
+                "running mean/std state",
+                "length 2 + 4·dim",
+                format!("length {}", v.len()),
+            ));
+        }
+        let vals: Vec<f64> = v
+            .chunks_exact(2)
+            .map(|p| f64::from(p[0]) + f64::from(p[1]))
+            .collect();
+        let d = (vals.len() - 1) / 2;
+        let out = Self {
+            count: vals[0],
+            mean: vals[1..1 + d].to_vec(),
+            var: vals[1 + d..].to_vec(),
+        };
+        if !vals.iter().all(|x| x.is_finite()) || out.count <= 0.0 {
+            return Err(LearnerError::non_finite("running mean/std state"));
+        }
+        Ok(out)
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    fn close(got: &[f32], want: &[f64], tol: f64) {
+        assert_eq!(got.len(), want.len(), "{got:?} vs {want:?}");
+        for (i, (g, w)) in got.iter().zip(want).enumerate() {
+            assert!(
+                (f64::from(*g) - w).abs() <= tol,
+                "index {i}: got {g}, want {w}"
+            );
+        }
+    }
+
+    /// T = 4, E = 2, γ = 0.9, λ = 0.8 (γλ = 0.72). Env 0 is truncated at t = 2 (bootstraps from
+    /// V(final obs) = 0.9, but the A recursion is cut); env 1 terminates at t = 1 (no bootstrap:
+    /// its next value 0.7 must be ignored).
+    ///
+    /// env 0 (v = .5 .4 .3 .2, next_v = .4 .3 .9 .6, r = 1 0 2 1):
+    ///   δ3 = 1 + .9·.6 − .2 = 1.34              A3 = 1.34
+    ///   δ2 = 2 + .9·.9 − .3 = 2.51 (trunc)      A2 = 2.51
+    ///   δ1 = 0 + .9·.3 − .4 = −0.13             A1 = −0.13 + .72·2.51 = 1.6772
+    ///   δ0 = 1 + .9·.4 − .5 = 0.86              A0 = 0.86 + .72·1.6772 = 2.067584
+    /// env 1 (v = 1 .8 .6 .5, next_v = .8 .7 .5 .1, r = 0 1 0 3):
+    ///   δ3 = 3 + .9·.1 − .5 = 2.59              A3 = 2.59
+    ///   δ2 = 0 + .9·.5 − .6 = −0.15             A2 = −0.15 + .72·2.59 = 1.7148
+    ///   δ1 = 1 + 0 − .8 = 0.2 (term)            A1 = 0.2
+    ///   δ0 = 0 + .9·.8 − 1 = −0.28              A0 = −0.28 + .72·0.2 = −0.136
+    /// returns = A + V.
+    #[test]
+    fn gae_hand_computed_with_termination_and_truncation() {
+        let rewards = [1.0, 0.0, 0.0, 1.0, 2.0, 0.0, 1.0, 3.0];
+        let values = [0.5, 1.0, 0.4, 0.8, 0.3, 0.6, 0.2, 0.5];
+        let next_values = [0.4, 0.8, 0.3, 0.7, 0.9, 0.5, 0.6, 0.1];
+        let term = [false, false, false, true, false, false, false, false];
+        let trunc = [false, false, false, false, true, false, false, false];
+        let (adv, ret) = gae(
+            &rewards,
+            &values,
+            &next_values,
+            &term,
+            &trunc,
+            0.9,
+            0.8,
+            4,
+            2,
+        )
+        .unwrap();
+        close(
+            &adv,
+            &[2.067584, -0.136, 1.6772, 0.2, 2.51, 1.7148, 1.34, 2.59],
+            1e-6,
+        );
+        close(
+            &ret,
+            &[2.567584, 0.864, 2.0772, 1.0, 2.81, 2.3148, 1.54, 3.09],
+            1e-6,
+        );
+        assert!(
+            gae(
+                &rewards,
+                &values,
+                &next_values,
+                &term,
+                &trunc[..7],
+                0.9,
+                0.8,
+                4,
+                2
+            )
+            .is_err()
+        );
+    }
+
+    #[test]
+    fn normalize_matches_cleanrl() {
+        // python3 -c "import numpy as np; x = np.array([1, 2, 3, 4.]);
+        //   print((x - x.mean()) / (x.std(ddof=1) + 1e-8))"
+        let mut x = [1.0, 2.0, 3.0, 4.0];
+        normalize(&mut x);
+        close(
+            &x,
+            &[
+                -1.1618949948622252,
+                -0.38729833162074173,
+                0.38729833162074173,
+                1.1618949948622252,
+            ],
+            1e-6,
+        );
+        let mut one = [5.0];
+        normalize(&mut one);
+        assert_eq!(one, [5.0]);
+    }
+
+    #[test]
+    fn grpo_group_relative_with_zero_variance_guard() {
+        // mean 2.5, population std sqrt(1.25) = 1.118034
+        close(
+            &group_relative(&[1.0, 2.0, 3.0, 4.0]),
+            &[
+                -1.3416407864998738,
+                -0.4472135954999579,
+                0.4472135954999579,
+                1.3416407864998738,
+            ],
+            1e-6,
+        );
+        assert_eq!(group_relative(&[2.0, 2.0, 2.0]), vec![0.0; 3]);
+        assert_eq!(group_relative(&[7.0]), vec![0.0]);
+        assert!(group_relative(&[]).is_empty());
+    }
+
+    /// Group of three ragged episodes: [1 2 3], [3 2], [2 2 0 5].
+    /// t0: {1, 3, 2} mean 2, std sqrt(2/3) → −1.224745, 1.224745, 0
+    /// t1: {2, 2, 2} zero variance → 0, 0, 0
+    /// t2: {3, 0} (episode 1 ended) mean 1.5, std 1.5 → 1, −1
+    /// t3: {5} alone → 0
+    /// Returns 6, 5, 9: mean 20/3, std 1.699673 → T = −0.392232, −0.980581, 1.372813.
+    /// Fused with α₁ = 0.5, α₂ = 1: A = 0.5·S + T (python reproduces all numbers below).
+    #[test]
+    fn tgrpo_step_and_trajectory_advantages() {
+        let eps = vec![
+            vec![1.0, 2.0, 3.0],
+            vec![3.0, 2.0],
+            vec![2.0, 2.0, 0.0, 5.0],
+        ];
+        let s = step_relative(&eps);
+        close(&s[0], &[-1.224744871391589, 0.0, 1.0], 1e-6);
+        close(&s[1], &[1.224744871391589, 0.0], 1e-6);
+        close(&s[2], &[0.0, 0.0, -1.0, 0.0], 1e-6);
+        let a = tgrpo(&eps, 0.5, 1.0);
+        close(
+            &a[0],
+            &[
+                -1.0046047059721628,
+                -0.39223227027636826,
+                0.10776772972363174,
+            ],
+            1e-6,
+        );
+        close(&a[1], &[-0.36820823999512586, -0.9805806756909203], 1e-6);
+        close(
+            &a[2],
+            &[
+                1.372812945967288,
+                1.372812945967288,
+                0.872812945967288,
+                1.372812945967288,
+            ],
+            1e-6,
+        );
+        assert_eq!(fuse(2.0, 3.0, 0.5, 2.0), 7.0);
+        assert!(step_relative(&[]).is_empty());
+    }
+
+    #[test]
+    fn running_mean_std_parallel_update_and_round_trip() {
+        let a: Vec<f32> = (0..10).map(|i| (i as f32) * 0.7 - 2.0).collect(); // 5 rows × 2
+        let b: Vec<f32> = (0..6).map(|i| (i as f32).sin() * 3.0 + 1.0).collect(); // 3 rows × 2
+        let mut split = RunningMeanStd::new(2);
+        split.update(&a).unwrap();
+        split.update(&b).unwrap();
+        let mut joint = RunningMeanStd::new(2);
+        joint.update(&[a.clone(), b.clone()].concat()).unwrap();
+        for k in 0..2 {
+            assert!((split.mean()[k] - joint.mean()[k]).abs() < 1e-12);
+            assert!((split.var()[k] - joint.var()[k]).abs() < 1e-12);
+            // Against the plain statistics of the 8 rows (the 1e-4 prior is negligible).
+            let col: Vec<f64> = [a.clone(), b.clone()]
+                .concat()
+                .iter()
+                .skip(k)
+                .step_by(2)
+                .map(|&v| f64::from(v))
+                .collect();
+            let m = col.iter().sum::<f64>() / 8.0;
+            let var = col.iter().map(|v| (v - m).powi(2)).sum::<f64>() / 8.0;
+            assert!(
+                (joint.mean()[k] - m).abs() < 1e-4,
+                "{} vs {m}",
+                joint.mean()[k]
+            );
+            assert!(
+                (joint.var()[k] - var).abs() < 1e-3,
+                "{} vs {var}",
+                joint.var()[k]
+            );
+        }
+        let mut x = b.clone();
+        joint.normalize(&mut x).unwrap();
+        joint.denormalize(&mut x).unwrap();
+        close(
+            &x,
+            &b.iter().map(|&v| f64::from(v)).collect::<Vec<_>>(),
+            1e-5,
+        );
+        assert!(joint.update(&[1.0, 2.0, 3.0]).is_err());
+
+        let v = joint.to_vec();
+        assert_eq!(v.len(), 2 + 4 * 2);
+        let back = RunningMeanStd::from_vec(&v).unwrap();
+        assert!((back.count() - joint.count()).abs() <= 1e-13 * joint.count());
+        for k in 0..2 {
+            assert!((back.mean()[k] - joint.mean()[k]).abs() <= 1e-13 * joint.mean()[k].abs());
+            assert!((back.var()[k] - joint.var()[k]).abs() <= 1e-13 * joint.var()[k]);
+        }
+        assert!(RunningMeanStd::from_vec(&v[..5]).is_err());
+        let json = serde_json::to_string(&joint).unwrap();
+        let back: RunningMeanStd = serde_json::from_str(&json).unwrap();
+        assert!((back.mean()[1] - joint.mean()[1]).abs() < 1e-12);
+    }
+}

@@ -1,0 +1,169 @@
+//! Checkpoints: `checkpoints/update_NNNNNN.safetensors` (weights and Adam moments) next to
+//! `update_NNNNNN.json` (config, counters, value-norm statistics). Both are written to a
+//! temporary name and renamed, the JSON last, so a crash or a full disk never leaves a
+//! half-written checkpoint that `--resume` would pick up.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+use crate::advantage::RunningMeanStd;
+use crate::config::TrainConfig;
+use crate::error::{LearnerError, Result};
+use crate::model::{NetSpec, named_vars};
+use crate::ppo::Learner;
+
+/// Everything but the tensors.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct CheckpointMeta {
+    /// Effective training config (scenario config included).
+    pub config: TrainConfig,
+    /// Updates applied.
+    pub updates: u64,
+    /// Weight version.
+    pub version: u64,
+    /// Env steps consumed.
+    pub env_steps: u64,
+    /// Episodes finished.
+    pub episodes: u64,
+    /// Robots per env the weights were trained for.
+    pub agents: usize,
+    /// Observation length the weights were trained for.
+    pub obs_dim: usize,
+    /// Global state length.
+    pub state_dim: usize,
+    /// Value-normalisation statistics.
+    pub value_rms: Option<Vec<f32>>,
+    /// Commit of the code that wrote it.
+    pub git_commit: String,
+}
+
+fn io(path: &Path) -> impl Fn(std::io::Error) -> LearnerError + '_ {
+    move |source| LearnerError::Io {
+        path: path.display().to_string(),
+        source,
+    }
+}
+
+/// Writes a checkpoint of `learner` into `dir`; returns the `.safetensors` path.
+pub fn save(dir: &Path, learner: &Learner, episodes: u64) -> Result<PathBuf> {
+    std::fs::create_dir_all(dir).map_err(io(dir))?;
+    let stem = format!("update_{:06}", learner.updates);
+    let mut tensors: Vec<(String, Tensor)> = named_vars(&learner.model.varmap, "")
+        .into_iter()
+        .map(|(k, v)| (k, v.as_tensor().clone()))
+        .collect();
+    tensors.extend(learner.opt.state()?);
+    let bytes = safetensors::tensor::serialize(tensors, None)?;
+    let st = dir.join(format!("{stem}.safetensors"));
+    let meta = CheckpointMeta {
+        config: learner.cfg.clone(),
+        updates: learner.updates,
+        version: learner.version,
+        env_steps: learner.env_steps,
+        episodes,
+        agents: learner.spec.agents,
+        obs_dim: learner.spec.obs_dim,
+        state_dim: learner.spec.state_dim,
+        value_rms: learner.value_rms.as_ref().map(RunningMeanStd::to_vec),
+        git_commit: crate::records::git_commit(),
+    };
+    let js = dir.join(format!("{stem}.json"));
+    write_atomic(&st, &bytes)?;
+    write_atomic(&js, &serde_json::to_vec_pretty(&meta)?)?;
+    Ok(st)
+}
+
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let tmp = path.with_extension("tmp");
+    let r = std::fs::write(&tmp, bytes).and_then(|_| std::fs::rename(&tmp, path));
+    if r.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    r.map_err(io(path))
+}
+
+/// Resolves a checkpoint path: a `.safetensors` file, a `checkpoints/` folder or a run folder
+/// (the latest complete checkpoint in it).
+pub fn resolve(path: &Path) -> Result<PathBuf> {
+    if path.is_file() {
+        return Ok(path.to_path_buf());
+    }
+    let dir = if path.join("checkpoints").is_dir() {
+        path.join("checkpoints")
+    } else {
+        path.to_path_buf()
+    };
+    let mut best: Option<PathBuf> = None;
+    for entry in std::fs::read_dir(&dir).map_err(io(&dir))? {
+        let p = entry.map_err(io(&dir))?.path();
+        let complete =
+            p.extension().is_some_and(|e| e == "safetensors") && p.with_extension("json").is_file();
+        if complete && best.as_ref().is_none_or(|b| p.file_name() > b.file_name()) {
+            best = Some(p);
+        }
+    }
+    best.ok_or_else(|| LearnerError::config(format!("no checkpoint found in {}", dir.display())))
+}
+
+/// Reads a checkpoint's metadata and tensors.
+pub fn load(path: &Path) -> Result<(CheckpointMeta, HashMap<String, Tensor>)> {
+    let path = resolve(path)?;
+    let js = path.with_extension("json");
+    let meta: CheckpointMeta = serde_json::from_slice(&std::fs::read(&js).map_err(io(&js))?)?;
+    let bytes = std::fs::read(&path).map_err(io(&path))?;
+    let tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)?;
+    Ok((meta, tensors))
+}
+
+/// Checks that a checkpoint fits a scenario's shapes, with an error naming both.
+pub fn check_compatible(meta: &CheckpointMeta, spec: &NetSpec) -> Result<()> {
+    if meta.agents != spec.agents
+        || meta.obs_dim != spec.obs_dim
+        || meta.state_dim != spec.state_dim
+    {
+        return Err(LearnerError::shape(
+            "checkpoint vs scenario",
+            format!(
+                "agents={} obs_dim={} state_dim={} (scenario)",
+                spec.agents, spec.obs_dim, spec.state_dim
+            ),
+            format!(
+                "agents={} obs_dim={} state_dim={} (checkpoint)",
+                meta.agents, meta.obs_dim, meta.state_dim
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// Rebuilds a learner from a checkpoint: weights, optimiser state and counters.
+pub fn restore(path: &Path, spec: NetSpec) -> Result<(Learner, CheckpointMeta)> {
+    let (meta, tensors) = load(path)?;
+    check_compatible(&meta, &spec)?;
+    let mut learner = Learner::new(meta.config.clone(), spec)?;
+    for (name, var) in named_vars(&learner.model.varmap, "") {
+        let t = tensors
+            .get(&name)
+            .ok_or_else(|| LearnerError::config(format!("checkpoint is missing `{name}`")))?;
+        if t.dims() != var.dims() {
+            return Err(LearnerError::shape(
+                format!("checkpoint `{name}`"),
+                format!("{:?}", var.dims()),
+                format!("{:?}", t.dims()),
+            ));
+        }
+        var.set(t)?;
+    }
+    learner.opt.load_state(tensors.iter())?;
+    learner.updates = meta.updates;
+    learner.version = meta.version;
+    learner.env_steps = meta.env_steps;
+    if let (Some(rms), Some(v)) = (learner.value_rms.as_mut(), meta.value_rms.as_ref()) {
+        *rms = RunningMeanStd::from_vec(v)?;
+    }
+    learner.refresh_reference()?;
+    Ok((learner, meta))
+}

@@ -1,0 +1,298 @@
+//! The training config: every hyperparameter under cleanrl's name, loaded from TOML, with
+//! `--set key=value` overrides, resolved in one place.
+//!
+//! Resolution order: the algorithm's preset defaults → the scenario's preset (under `env`) → the
+//! TOML file → `--set` overrides. The whole tree is parsed with `deny_unknown_fields` at the end,
+//! so a misspelt key in a file or on the command line is an error that lists the valid keys.
+
+use boxpush_sim::ScenarioConfig;
+use boxpush_sim::config::set_path;
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+
+use crate::algo::Algo;
+use crate::dist::DistKind;
+use crate::error::{LearnerError, Result};
+
+/// Everything `boxpush train` needs.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Scenario name.
+    pub scenario: String,
+    /// Algorithm.
+    pub algo: Algo,
+    /// Action distribution.
+    pub dist: DistKind,
+    /// Seed of envs, initialisation and sampling.
+    pub seed: u64,
+    /// Stop after this many env steps.
+    pub total_timesteps: u64,
+    /// Envs per rollout (per actor).
+    pub num_envs: usize,
+    /// Steps per env per update (GRPO/TGRPO: the episode length is used).
+    pub num_steps: usize,
+    /// Adam learning rate.
+    pub learning_rate: f64,
+    /// Linearly anneal the learning rate to 0 over `total_timesteps`.
+    pub anneal_lr: bool,
+    /// Discount.
+    pub gamma: f32,
+    /// GAE λ.
+    pub gae_lambda: f32,
+    /// Minibatches per epoch.
+    pub num_minibatches: usize,
+    /// Epochs per update.
+    pub update_epochs: usize,
+    /// Normalise advantages per minibatch.
+    pub norm_adv: bool,
+    /// PPO clip ε.
+    pub clip_coef: f32,
+    /// Clip the value loss (cleanrl `clip_vloss`).
+    pub clip_vloss: bool,
+    /// Entropy bonus coefficient.
+    pub ent_coef: f32,
+    /// Value loss coefficient.
+    pub vf_coef: f32,
+    /// Global gradient-norm clip.
+    pub max_grad_norm: f32,
+    /// Stop the epochs early when approx_kl exceeds this (0 = never).
+    pub target_kl: f32,
+    /// Huber value loss with this δ (0 = squared error).
+    pub huber_delta: f32,
+    /// Normalise value targets with running statistics (MAPPO's ValueNorm).
+    pub value_norm: bool,
+    /// Hidden layer widths of actor and critic.
+    pub hidden: Vec<usize>,
+    /// Append a one-hot robot id to the input of shared networks.
+    pub agent_id: bool,
+    /// Initial log-std of the Normal policy (state-independent parameter).
+    pub init_log_std: f32,
+    /// Graph layer message and output width.
+    pub gnn_dim: usize,
+    /// Communication radius of the graph layer in metres (0 = all robots connected).
+    pub comm_radius: f32,
+    /// Episodes per group for GRPO/TGRPO (group reset); 1 otherwise.
+    pub group_size: usize,
+    /// β of the KL(π‖π_ref) penalty (GRPO/TGRPO; 0 disables).
+    pub kl_coef: f32,
+    /// Refresh the reference policy every K updates.
+    pub ref_update_interval: u64,
+    /// TGRPO α1 (step-level weight).
+    pub tgrpo_alpha1: f32,
+    /// TGRPO α2 (trajectory-level weight).
+    pub tgrpo_alpha2: f32,
+    /// Env-stepping threads per rollout worker.
+    pub threads: usize,
+    /// Write a checkpoint every N updates (0 = only at the end).
+    pub checkpoint_interval: u64,
+    /// Stop after this many consecutive refused (non-finite) updates.
+    pub max_bad_updates: u32,
+    /// Evaluate success over this many finished training episodes for the logged metrics.
+    pub stats_window: usize,
+    /// Scenario config (starts as the scenario's preset).
+    pub env: ScenarioConfig,
+}
+
+impl TrainConfig {
+    /// Defaults of an algorithm on a scenario: the values that learn.
+    pub fn preset(scenario: &str, algo: Algo) -> Result<Self> {
+        let env = boxpush_sim::scenarios::preset(scenario)
+            .map_err(|e| LearnerError::config(e.to_string()))?;
+        let grouped = algo.parts().grouped;
+        let mut c = Self {
+            scenario: scenario.to_string(),
+            algo,
+            dist: DistKind::Normal,
+            seed: 1,
+            total_timesteps: 2_000_000,
+            num_envs: 32,
+            num_steps: 64,
+            learning_rate: 3e-4,
+            anneal_lr: false,
+            gamma: 0.99,
+            gae_lambda: 0.95,
+            num_minibatches: 4,
+            update_epochs: 4,
+            norm_adv: true,
+            clip_coef: 0.2,
+            clip_vloss: false,
+            ent_coef: 0.0,
+            vf_coef: 0.5,
+            max_grad_norm: 0.5,
+            target_kl: 0.0,
+            huber_delta: 0.0,
+            value_norm: algo == Algo::Mappo,
+            hidden: vec![64, 64],
+            agent_id: false,
+            init_log_std: -0.5,
+            gnn_dim: 32,
+            comm_radius: 0.0,
+            group_size: 1,
+            kl_coef: 0.0,
+            ref_update_interval: 10,
+            tgrpo_alpha1: 0.5,
+            tgrpo_alpha2: 1.0,
+            threads: 1,
+            checkpoint_interval: 20,
+            max_bad_updates: 5,
+            stats_window: 100,
+            env,
+        };
+        if grouped {
+            // Seed 003: critic-less GRPO wants more samples per update and a gentler step.
+            c.group_size = 8;
+            c.num_envs = 32;
+            c.kl_coef = 0.02;
+            c.learning_rate = 3e-4;
+            c.norm_adv = false;
+        }
+        Ok(c)
+    }
+
+    /// Resolves the effective config from the CLI's choices, an optional TOML text and
+    /// `key=value` overrides (top-level keys, or `env.<scenario key>`).
+    pub fn resolve(
+        scenario: Option<&str>,
+        algo: Option<&str>,
+        toml_text: Option<&str>,
+        overrides: &[String],
+    ) -> Result<Self> {
+        let file: Value = match toml_text {
+            Some(t) => {
+                let v: toml::Value = toml::from_str(t)
+                    .map_err(|e| LearnerError::config(format!("config file: {e}")))?;
+                serde_json::to_value(v).map_err(|e| LearnerError::config(e.to_string()))?
+            }
+            None => Value::Object(Default::default()),
+        };
+        // The preset depends on the scenario and the algorithm, so find those first: `--set`
+        // beats the file, which beats the flags' defaults.
+        let pick = |key: &str, flag: Option<&str>, default: &str| -> String {
+            let from_set = overrides
+                .iter()
+                .rev()
+                .find_map(|o| o.strip_prefix(&format!("{key}=")).map(str::to_string));
+            let from_file = file.get(key).and_then(Value::as_str).map(str::to_string);
+            from_set
+                .or(flag.map(str::to_string))
+                .or(from_file)
+                .unwrap_or_else(|| default.to_string())
+        };
+        let scenario = pick(
+            "scenario",
+            scenario,
+            boxpush_sim::scenarios::DEFAULT_SCENARIO,
+        );
+        let algo: Algo = pick("algo", algo, "ippo").parse()?;
+        let base = Self::preset(&scenario, algo)?;
+        let mut tree =
+            serde_json::to_value(&base).map_err(|e| LearnerError::config(e.to_string()))?;
+        merge(&mut tree, file, "")?;
+        for o in overrides {
+            let (k, v) = boxpush_sim::config::parse_override(o)
+                .map_err(|e| LearnerError::config(e.to_string()))?;
+            set_path(&mut tree, &k, v).map_err(|e| LearnerError::config(e.to_string()))?;
+        }
+        // The CLI flags pin the scenario and algorithm names chosen above.
+        tree["scenario"] = Value::String(scenario);
+        tree["algo"] = Value::String(algo.name().into());
+        let cfg: Self = serde_json::from_value(tree)
+            .map_err(|e| LearnerError::config(format!("config: {e}")))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Rejects configs that cannot train.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(LearnerError::config(m));
+        if self.num_envs == 0
+            || self.num_steps == 0
+            || self.num_minibatches == 0
+            || self.update_epochs == 0
+        {
+            return bad(
+                "num_envs, num_steps, num_minibatches and update_epochs must be at least 1".into(),
+            );
+        }
+        if self.group_size == 0 || self.num_envs % self.group_size != 0 {
+            return bad(format!(
+                "num_envs ({}) must be a multiple of group_size ({})",
+                self.num_envs, self.group_size
+            ));
+        }
+        if self.algo.parts().grouped && self.group_size < 2 {
+            return bad(format!("{} needs group_size >= 2", self.algo));
+        }
+        if !(self.learning_rate.is_finite() && self.learning_rate > 0.0) {
+            return bad(format!(
+                "learning_rate must be positive, got {}",
+                self.learning_rate
+            ));
+        }
+        if !(0.0..=1.0).contains(&self.gamma) || !(0.0..=1.0).contains(&self.gae_lambda) {
+            return bad("gamma and gae_lambda must be in [0, 1]".into());
+        }
+        if self.hidden.is_empty() || self.hidden.contains(&0) {
+            return bad("hidden must list at least one positive width".into());
+        }
+        self.env
+            .validate()
+            .map_err(|e| LearnerError::config(e.to_string()))?;
+        Ok(())
+    }
+
+    /// Steps per update across the rollout (env steps).
+    pub fn batch_env_steps(&self) -> usize {
+        self.num_envs * self.rollout_len()
+    }
+
+    /// Rollout length per update: GRPO/TGRPO collect whole episodes.
+    pub fn rollout_len(&self) -> usize {
+        if self.algo.parts().grouped {
+            self.env.max_steps as usize
+        } else {
+            self.num_steps
+        }
+    }
+
+    /// Pretty TOML for `boxpush config show`.
+    pub fn to_toml(&self) -> Result<String> {
+        toml::to_string_pretty(self).map_err(|e| LearnerError::config(e.to_string()))
+    }
+}
+
+/// Deep-merges `overlay` into `base`, refusing keys `base` does not have.
+fn merge(base: &mut Value, overlay: Value, prefix: &str) -> Result<()> {
+    match (base, overlay) {
+        (Value::Object(b), Value::Object(o)) => {
+            for (k, v) in o {
+                let path = if prefix.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{prefix}.{k}")
+                };
+                match b.get_mut(&k) {
+                    Some(slot) => merge(slot, v, &path)?,
+                    None => {
+                        let mut valid: Vec<&String> = b.keys().collect();
+                        valid.sort();
+                        return Err(LearnerError::config(format!(
+                            "unknown config key `{path}`; valid keys: {}",
+                            valid
+                                .iter()
+                                .map(|s| s.as_str())
+                                .collect::<Vec<_>>()
+                                .join(", ")
+                        )));
+                    }
+                }
+            }
+            Ok(())
+        }
+        (slot, v) => {
+            *slot = v;
+            Ok(())
+        }
+    }
+}

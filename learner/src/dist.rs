@@ -1,0 +1,767 @@
+//! Action distributions for continuous control.
+//!
+//! Every robot emits a vector action of dimension `A`; a batch of `M` (robot, env, step)
+//! samples is an `[M, A]` tensor. The action dimensions are independent given the state, so
+//! every *per-sample* quantity (log-prob, entropy, KL) is **summed over `A`** and has shape
+//! `[M]`, exactly as cleanrl's `ppo_continuous_action.py` does with `.sum(1)`.
+//!
+//! Two families:
+//!
+//! * [`DiagNormal`], the PPO default (Schulman et al. 2017; cleanrl). **Bounds policy:** actions
+//!   are sampled *unbounded*; the environment clips them to `[low, high]`; and the log-prob is
+//!   evaluated at the *unclipped* sample (cleanrl convention — the stored action is the raw
+//!   sample, so the PPO ratio is between densities of the same point and stays unbiased; only
+//!   the executed action is clipped).
+//! * [`Beta`] on `[low, high]` (Chou, Maturana & Scherer 2017, "Improving stochastic policy
+//!   gradients in continuous control with deep RL using the Beta distribution"): bounded
+//!   support, so no clipping bias and no probability mass wasted outside the action box.
+//!   α, β are built as `1 + softplus(h)` so both exceed 1 and the density is unimodal
+//!   (no U-shaped or J-shaped densities with infinite density at the bounds).
+//!
+//! Sampling is done on the host from a caller-supplied `rand::Rng`, so rollouts are
+//! deterministic by seed (candle's `randn` uses its own global RNG). Samples are detached.
+
+use std::fmt;
+use std::str::FromStr;
+
+use candle_core::{D, DType, Tensor};
+use rand::Rng;
+use rand_distr::{Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{LearnerError, Result};
+use crate::special::{digamma, lbeta, softplus};
+
+/// `ln(2π) / 2`.
+const HALF_LN_2PI: f64 = 0.918_938_533_204_672_8;
+
+/// Actions mapped to the unit interval are clamped to `[X_EPS, 1 − X_EPS]` before `ln x` and
+/// `ln(1 − x)`: a sample that lands exactly on a bound (possible after f32 rounding) would
+/// otherwise give an infinite log-prob and a NaN gradient.
+pub const BETA_X_EPS: f64 = 1e-6;
+
+/// Which action distribution a policy head parameterises.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DistKind {
+    /// Diagonal Gaussian, sampled unbounded and clipped by the environment.
+    Normal,
+    /// Beta scaled to `[low, high]`.
+    Beta,
+}
+
+impl DistKind {
+    /// Every kind, in a stable order (for error messages and CLI help).
+    pub const ALL: [DistKind; 2] = [DistKind::Normal, DistKind::Beta];
+
+    /// The lowercase name used in configs and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            DistKind::Normal => "normal",
+            DistKind::Beta => "beta",
+        }
+    }
+
+    /// Width of the policy head's output for an action of dimension `action_dim`.
+    ///
+    /// * Normal, state-independent std (cleanrl's `actor_logstd` parameter): `A` (the mean).
+    /// * Normal, state-dependent std: `2A` (`[mean | log_std]`).
+    /// * Beta: `2A` (`[h_α | h_β]`); `state_dependent_std` is ignored.
+    pub fn head_dim(self, action_dim: usize, state_dependent_std: bool) -> usize {
+        match self {
+            DistKind::Normal if !state_dependent_std => action_dim,
+            DistKind::Normal | DistKind::Beta => 2 * action_dim,
+        }
+    }
+}
+
+impl fmt::Display for DistKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for DistKind {
+    type Err = LearnerError;
+
+    fn from_str(s: &str) -> Result<Self> {
+        let wanted = s.trim().to_ascii_lowercase();
+        DistKind::ALL
+            .into_iter()
+            .find(|k| k.name() == wanted)
+            .ok_or_else(|| {
+                let valid: Vec<&str> = DistKind::ALL.iter().map(|k| k.name()).collect();
+                LearnerError::config(format!(
+                    "unknown action distribution {s:?}; valid: {}",
+                    valid.join(", ")
+                ))
+            })
+    }
+}
+
+fn check_same_shape(what: &str, want: &Tensor, got: &Tensor) -> Result<()> {
+    if want.dims() != got.dims() {
+        return Err(LearnerError::shape(
+            what,
+            format!("{:?}", want.dims()),
+            format!("{:?}", got.dims()),
+        ));
+    }
+    Ok(())
+}
+
+fn check_rank2(what: &str, t: &Tensor) -> Result<(usize, usize)> {
+    t.dims2()
+        .map_err(|_| LearnerError::shape(what, "[M, A] (rank 2)", format!("{:?}", t.dims())))
+}
+
+/// Fills an `[M, A]` tensor (dtype and device of `like`) with values drawn on the host.
+fn host_tensor(values: Vec<f64>, like: &Tensor) -> Result<Tensor> {
+    let t = Tensor::from_vec(values, like.shape(), like.device())?;
+    Ok(t.to_dtype(like.dtype())?)
+}
+
+fn to_host_f64(t: &Tensor) -> Result<Vec<f64>> {
+    Ok(t.detach()
+        .to_dtype(DType::F64)?
+        .flatten_all()?
+        .to_vec1::<f64>()?)
+}
+
+/// Diagonal Gaussian `N(mean, diag(exp(log_std)²))` over `[M, A]`.
+///
+/// `log_std` may be a state-independent parameter of shape `[A]` (cleanrl's `actor_logstd`,
+/// broadcast over the batch; its gradient is summed back to `[A]` by autograd) or a
+/// state-dependent `[M, A]` head output. It is stored already broadcast to `[M, A]`.
+#[derive(Debug, Clone)]
+pub struct DiagNormal {
+    mean: Tensor,
+    log_std: Tensor,
+}
+
+impl DiagNormal {
+    /// Builds the distribution; `log_std` must broadcast to `mean`'s shape `[M, A]`.
+    pub fn new(mean: Tensor, log_std: &Tensor) -> Result<Self> {
+        check_rank2("normal mean", &mean)?;
+        let log_std = log_std.broadcast_as(mean.shape()).map_err(|_| {
+            LearnerError::shape(
+                "normal log_std",
+                format!("broadcastable to {:?}", mean.dims()),
+                format!("{:?}", log_std.dims()),
+            )
+        })?;
+        Ok(Self { mean, log_std })
+    }
+
+    /// The mean, `[M, A]`.
+    pub fn mean(&self) -> &Tensor {
+        &self.mean
+    }
+
+    /// The log standard deviation, broadcast to `[M, A]`.
+    pub fn log_std(&self) -> &Tensor {
+        &self.log_std
+    }
+
+    /// Sum over `A` of the Gaussian log-density at the (unclipped) action `a` `[M, A]` → `[M]`.
+    pub fn log_prob(&self, a: &Tensor) -> Result<Tensor> {
+        check_same_shape("normal action", &self.mean, a)?;
+        let z = ((a - &self.mean)? * self.log_std.neg()?.exp()?)?;
+        let lp = ((z.sqr()? * -0.5)? - &self.log_std)?;
+        Ok((lp - HALF_LN_2PI)?.sum(D::Minus1)?)
+    }
+
+    /// Differential entropy `Σ_A (½ + ½ ln 2π + log σ)` → `[M]`.
+    pub fn entropy(&self) -> Result<Tensor> {
+        Ok((&self.log_std + (0.5 + HALF_LN_2PI))?.sum(D::Minus1)?)
+    }
+
+    /// The deterministic action (evaluation): the mean.
+    pub fn mode(&self) -> Result<Tensor> {
+        Ok(self.mean.clone())
+    }
+
+    /// `KL(self ‖ other) = Σ_A [ln σ_q − ln σ_p + (σ_p² + (μ_p − μ_q)²) / (2σ_q²) − ½]` → `[M]`.
+    pub fn kl(&self, other: &DiagNormal) -> Result<Tensor> {
+        check_same_shape("normal kl other mean", &self.mean, &other.mean)?;
+        let var_ratio = ((&self.log_std - &other.log_std)? * 2.0)?.exp()?;
+        let dm = ((&self.mean - &other.mean)? * other.log_std.neg()?.exp()?)?;
+        let t = (((var_ratio + dm.sqr()?)? * 0.5)? - 0.5)?;
+        Ok(((&other.log_std - &self.log_std)? + t)?.sum(D::Minus1)?)
+    }
+
+    /// Draws `mean + std · ε`, `ε ~ N(0, I)` drawn on the host from `rng` → `[M, A]`, detached.
+    pub fn sample<R: Rng + ?Sized>(&self, rng: &mut R) -> Result<Tensor> {
+        let n = self.mean.elem_count();
+        let noise: Vec<f64> = (0..n).map(|_| StandardNormal.sample(rng)).collect();
+        let noise = host_tensor(noise, &self.mean)?;
+        let std = self.log_std.detach().exp()?;
+        Ok((self.mean.detach() + (std * noise)?)?)
+    }
+}
+
+/// Beta(α, β) on the unit interval, affinely mapped to `[low, high]` per action dimension.
+///
+/// `alpha`, `beta`: `[M, A]`, each > 0 (> 1 when built with [`Beta::from_raw`]);
+/// `low`, `high`: `[A]`, `high > low`.
+#[derive(Debug, Clone)]
+pub struct Beta {
+    alpha: Tensor,
+    beta: Tensor,
+    low: Tensor,
+    high: Tensor,
+}
+
+impl Beta {
+    /// Builds the distribution from concentrations directly (no positivity check: that would
+    /// need a host sync; [`Beta::from_raw`] guarantees it by construction).
+    pub fn new(alpha: Tensor, beta: Tensor, low: Tensor, high: Tensor) -> Result<Self> {
+        let (_, a_dim) = check_rank2("beta alpha", &alpha)?;
+        check_same_shape("beta beta", &alpha, &beta)?;
+        for (what, t) in [("beta low", &low), ("beta high", &high)] {
+            if t.dims() != [a_dim] {
+                return Err(LearnerError::shape(
+                    what,
+                    format!("[{a_dim}]"),
+                    format!("{:?}", t.dims()),
+                ));
+            }
+        }
+        Ok(Self {
+            alpha,
+            beta,
+            low,
+            high,
+        })
+    }
+
+    /// Builds the distribution from raw head outputs: `α = 1 + softplus(h_α)`,
+    /// `β = 1 + softplus(h_β)` (Chou et al. 2017 use softplus + 1 so that α, β ≥ 1).
+    pub fn from_raw(h_alpha: &Tensor, h_beta: &Tensor, low: Tensor, high: Tensor) -> Result<Self> {
+        let alpha = (softplus(h_alpha)? + 1.0)?;
+        let beta = (softplus(h_beta)? + 1.0)?;
+        Self::new(alpha, beta, low, high)
+    }
+
+    /// α, `[M, A]`.
+    pub fn alpha(&self) -> &Tensor {
+        &self.alpha
+    }
+
+    /// β, `[M, A]`.
+    pub fn beta(&self) -> &Tensor {
+        &self.beta
+    }
+
+    /// Lower bounds, `[A]`.
+    pub fn low(&self) -> &Tensor {
+        &self.low
+    }
+
+    /// Upper bounds, `[A]`.
+    pub fn high(&self) -> &Tensor {
+        &self.high
+    }
+
+    fn scale(&self) -> Result<Tensor> {
+        Ok((&self.high - &self.low)?)
+    }
+
+    /// `Σ_A ln(high − low)`, a scalar: the log-Jacobian of the map from `[0, 1]`.
+    fn log_scale_sum(&self) -> Result<Tensor> {
+        Ok(self.scale()?.log()?.sum_all()?)
+    }
+
+    /// Maps unit-interval values `[M, A]` to `[low, high]`.
+    fn to_range(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(x.broadcast_mul(&self.scale()?)?.broadcast_add(&self.low)?)
+    }
+
+    /// Sum over `A` of the log-density at `a` `[M, A]` → `[M]`:
+    /// with `x = clamp((a − low)/(high − low), 1e-6, 1 − 1e-6)`,
+    /// `log p = (α−1) ln x + (β−1) ln(1−x) − ln B(α, β) − ln(high − low)`.
+    pub fn log_prob(&self, a: &Tensor) -> Result<Tensor> {
+        check_same_shape("beta action", &self.alpha, a)?;
+        let x = a
+            .broadcast_sub(&self.low)?
+            .broadcast_div(&self.scale()?)?
+            .clamp(BETA_X_EPS, 1.0 - BETA_X_EPS)?;
+        let one_minus_x = (1.0 - &x)?;
+        let lp =
+            (((&self.alpha - 1.0)? * x.log()?)? + ((&self.beta - 1.0)? * one_minus_x.log()?)?)?;
+        let lp = (lp - lbeta(&self.alpha, &self.beta)?)?.sum(D::Minus1)?;
+        Ok(lp.broadcast_sub(&self.log_scale_sum()?)?)
+    }
+
+    /// Entropy of the scaled distribution → `[M]`:
+    /// `Σ_A [ln B(α,β) − (α−1)ψ(α) − (β−1)ψ(β) + (α+β−2)ψ(α+β) + ln(high − low)]`.
+    pub fn entropy(&self) -> Result<Tensor> {
+        let ab = (&self.alpha + &self.beta)?;
+        let h =
+            (lbeta(&self.alpha, &self.beta)? - ((&self.alpha - 1.0)? * digamma(&self.alpha)?)?)?;
+        let h = (h - ((&self.beta - 1.0)? * digamma(&self.beta)?)?)?;
+        let h = (h + ((&ab - 2.0)? * digamma(&ab)?)?)?.sum(D::Minus1)?;
+        Ok(h.broadcast_add(&self.log_scale_sum()?)?)
+    }
+
+    /// The mean `low + (high − low) · α/(α+β)` → `[M, A]`.
+    pub fn mean(&self) -> Result<Tensor> {
+        let x = (&self.alpha / (&self.alpha + &self.beta)?)?;
+        self.to_range(&x)
+    }
+
+    /// The mode `low + (high − low) · (α−1)/(α+β−2)` → `[M, A]`, defined for α, β > 1 (always
+    /// the case with [`Beta::from_raw`]). Where `α + β − 2 < 1e-6` (the density is nearly
+    /// flat, the mode ill-conditioned) the mean is returned instead.
+    pub fn mode(&self) -> Result<Tensor> {
+        let a = self.alpha.detach();
+        let b = self.beta.detach();
+        let denom = ((&a + &b)? - 2.0)?;
+        let ok = denom.ge(1e-6)?;
+        let safe = ok.where_cond(&denom, &denom.ones_like()?)?;
+        let mode_x = ((&a - 1.0)? / safe)?;
+        let mean_x = (&a / (&a + &b)?)?;
+        self.to_range(&ok.where_cond(&mode_x, &mean_x)?)
+    }
+
+    /// `KL(self ‖ other)` in closed form → `[M]` (both on the same `[low, high]`, which the
+    /// shared affine map leaves invariant; not checked, to avoid a host sync):
+    /// `ln B(α₂,β₂) − ln B(α₁,β₁) + (α₁−α₂)ψ(α₁) + (β₁−β₂)ψ(β₁) + (α₂−α₁+β₂−β₁)ψ(α₁+β₁)`.
+    pub fn kl(&self, other: &Beta) -> Result<Tensor> {
+        check_same_shape("beta kl other alpha", &self.alpha, &other.alpha)?;
+        let (a1, b1, a2, b2) = (&self.alpha, &self.beta, &other.alpha, &other.beta);
+        let ab1 = (a1 + b1)?;
+        let k = (lbeta(a2, b2)? - lbeta(a1, b1)?)?;
+        let k = (k + ((a1 - a2)? * digamma(a1)?)?)?;
+        let k = (k + ((b1 - b2)? * digamma(b1)?)?)?;
+        let k = (k + (((a2 - a1)? + (b2 - b1)?)? * digamma(&ab1)?)?)?;
+        Ok(k.sum(D::Minus1)?)
+    }
+
+    /// Draws on the host with `rand_distr::Beta` from `rng`, then maps to `[low, high]`
+    /// → `[M, A]`, detached.
+    pub fn sample<R: Rng + ?Sized>(&self, rng: &mut R) -> Result<Tensor> {
+        let a = to_host_f64(&self.alpha)?;
+        let b = to_host_f64(&self.beta)?;
+        let mut x = Vec::with_capacity(a.len());
+        for (&ai, &bi) in a.iter().zip(&b) {
+            let d = rand_distr::Beta::new(ai, bi).map_err(|e| {
+                LearnerError::non_finite(format!("beta parameters ({ai}, {bi}): {e}"))
+            })?;
+            x.push(d.sample(rng));
+        }
+        let x = host_tensor(x, &self.alpha)?;
+        self.to_range(&x.detach())
+    }
+}
+
+/// A policy's action distribution, either family, with the same method set.
+#[derive(Debug, Clone)]
+pub enum ActionDist {
+    Normal(DiagNormal),
+    Beta(Beta),
+}
+
+impl ActionDist {
+    /// Builds a distribution from a policy head's raw output.
+    ///
+    /// Head layouts (`A` = action dim, `M` = batch):
+    /// * `Normal` with `log_std = Some(p)`: `head` is the mean `[M, A]`, `p` is `[A]` or `[M, A]`.
+    /// * `Normal` with `log_std = None`: `head` is `[M, 2A]` = `[mean | log_std]`.
+    /// * `Beta`: `head` is `[M, 2A]` = `[h_α | h_β]`; `log_std` must be `None`.
+    ///
+    /// `low`, `high` `[A]` are the action bounds; the Normal ignores them (the env clips).
+    pub fn from_head(
+        kind: DistKind,
+        head: &Tensor,
+        log_std: Option<&Tensor>,
+        low: &Tensor,
+        high: &Tensor,
+    ) -> Result<Self> {
+        let (_, width) = check_rank2("policy head", head)?;
+        let a_dim = low.dim(0)?;
+        let want = kind.head_dim(a_dim, log_std.is_none());
+        if width != want {
+            return Err(LearnerError::shape(
+                format!("{kind} policy head"),
+                format!("[M, {want}] for action dim {a_dim}"),
+                format!("{:?}", head.dims()),
+            ));
+        }
+        match (kind, log_std) {
+            (DistKind::Normal, Some(ls)) => Ok(Self::Normal(DiagNormal::new(head.clone(), ls)?)),
+            (DistKind::Normal, None) => {
+                let mean = head.narrow(1, 0, a_dim)?;
+                let ls = head.narrow(1, a_dim, a_dim)?;
+                Ok(Self::Normal(DiagNormal::new(mean, &ls)?))
+            }
+            (DistKind::Beta, None) => {
+                let ha = head.narrow(1, 0, a_dim)?;
+                let hb = head.narrow(1, a_dim, a_dim)?;
+                Ok(Self::Beta(Beta::from_raw(
+                    &ha,
+                    &hb,
+                    low.clone(),
+                    high.clone(),
+                )?))
+            }
+            (DistKind::Beta, Some(_)) => Err(LearnerError::config(
+                "the beta distribution takes no log_std parameter",
+            )),
+        }
+    }
+
+    /// Which family this is.
+    pub fn kind(&self) -> DistKind {
+        match self {
+            Self::Normal(_) => DistKind::Normal,
+            Self::Beta(_) => DistKind::Beta,
+        }
+    }
+
+    /// Per-sample log-prob summed over `A` → `[M]`.
+    pub fn log_prob(&self, a: &Tensor) -> Result<Tensor> {
+        match self {
+            Self::Normal(d) => d.log_prob(a),
+            Self::Beta(d) => d.log_prob(a),
+        }
+    }
+
+    /// Per-sample entropy summed over `A` → `[M]`.
+    pub fn entropy(&self) -> Result<Tensor> {
+        match self {
+            Self::Normal(d) => d.entropy(),
+            Self::Beta(d) => d.entropy(),
+        }
+    }
+
+    /// Deterministic action for evaluation → `[M, A]`.
+    pub fn mode(&self) -> Result<Tensor> {
+        match self {
+            Self::Normal(d) => d.mode(),
+            Self::Beta(d) => d.mode(),
+        }
+    }
+
+    /// The distribution mean → `[M, A]`.
+    pub fn mean(&self) -> Result<Tensor> {
+        match self {
+            Self::Normal(d) => Ok(d.mean().clone()),
+            Self::Beta(d) => d.mean(),
+        }
+    }
+
+    /// `KL(self ‖ other)` → `[M]`; both must be the same family.
+    pub fn kl(&self, other: &ActionDist) -> Result<Tensor> {
+        match (self, other) {
+            (Self::Normal(p), Self::Normal(q)) => p.kl(q),
+            (Self::Beta(p), Self::Beta(q)) => p.kl(q),
+            _ => Err(LearnerError::config(format!(
+                "KL between different families: {} vs {}",
+                self.kind(),
+                other.kind()
+            ))),
+        }
+    }
+
+    /// A seeded host-side sample → `[M, A]`, detached.
+    pub fn sample<R: Rng + ?Sized>(&self, rng: &mut R) -> Result<Tensor> {
+        match self {
+            Self::Normal(d) => d.sample(rng),
+            Self::Beta(d) => d.sample(rng),
+        }
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+
+    fn close(got: &[f64], want: &[f64], tol: f64) {
+        assert_eq!(got.len(), want.len(), "{got:?} vs {want:?}");
+        for (i, (g, w)) in got.iter().zip(want).enumerate() {
+            assert!(
+                (g - w).abs() <= tol * (1.0 + w.abs()),
+                "index {i}: got {g}, want {w}"
+            );
+        }
+    }
+
+    fn v(t: &Tensor) -> Vec<f64> {
+        to_host_f64(t).unwrap()
+    }
+
+    fn mat<const N: usize>(rows: &[[f64; N]], dtype: DType) -> Tensor {
+        let flat: Vec<f64> = rows.iter().flatten().copied().collect();
+        Tensor::from_vec(flat, (rows.len(), N), &Device::Cpu)
+            .unwrap()
+            .to_dtype(dtype)
+            .unwrap()
+    }
+
+    fn t2(rows: &[[f64; 2]], dtype: DType) -> Tensor {
+        mat(rows, dtype)
+    }
+
+    fn t1(vals: &[f64], dtype: DType) -> Tensor {
+        Tensor::new(vals, &Device::Cpu)
+            .unwrap()
+            .to_dtype(dtype)
+            .unwrap()
+    }
+
+    #[test]
+    fn dist_kind_parse_display_serde() {
+        assert_eq!("normal".parse::<DistKind>().unwrap(), DistKind::Normal);
+        assert_eq!(" Beta ".parse::<DistKind>().unwrap(), DistKind::Beta);
+        let err = "gauss".parse::<DistKind>().unwrap_err().to_string();
+        assert!(err.contains("normal, beta"), "{err}");
+        assert_eq!(DistKind::Beta.to_string(), "beta");
+        assert_eq!(
+            serde_json::to_string(&DistKind::Normal).unwrap(),
+            "\"normal\""
+        );
+        let k: DistKind = serde_json::from_str("\"beta\"").unwrap();
+        assert_eq!(k, DistKind::Beta);
+        assert_eq!(DistKind::Normal.head_dim(3, false), 3);
+        assert_eq!(DistKind::Normal.head_dim(3, true), 6);
+        assert_eq!(DistKind::Beta.head_dim(3, false), 6);
+    }
+
+    // python3 (scipy 1.17.1):
+    // mean = np.array([[0.5, -1.0], [0.0, 2.0]]); log_std = np.array([-0.5, 0.3])
+    // a = np.array([[0.1, 0.2], [1.5, 2.5]]); n = stats.norm(mean, np.exp(log_std))
+    // n.logpdf(a).sum(1) -> [-2.250483990673768, -4.7645455779375245]
+    // n.entropy().sum(1) -> [2.637877066409345, 2.637877066409345]
+    #[test]
+    fn normal_log_prob_entropy_match_scipy() {
+        for (dtype, tol) in [(DType::F32, 1e-6), (DType::F64, 1e-12)] {
+            let mean = t2(&[[0.5, -1.0], [0.0, 2.0]], dtype);
+            let log_std = t1(&[-0.5, 0.3], dtype);
+            let a = t2(&[[0.1, 0.2], [1.5, 2.5]], dtype);
+            let d = ActionDist::from_head(
+                DistKind::Normal,
+                &mean,
+                Some(&log_std),
+                &t1(&[-1.0, -1.0], dtype),
+                &t1(&[1.0, 1.0], dtype),
+            )
+            .unwrap();
+            close(
+                &v(&d.log_prob(&a).unwrap()),
+                &[-2.250483990673768, -4.7645455779375245],
+                tol,
+            );
+            close(
+                &v(&d.entropy().unwrap()),
+                &[2.637877066409345, 2.637877066409345],
+                tol,
+            );
+            close(&v(&d.mode().unwrap()), &v(&mean), 0.0);
+        }
+    }
+
+    // python3 (scipy 1.17.1), KL by quadrature summed over the two dims:
+    // mp = [0.5, -1.0]; sp = np.exp([-0.5, 0.3]); mq = [0.0, 0.5]; sq = np.exp([0.2, -0.1])
+    // sum(integrate.quad(lambda x: p.pdf(x) * (p.logpdf(x) - q.logpdf(x)), -np.inf, np.inf,
+    //     epsabs=1e-13, epsrel=1e-13)[0] for p, q in zip(norm(mp, sp), norm(mq, sq)))
+    // -> 1.993937054901684
+    #[test]
+    fn normal_kl_matches_quadrature() {
+        let dt = DType::F64;
+        let p = DiagNormal::new(t2(&[[0.5, -1.0]], dt), &t2(&[[-0.5, 0.3]], dt)).unwrap();
+        let q = DiagNormal::new(t2(&[[0.0, 0.5]], dt), &t2(&[[0.2, -0.1]], dt)).unwrap();
+        close(&v(&p.kl(&q).unwrap()), &[1.993937054901684], 1e-10);
+        close(&v(&p.kl(&p).unwrap()), &[0.0], 1e-15);
+    }
+
+    fn beta_fixture(dtype: DType) -> Beta {
+        Beta::new(
+            t2(&[[2.0, 1.5], [3.0, 1.2]], dtype),
+            t2(&[[3.0, 2.5], [1.1, 4.0]], dtype),
+            t1(&[-1.0, -1.0], dtype),
+            t1(&[2.0, 0.5], dtype),
+        )
+        .unwrap()
+    }
+
+    // python3 (scipy 1.17.1):
+    // low = np.array([-1.0, -1.0]); high = np.array([2.0, 0.5])
+    // al = np.array([[2.0, 1.5], [3.0, 1.2]]); be = np.array([[3.0, 2.5], [1.1, 4.0]])
+    // act = np.array([[0.3, -0.2], [1.9, -0.8]])
+    // b = stats.beta(al, be, loc=low, scale=high - low)
+    // b.logpdf(act).sum(1) -> [-0.8210424177919222, 0.3084738651657051]
+    // b.entropy().sum(1)   -> [1.0805672995043398, 0.5923960592416924]
+    // b.mean()             -> [[0.2, -0.4375], [1.1951219512195124, -0.6538461538461539]]
+    #[test]
+    fn beta_log_prob_entropy_mean_mode_match_scipy() {
+        for (dtype, tol) in [(DType::F32, 2e-6), (DType::F64, 1e-11)] {
+            let d = beta_fixture(dtype);
+            let a = t2(&[[0.3, -0.2], [1.9, -0.8]], dtype);
+            close(
+                &v(&d.log_prob(&a).unwrap()),
+                &[-0.8210424177919222, 0.3084738651657051],
+                tol,
+            );
+            close(
+                &v(&d.entropy().unwrap()),
+                &[1.0805672995043398, 0.5923960592416924],
+                tol,
+            );
+            close(
+                &v(&d.mean().unwrap()),
+                &[0.2, -0.4375, 1.1951219512195124, -0.6538461538461539],
+                tol,
+            );
+            // mode (α−1)/(α+β−2) mapped: (1/3)·3−1 = 0, (0.5/2)·1.5−1 = −0.625,
+            // (2/2.1)·3−1 = 1.857142857142857, (0.2/3.2)·1.5−1 = −0.90625.
+            close(
+                &v(&d.mode().unwrap()),
+                &[0.0, -0.625, 1.857142857142857, -0.90625],
+                tol,
+            );
+        }
+    }
+
+    #[test]
+    fn beta_log_prob_is_finite_at_the_bounds() {
+        let d = beta_fixture(DType::F32);
+        let a = t2(&[[-1.0, 0.5], [2.0, -1.0]], DType::F32);
+        assert!(v(&d.log_prob(&a).unwrap()).iter().all(|x| x.is_finite()));
+    }
+
+    // Beta-Beta KL, scipy has none: quadrature on [0, 1] (the shared affine map to
+    // [low, high] leaves KL unchanged), python3 (scipy 1.17.1):
+    // al2 = np.array([[1.5, 2.0], [2.0, 1.3]]); be2 = np.array([[2.0, 2.0], [1.5, 3.0]])
+    // for m in range(2): sum(integrate.quad(lambda x: p.pdf(x) * (p.logpdf(x) - q.logpdf(x)),
+    //     0, 1, epsabs=1e-13, epsrel=1e-13, limit=200)[0] for k in range(2)
+    //     with p = stats.beta(al[m, k], be[m, k]), q = stats.beta(al2[m, k], be2[m, k]))
+    // -> row 0: 0.20758351030134065, row 1: 0.34730572208393273
+    #[test]
+    fn beta_kl_matches_quadrature() {
+        let dt = DType::F64;
+        let p = ActionDist::Beta(beta_fixture(dt));
+        let q = ActionDist::Beta(
+            Beta::new(
+                t2(&[[1.5, 2.0], [2.0, 1.3]], dt),
+                t2(&[[2.0, 2.0], [1.5, 3.0]], dt),
+                t1(&[-1.0, -1.0], dt),
+                t1(&[2.0, 0.5], dt),
+            )
+            .unwrap(),
+        );
+        close(
+            &v(&p.kl(&q).unwrap()),
+            &[0.20758351030134065, 0.34730572208393273],
+            1e-10,
+        );
+        close(&v(&p.kl(&p).unwrap()), &[0.0, 0.0], 1e-13);
+        let n = ActionDist::Normal(
+            DiagNormal::new(t2(&[[0.0, 0.0]], dt), &t1(&[0.0, 0.0], dt)).unwrap(),
+        );
+        assert!(p.kl(&n).is_err());
+    }
+
+    /// Central-difference check of autograd through `from_head` (softplus → α, β → lgamma /
+    /// digamma), all in f64 so the comparison is tight.
+    fn fd_check(f: impl Fn(&Tensor) -> Tensor, head0: &[[f64; 4]]) {
+        let head = Var::from_tensor(&mat(head0, DType::F64)).unwrap();
+        let grads = f(head.as_tensor()).backward().unwrap();
+        let auto = v(grads.get(head.as_tensor()).unwrap());
+        let h = 1e-6;
+        let mut fd = Vec::new();
+        for r in 0..head0.len() {
+            for c in 0..4 {
+                let eval = |delta: f64| {
+                    let mut p = head0.to_vec();
+                    p[r][c] += delta;
+                    f(&mat(&p, DType::F64)).to_scalar::<f64>().unwrap()
+                };
+                fd.push((eval(h) - eval(-h)) / (2.0 * h));
+            }
+        }
+        close(&auto, &fd, 1e-7);
+    }
+
+    #[test]
+    fn beta_gradients_match_central_differences() {
+        let dt = DType::F64;
+        let low = t1(&[-1.0, -1.0], dt);
+        let high = t1(&[2.0, 0.5], dt);
+        let head0 = [[0.3, -1.2, 0.8, 2.0], [-0.4, 0.1, -2.5, 0.0]];
+        let a = t2(&[[0.3, -0.2], [1.9, -0.8]], dt);
+        let beta =
+            |h: &Tensor| ActionDist::from_head(DistKind::Beta, h, None, &low, &high).unwrap();
+        fd_check(|h| beta(h).log_prob(&a).unwrap().sum_all().unwrap(), &head0);
+        fd_check(|h| beta(h).entropy().unwrap().sum_all().unwrap(), &head0);
+        let q = beta(&mat(&[[0.0, 0.5, -0.5, 1.0], [1.0, 1.0, 0.0, -1.0]], dt));
+        fd_check(|h| beta(h).kl(&q).unwrap().sum_all().unwrap(), &head0);
+        // State-dependent normal: [mean | log_std].
+        let normal =
+            |h: &Tensor| ActionDist::from_head(DistKind::Normal, h, None, &low, &high).unwrap();
+        fd_check(
+            |h| normal(h).log_prob(&a).unwrap().sum_all().unwrap(),
+            &head0,
+        );
+    }
+
+    #[test]
+    fn sampling_is_seeded_and_has_the_right_moments() {
+        let dt = DType::F32;
+        let m = 4000;
+        let mean = mat(&vec![[0.5, -1.0]; m], dt);
+        let normal = ActionDist::from_head(
+            DistKind::Normal,
+            &mean,
+            Some(&t1(&[-0.5, 0.3], dt)),
+            &t1(&[-1.0, -1.0], dt),
+            &t1(&[1.0, 1.0], dt),
+        )
+        .unwrap();
+        let head = mat(&vec![[0.5, 1.0, 2.0, -0.5]; m], dt);
+        let beta = ActionDist::from_head(
+            DistKind::Beta,
+            &head,
+            None,
+            &t1(&[-1.0, 0.0], dt),
+            &t1(&[2.0, 1.0], dt),
+        )
+        .unwrap();
+        for d in [&normal, &beta] {
+            let s1 = d.sample(&mut ChaCha8Rng::seed_from_u64(7)).unwrap();
+            let s2 = d.sample(&mut ChaCha8Rng::seed_from_u64(7)).unwrap();
+            let s3 = d.sample(&mut ChaCha8Rng::seed_from_u64(8)).unwrap();
+            assert_eq!(s1.dims(), [m, 2]);
+            assert_eq!(v(&s1), v(&s2));
+            assert_ne!(v(&s1), v(&s3));
+            let emp = v(&s1.mean(0).unwrap());
+            let want = v(&d.mean().unwrap().mean(0).unwrap());
+            // Standard error of the mean is < 0.025 for these spreads; allow 4σ.
+            for (e, w) in emp.iter().zip(&want) {
+                assert!((e - w).abs() < 0.1, "empirical mean {e} vs {w}");
+            }
+        }
+        let s = v(&beta.sample(&mut ChaCha8Rng::seed_from_u64(1)).unwrap());
+        assert!(
+            s.chunks(2)
+                .all(|p| (-1.0..=2.0).contains(&p[0]) && (0.0..=1.0).contains(&p[1]))
+        );
+    }
+
+    #[test]
+    fn from_head_rejects_bad_shapes() {
+        let dt = DType::F32;
+        let (low, high) = (t1(&[-1.0, -1.0], dt), t1(&[1.0, 1.0], dt));
+        let head3 = Tensor::zeros((5, 3), dt, &Device::Cpu).unwrap();
+        assert!(ActionDist::from_head(DistKind::Beta, &head3, None, &low, &high).is_err());
+        assert!(ActionDist::from_head(DistKind::Normal, &head3, None, &low, &high).is_err());
+        let head4 = Tensor::zeros((5, 4), dt, &Device::Cpu).unwrap();
+        let ls = t1(&[0.0, 0.0], dt);
+        assert!(ActionDist::from_head(DistKind::Beta, &head4, Some(&ls), &low, &high).is_err());
+        assert!(ActionDist::from_head(DistKind::Normal, &head4, Some(&ls), &low, &high).is_err());
+    }
+}

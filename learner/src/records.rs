@@ -1,0 +1,88 @@
+//! Run folders: `config.json`, `metrics.jsonl`, `timings.jsonl` and `checkpoints/`.
+
+use std::fs::{File, OpenOptions};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use serde::Serialize;
+
+use crate::config::TrainConfig;
+use crate::error::{LearnerError, Result};
+
+/// An open run folder. Rows are appended and flushed one by one, so a killed run keeps every
+/// row it wrote and a resumed run continues the same files.
+pub struct RunDir {
+    root: PathBuf,
+    metrics: File,
+    timings: File,
+}
+
+fn io(path: &Path) -> impl Fn(std::io::Error) -> LearnerError + '_ {
+    move |source| LearnerError::Io {
+        path: path.display().to_string(),
+        source,
+    }
+}
+
+/// The commit this binary runs from, or "unknown" outside a git checkout.
+pub fn git_commit() -> String {
+    std::process::Command::new("git")
+        .args(["rev-parse", "HEAD"])
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+        .unwrap_or_else(|| "unknown".into())
+}
+
+impl RunDir {
+    /// Creates (or, when resuming, reopens) a run folder and writes `config.json`.
+    pub fn open(root: &Path, cfg: &TrainConfig) -> Result<Self> {
+        std::fs::create_dir_all(root.join("checkpoints")).map_err(io(root))?;
+        let config = serde_json::json!({ "config": cfg, "git_commit": git_commit() });
+        let path = root.join("config.json");
+        std::fs::write(&path, serde_json::to_vec_pretty(&config)?).map_err(io(&path))?;
+        let append = |name: &str| -> Result<File> {
+            let p = root.join(name);
+            OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(&p)
+                .map_err(io(&p))
+        };
+        Ok(Self {
+            root: root.to_path_buf(),
+            metrics: append("metrics.jsonl")?,
+            timings: append("timings.jsonl")?,
+        })
+    }
+
+    /// The run folder.
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    /// `checkpoints/` inside the run folder.
+    pub fn checkpoints(&self) -> PathBuf {
+        self.root.join("checkpoints")
+    }
+
+    /// Appends one row to `metrics.jsonl`.
+    pub fn metrics(&mut self, row: &impl Serialize) -> Result<()> {
+        let p = self.root.join("metrics.jsonl");
+        write_row(&mut self.metrics, row).map_err(io(&p))
+    }
+
+    /// Appends one row to `timings.jsonl`.
+    pub fn timings(&mut self, row: &impl Serialize) -> Result<()> {
+        let p = self.root.join("timings.jsonl");
+        write_row(&mut self.timings, row).map_err(io(&p))
+    }
+}
+
+fn write_row(f: &mut File, row: &impl Serialize) -> std::io::Result<()> {
+    let mut line = serde_json::to_vec(row).map_err(std::io::Error::other)?;
+    line.push(b'\n');
+    f.write_all(&line)?;
+    f.flush()
+}

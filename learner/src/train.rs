@@ -1,0 +1,433 @@
+//! The training driver. Rollout workers and the learner talk through two small traits, a
+//! [`TrajectorySink`] and a [`WeightSource`]; inline training connects them with an in-process
+//! [`LocalLink`], and the distributed system swaps in gRPC without touching the loop.
+
+use std::collections::VecDeque;
+use std::io::IsTerminal;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Instant;
+
+use candle_nn::VarMap;
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::Serialize;
+use serde_json::json;
+
+use boxpush_sim::{EpisodeStats, Scenario, Trajectory};
+
+use crate::checkpoint;
+use crate::config::TrainConfig;
+use crate::error::{LearnerError, Result};
+use crate::model::{Actor, Arch, Model, NetSpec, import};
+use crate::ppo::Learner;
+use crate::records::RunDir;
+use crate::rollout::Collector;
+
+/// Where rollout workers send chunks.
+pub trait TrajectorySink {
+    /// Hands over one chunk.
+    fn submit(&mut self, traj: Trajectory) -> Result<()>;
+}
+
+/// Where rollout workers get weights.
+pub trait WeightSource {
+    /// The newest weights if they changed since the last call: `(version, safetensors bytes)`.
+    fn latest(&mut self) -> Result<Option<(u64, Vec<u8>)>>;
+}
+
+/// A rollout worker: envs plus a local policy copy.
+pub struct Worker {
+    collector: Collector,
+    varmap: VarMap,
+    actor: Actor,
+    /// Version of the weights the local policy runs.
+    pub version: u64,
+    steps: usize,
+    id: String,
+}
+
+impl Worker {
+    /// Builds a worker for `cfg`; `index` offsets its env seeds so workers never share envs.
+    pub fn new(
+        cfg: &TrainConfig,
+        scenario: Arc<dyn Scenario>,
+        index: u64,
+        id: &str,
+    ) -> Result<Self> {
+        let spec = NetSpec::from_env(scenario.spec())?;
+        let (varmap, actor) = Model::actor_only(&Arch::from_config(cfg), &spec)?;
+        let seed = cfg
+            .seed
+            .wrapping_mul(1_000_003)
+            .wrapping_add(index * 100_000);
+        let collector = Collector::new(scenario, cfg.num_envs, cfg.group_size, seed, cfg.threads)?;
+        Ok(Self {
+            collector,
+            varmap,
+            actor,
+            version: 0,
+            steps: cfg.rollout_len(),
+            id: id.to_string(),
+        })
+    }
+
+    /// Applies new weights if there are any, then collects and submits one chunk.
+    pub fn run_once(
+        &mut self,
+        weights: &mut dyn WeightSource,
+        sink: &mut dyn TrajectorySink,
+    ) -> Result<()> {
+        self.sync(weights)?;
+        self.collect_into(sink)
+    }
+
+    /// Collects one chunk with the current local policy and submits it.
+    pub fn collect_into(&mut self, sink: &mut dyn TrajectorySink) -> Result<()> {
+        let t = self
+            .collector
+            .collect(&self.actor, self.steps, self.version, &self.id)?;
+        sink.submit(t)
+    }
+
+    /// Applies new weights if there are any. Bad weights are refused and the old ones kept.
+    pub fn sync(&mut self, weights: &mut dyn WeightSource) -> Result<()> {
+        if let Some((v, bytes)) = weights.latest()? {
+            import(&self.varmap, "actor.", &bytes)?;
+            self.version = v;
+        }
+        Ok(())
+    }
+
+    /// Finished episodes since the last call.
+    pub fn drain_episodes(&mut self) -> Vec<EpisodeStats> {
+        self.collector.drain_episodes()
+    }
+
+    /// The local policy.
+    pub fn actor(&self) -> &Actor {
+        &self.actor
+    }
+}
+
+/// In-process link between a worker and the learner.
+#[derive(Default)]
+pub struct LocalLink {
+    queue: VecDeque<Trajectory>,
+    weights: Option<(u64, Vec<u8>)>,
+}
+
+impl LocalLink {
+    /// Publishes weights for the worker.
+    pub fn publish(&mut self, version: u64, bytes: Vec<u8>) {
+        self.weights = Some((version, bytes));
+    }
+
+    /// Takes every queued chunk.
+    pub fn take(&mut self) -> Vec<Trajectory> {
+        self.queue.drain(..).collect()
+    }
+}
+
+impl TrajectorySink for LocalLink {
+    fn submit(&mut self, traj: Trajectory) -> Result<()> {
+        self.queue.push_back(traj);
+        Ok(())
+    }
+}
+
+impl WeightSource for LocalLink {
+    fn latest(&mut self) -> Result<Option<(u64, Vec<u8>)>> {
+        Ok(self.weights.take())
+    }
+}
+
+/// Options of a training run that are not hyperparameters.
+#[derive(Clone, Debug, Default)]
+pub struct RunOptions {
+    /// Run folder (records and checkpoints); none keeps nothing on disk.
+    pub run_dir: Option<PathBuf>,
+    /// Continue from the latest checkpoint in `run_dir`.
+    pub resume: bool,
+    /// Stop after this many updates in this process (tests, benchmarks).
+    pub max_updates: Option<u64>,
+    /// No progress output.
+    pub quiet: bool,
+}
+
+/// Sliding window of recent training episodes.
+#[derive(Default)]
+pub struct EpisodeWindow {
+    eps: VecDeque<EpisodeStats>,
+    cap: usize,
+    /// Episodes seen in total.
+    pub total: u64,
+}
+
+impl EpisodeWindow {
+    /// A window of `cap` episodes.
+    pub fn new(cap: usize) -> Self {
+        Self {
+            eps: VecDeque::new(),
+            cap: cap.max(1),
+            total: 0,
+        }
+    }
+
+    /// Adds finished episodes.
+    pub fn extend(&mut self, eps: impl IntoIterator<Item = EpisodeStats>) {
+        for e in eps {
+            self.total += 1;
+            self.eps.push_back(e);
+            if self.eps.len() > self.cap {
+                self.eps.pop_front();
+            }
+        }
+    }
+
+    /// (mean return, success rate, boxes delivered, mean length, components).
+    pub fn summary(
+        &self,
+    ) -> (
+        f32,
+        f32,
+        f32,
+        f32,
+        [f32; boxpush_sim::scenario::NUM_COMPONENTS],
+    ) {
+        let v: Vec<EpisodeStats> = self.eps.iter().copied().collect();
+        boxpush_sim::rollout::summarize(&v)
+    }
+
+    /// Number of episodes in the window.
+    pub fn len(&self) -> usize {
+        self.eps.len()
+    }
+
+    /// Whether the window is empty.
+    pub fn is_empty(&self) -> bool {
+        self.eps.is_empty()
+    }
+}
+
+/// What a finished run reports.
+#[derive(Clone, Debug, Serialize)]
+pub struct TrainSummary {
+    /// Updates applied (total, including resumed ones).
+    pub updates: u64,
+    /// Env steps consumed.
+    pub env_steps: u64,
+    /// Success rate over the last `stats_window` training episodes.
+    pub success_rate: f32,
+    /// Mean return over the window.
+    pub mean_return: f32,
+    /// Boxes delivered over the window.
+    pub boxes_delivered_frac: f32,
+    /// Wall time of this process's training loop.
+    pub wall_s: f64,
+    /// Env steps per second of this process.
+    pub sps: f64,
+    /// Last checkpoint written.
+    pub checkpoint: Option<PathBuf>,
+    /// Updates refused for non-finite values.
+    pub refused_updates: u64,
+}
+
+/// One metrics.jsonl row.
+pub fn metrics_row(
+    learner: &Learner,
+    window: &EpisodeWindow,
+    stats: &crate::ppo::UpdateStats,
+    sps: f64,
+) -> serde_json::Value {
+    let (ret, success, boxes, len, comps) = window.summary();
+    json!({
+        "update": learner.updates,
+        "global_step": learner.env_steps,
+        "episodes": window.total,
+        "policy_version": learner.version,
+        "charts/SPS": sps,
+        "charts/episodic_return": ret,
+        "charts/success_rate": success,
+        "charts/boxes_delivered": boxes,
+        "charts/episodic_length": len,
+        "charts/learning_rate": stats.learning_rate,
+        "reward/dist": comps[0],
+        "reward/coop": comps[1],
+        "reward/goal": comps[2],
+        "reward/explore": comps[3],
+        "reward/approach": comps[4],
+        "reward/time": comps[5],
+        "losses/policy_loss": stats.policy_loss,
+        "losses/value_loss": stats.value_loss,
+        "losses/entropy": stats.entropy,
+        "losses/approx_kl": stats.approx_kl,
+        "losses/old_approx_kl": stats.old_approx_kl,
+        "losses/clipfrac": stats.clipfrac,
+        "losses/explained_variance": stats.explained_variance,
+        "losses/kl_ref": stats.kl_ref,
+        "losses/grad_norm": stats.grad_norm,
+        "refused": stats.refused,
+    })
+}
+
+/// A progress display: a bar on a terminal, plain lines otherwise.
+pub struct Progress {
+    bar: Option<ProgressBar>,
+    quiet: bool,
+    last_line: Instant,
+}
+
+impl Progress {
+    /// For a run of `total` env steps.
+    pub fn new(total: u64, quiet: bool) -> Self {
+        let bar = (!quiet && std::io::stderr().is_terminal()).then(|| {
+            let b = ProgressBar::new(total);
+            b.set_style(
+                ProgressStyle::with_template(
+                    "{elapsed_precise} [{bar:30}] {human_pos}/{human_len} steps {msg}",
+                )
+                .unwrap_or_else(|_| ProgressStyle::default_bar()),
+            );
+            b
+        });
+        Self {
+            bar,
+            quiet,
+            last_line: Instant::now(),
+        }
+    }
+
+    /// Reports progress.
+    pub fn update(&mut self, steps: u64, sps: f64, ret: f32, success: f32, update: u64) {
+        let msg = format!("SPS {sps:.0} return {ret:.2} success {success:.2}");
+        if let Some(b) = &self.bar {
+            b.set_position(steps);
+            b.set_message(msg);
+        } else if !self.quiet && self.last_line.elapsed().as_secs_f32() >= 5.0 {
+            self.last_line = Instant::now();
+            eprintln!("update {update} steps {steps} {msg}");
+        }
+    }
+
+    /// Ends the display.
+    pub fn finish(&self) {
+        if let Some(b) = &self.bar {
+            b.finish();
+        }
+    }
+}
+
+/// Builds the scenario and network spec for a config.
+pub fn scenario_for(cfg: &TrainConfig) -> Result<(Arc<dyn Scenario>, NetSpec)> {
+    let scenario = boxpush_sim::scenarios::build(&cfg.scenario, cfg.env.clone())
+        .map_err(|e| LearnerError::config(e.to_string()))?;
+    let spec = NetSpec::from_env(scenario.spec())?;
+    Ok((scenario, spec))
+}
+
+/// Makes a learner, resuming from the run folder's latest checkpoint when asked.
+pub fn make_learner(cfg: &TrainConfig, opts: &RunOptions) -> Result<(Learner, u64)> {
+    let (_, spec) = scenario_for(cfg)?;
+    if opts.resume {
+        if let Some(dir) = &opts.run_dir {
+            if let Ok(path) = checkpoint::resolve(dir) {
+                let (learner, meta) = checkpoint::restore(&path, spec)?;
+                tracing::info!(path = %path.display(), updates = meta.updates, "resumed");
+                return Ok((learner, meta.episodes));
+            }
+        }
+    }
+    Ok((Learner::new(cfg.clone(), spec)?, 0))
+}
+
+/// Trains in one process: one worker and the learner over a [`LocalLink`].
+pub fn train_inline(cfg: TrainConfig, opts: &RunOptions) -> Result<TrainSummary> {
+    let (scenario, _) = scenario_for(&cfg)?;
+    let (mut learner, episodes) = make_learner(&cfg, opts)?;
+    let cfg = learner.cfg.clone();
+    let mut records = match &opts.run_dir {
+        Some(d) => Some(RunDir::open(d, &cfg)?),
+        None => None,
+    };
+    let mut worker = Worker::new(&cfg, scenario, learner.updates, "inline")?;
+    let mut link = LocalLink::default();
+    link.publish(learner.version, learner.actor_weights()?);
+    let mut window = EpisodeWindow::new(cfg.stats_window);
+    window.total = episodes;
+    let mut progress = Progress::new(cfg.total_timesteps, opts.quiet);
+    let start = Instant::now();
+    let start_steps = learner.env_steps;
+    let mut last_ckpt = None;
+    let mut refused = 0u64;
+    let mut done_here = 0u64;
+    while learner.env_steps < cfg.total_timesteps && opts.max_updates.is_none_or(|m| done_here < m)
+    {
+        let t0 = Instant::now();
+        worker.sync(&mut link)?;
+        worker.collect_into(&mut link)?;
+        let rollout_ms = t0.elapsed().as_secs_f64() * 1e3;
+        window.extend(worker.drain_episodes());
+        let batch: Vec<Trajectory> = link
+            .take()
+            .into_iter()
+            .filter(|t| match learner.check(t) {
+                Ok(()) => true,
+                Err(reason) => {
+                    tracing::warn!(%reason, "chunk rejected");
+                    false
+                }
+            })
+            .collect();
+        let t1 = Instant::now();
+        let (stats, times) = learner.update(&batch)?;
+        let update_ms = t1.elapsed().as_secs_f64() * 1e3;
+        if stats.refused.is_some() {
+            refused += 1;
+        }
+        done_here += 1;
+        link.publish(learner.version, learner.actor_weights()?);
+        let sps =
+            (learner.env_steps - start_steps) as f64 / start.elapsed().as_secs_f64().max(1e-9);
+        let (ret, success, ..) = window.summary();
+        progress.update(learner.env_steps, sps, ret, success, learner.updates);
+        if let Some(r) = records.as_mut() {
+            r.metrics(&metrics_row(&learner, &window, &stats, sps))?;
+            r.timings(&json!({
+                "update": learner.updates,
+                "rollout": rollout_ms,
+                "update_total": update_ms,
+                "advantages": times.advantages,
+                "forward": times.forward,
+                "backward": times.backward,
+                "optimizer_step": times.optimizer_step,
+                "ref_forward": times.ref_forward,
+            }))?;
+            if cfg.checkpoint_interval > 0
+                && learner.updates.is_multiple_of(cfg.checkpoint_interval)
+            {
+                match checkpoint::save(&r.checkpoints(), &learner, window.total) {
+                    Ok(p) => last_ckpt = Some(p),
+                    // A full disk must not kill the run: keep training, say so.
+                    Err(e) => tracing::error!(error = %e, "checkpoint failed; training continues"),
+                }
+            }
+        }
+    }
+    progress.finish();
+    if let Some(r) = records.as_ref() {
+        last_ckpt = Some(checkpoint::save(&r.checkpoints(), &learner, window.total)?);
+    }
+    let (mean_return, success_rate, boxes_delivered_frac, ..) = window.summary();
+    let wall_s = start.elapsed().as_secs_f64();
+    Ok(TrainSummary {
+        updates: learner.updates,
+        env_steps: learner.env_steps,
+        success_rate,
+        mean_return,
+        boxes_delivered_frac,
+        wall_s,
+        sps: (learner.env_steps - start_steps) as f64 / wall_s.max(1e-9),
+        checkpoint: last_ckpt,
+        refused_updates: refused,
+    })
+}

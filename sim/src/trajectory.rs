@@ -1,0 +1,139 @@
+//! `Trajectory`: the one rollout record used by the actor, the wire and the learner buffer.
+//!
+//! Time-major struct of arrays for T steps of E envs with N agents. Critic values are not here:
+//! actors run only the policy, and the learner evaluates its critic on the whole batch at once.
+
+use serde::{Deserialize, Serialize};
+
+/// A bootstrap observation for a step whose episode was truncated (the real next state before
+/// auto-reset, which GAE bootstraps from at truncation but not at termination).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Bootstrap {
+    /// Step index in the chunk.
+    pub t: u32,
+    /// Env index in the chunk.
+    pub env: u32,
+    /// Observations of every agent, `[N, obs_dim]`.
+    pub obs: Vec<f32>,
+    /// Global state, `[state_dim]`.
+    pub state: Vec<f32>,
+}
+
+/// T steps of E envs.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Trajectory {
+    /// Steps.
+    pub steps: usize,
+    /// Envs.
+    pub envs: usize,
+    /// Agents per env.
+    pub agents: usize,
+    /// Per-agent observation length.
+    pub obs_dim: usize,
+    /// Global state length.
+    pub state_dim: usize,
+    /// Per-agent action length.
+    pub action_dim: usize,
+    /// `[T, E, N, obs_dim]`: the observation each action was taken from.
+    pub obs: Vec<f32>,
+    /// `[T, E, state_dim]`.
+    pub state: Vec<f32>,
+    /// `[T, E, N, action_dim]`: the unclipped sampled actions (log-probs refer to these).
+    pub actions: Vec<f32>,
+    /// `[T, E, N]`: behaviour-policy log-probabilities, so PPO's ratio stays exact off-actor.
+    pub logp: Vec<f32>,
+    /// `[T, E]`: team reward.
+    pub rewards: Vec<f32>,
+    /// `[T, E]`: the episode ended because the task was done.
+    pub terminated: Vec<bool>,
+    /// `[T, E]`: the episode ended at the step limit.
+    pub truncated: Vec<bool>,
+    /// `[T, E]`: false where the env was waiting for its group (the step carries no data).
+    pub valid: Vec<bool>,
+    /// Next-state observations of truncated steps.
+    pub bootstrap: Vec<Bootstrap>,
+    /// `[E, N, obs_dim]`: observations after the last step (to bootstrap the chunk's end).
+    pub last_obs: Vec<f32>,
+    /// `[E, state_dim]`.
+    pub last_state: Vec<f32>,
+    /// Envs per group (1 = no groups); group of env e is `e / group_size`.
+    pub group_size: usize,
+    /// Version of the policy that produced the actions.
+    pub policy_version: u64,
+    /// Producer.
+    pub actor_id: String,
+}
+
+impl Trajectory {
+    /// Checks internal consistency of every array length and that every float is finite.
+    /// Returns a reason string on failure (used to reject chunks from the wire).
+    pub fn validate(&self) -> Result<(), String> {
+        let (t, e, n) = (self.steps, self.envs, self.agents);
+        let checks = [
+            ("obs", self.obs.len(), t * e * n * self.obs_dim),
+            ("state", self.state.len(), t * e * self.state_dim),
+            ("actions", self.actions.len(), t * e * n * self.action_dim),
+            ("logp", self.logp.len(), t * e * n),
+            ("rewards", self.rewards.len(), t * e),
+            ("terminated", self.terminated.len(), t * e),
+            ("truncated", self.truncated.len(), t * e),
+            ("valid", self.valid.len(), t * e),
+            ("last_obs", self.last_obs.len(), e * n * self.obs_dim),
+            ("last_state", self.last_state.len(), e * self.state_dim),
+        ];
+        for (name, got, want) in checks {
+            if got != want {
+                return Err(format!("{name} has {got} values, expected {want}"));
+            }
+        }
+        if t == 0 || e == 0 || n == 0 {
+            return Err("empty trajectory".into());
+        }
+        if self.group_size == 0 || e % self.group_size != 0 {
+            return Err(format!(
+                "envs {e} is not a multiple of group_size {}",
+                self.group_size
+            ));
+        }
+        let floats: [(&str, &[f32]); 7] = [
+            ("obs", &self.obs),
+            ("state", &self.state),
+            ("actions", &self.actions),
+            ("logp", &self.logp),
+            ("rewards", &self.rewards),
+            ("last_obs", &self.last_obs),
+            ("last_state", &self.last_state),
+        ];
+        for (name, v) in floats {
+            if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+                return Err(format!("{name}[{i}] is not finite ({})", v[i]));
+            }
+        }
+        for b in &self.bootstrap {
+            if b.t as usize >= t || b.env as usize >= e {
+                return Err(format!(
+                    "bootstrap at t={} env={} is out of range",
+                    b.t, b.env
+                ));
+            }
+            if b.obs.len() != n * self.obs_dim || b.state.len() != self.state_dim {
+                return Err("bootstrap has the wrong shape".into());
+            }
+            if b.obs.iter().chain(&b.state).any(|x| !x.is_finite()) {
+                return Err("bootstrap is not finite".into());
+            }
+            if !self.truncated[b.t as usize * e + b.env as usize] {
+                return Err(format!(
+                    "bootstrap at t={} env={} is not a truncated step",
+                    b.t, b.env
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// Number of valid env steps.
+    pub fn env_steps(&self) -> usize {
+        self.valid.iter().filter(|v| **v).count()
+    }
+}
