@@ -36,7 +36,20 @@ enum ConfigCmd {
     Show(train_cmd::ConfigArgs),
 }
 
+/// candle sizes its matmul thread pool from `RAYON_NUM_THREADS`, and without it re-reads
+/// /proc/cpuinfo on every matmul (≈5 % of a training step in a profile). One thread is also the
+/// faster setting for this project's small networks on 2 cores, and leaves the other core to
+/// the simulator or a second process.
+#[allow(unsafe_code)]
+fn default_threads() {
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        // SAFETY: called first thing in main, before any other thread exists.
+        unsafe { std::env::set_var("RAYON_NUM_THREADS", "1") };
+    }
+}
+
 fn main() {
+    default_threads();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()

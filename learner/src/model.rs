@@ -210,7 +210,7 @@ impl Trunk {
         match &self.graph {
             None => Ok(y),
             Some((graph, head)) => {
-                let h = y.tanh()?;
+                let h = crate::nets::activation::tanh(&y)?;
                 let m = graph.forward(&h, pos, vel, self.comm_radius)?;
                 let z = Tensor::cat(&[&h, &m], D::Minus1)?;
                 let out = head.forward(&to_groups(&z, self.groups)?)?;

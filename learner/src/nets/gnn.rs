@@ -186,7 +186,9 @@ impl GraphLayer {
         };
         let agg = m.broadcast_mul(&mask)?.sum(2)?; // [B, N, msg]
         let upd_in = Tensor::cat(&[h, &agg], 2)?;
-        Ok(self.grouped(&upd_in, |x| self.upd.forward(x))?.tanh()?)
+        Ok(super::activation::tanh(
+            &self.grouped(&upd_in, |x| self.upd.forward(x))?,
+        )?)
     }
 }
 

@@ -68,10 +68,16 @@ impl GroupedLinear {
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let GroupedLinearConfig { groups, in_dim, .. } = self.cfg;
         match x.dims() {
-            &[g, _, i] if g == groups && i == in_dim => Ok(x
-                .contiguous()?
-                .matmul(&self.weight)?
-                .broadcast_add(&self.bias)?),
+            &[g, m, i] if g == groups && i == in_dim => {
+                // The bias rides in the matmul as an extra input row fed by a column of ones:
+                // `[x | 1] · [W ; b]`. Adding it with `broadcast_add` instead makes its
+                // gradient a sum over the batch axis, which candle 0.11 computes with a
+                // per-element div/mod loop; that was a quarter of a whole PPO update.
+                let ones = Tensor::ones((g, m, 1), x.dtype(), x.device())?;
+                let xe = Tensor::cat(&[&x.contiguous()?, &ones], 2)?;
+                let we = Tensor::cat(&[&self.weight, &self.bias], 1)?;
+                Ok(xe.matmul(&we)?)
+            }
             &[_, i] if groups == 1 && i == in_dim => {
                 Ok(self.forward(&x.unsqueeze(0)?)?.squeeze(0)?)
             }

@@ -92,7 +92,7 @@ impl Mlp {
         for (i, l) in self.layers.iter().enumerate() {
             h = l.forward(&h)?;
             if i + 1 < self.layers.len() {
-                h = h.tanh()?;
+                h = super::activation::tanh(&h)?;
             }
         }
         Ok(h)
@@ -171,7 +171,8 @@ mod tests {
             .unwrap()
             .to_scalar::<f32>()
             .unwrap();
-        assert_eq!(d, 0.0);
+        // The MLP uses the rational fast tanh (a few ulp from libm's).
+        assert!(d < 1e-6, "{d}");
 
         let single = Mlp::new(vb.pp("critic"), &MlpConfig::new(1, 6, vec![], 1)).unwrap();
         assert_eq!(single.layers().len(), 1);

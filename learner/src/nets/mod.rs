@@ -9,11 +9,13 @@
 //! - [`linear`]: [`GroupedLinear`], orthogonal init (cleanrl's `layer_init`).
 //! - [`mlp`]: [`Mlp`], tanh hidden activations.
 //! - [`gnn`]: [`GraphLayer`], the GPPO/HetGPPO message-passing layer.
+//! - [`activation`]: a fast differentiable `tanh` (glibc's `tanhf` dominated training time).
 //!
 //! Parameter initialisation is seeded from `(seed, full parameter name)`, so a model's initial
 //! weights do not depend on the order its layers are built in, and names are stable for
 //! safetensors save/load.
 
+pub mod activation;
 pub mod gnn;
 pub mod linear;
 pub mod mlp;
