@@ -34,8 +34,8 @@ pub struct CheckpointMeta {
     pub obs_dim: usize,
     /// Global state length.
     pub state_dim: usize,
-    /// Value-normalisation statistics.
-    pub value_rms: Option<Vec<f32>>,
+    /// Value-normalisation statistics (f64, exact through JSON).
+    pub value_rms: Option<RunningMeanStd>,
     /// Commit of the code that wrote it.
     pub git_commit: String,
 }
@@ -67,7 +67,7 @@ pub fn save(dir: &Path, learner: &Learner, episodes: u64) -> Result<PathBuf> {
         agents: learner.spec.agents,
         obs_dim: learner.spec.obs_dim,
         state_dim: learner.spec.state_dim,
-        value_rms: learner.value_rms.as_ref().map(RunningMeanStd::to_vec),
+        value_rms: learner.value_rms.clone(),
         git_commit: crate::records::git_commit(),
     };
     let js = dir.join(format!("{stem}.json"));
@@ -161,8 +161,8 @@ pub fn restore(path: &Path, spec: NetSpec) -> Result<(Learner, CheckpointMeta)> 
     learner.updates = meta.updates;
     learner.version = meta.version;
     learner.env_steps = meta.env_steps;
-    if let (Some(rms), Some(v)) = (learner.value_rms.as_mut(), meta.value_rms.as_ref()) {
-        *rms = RunningMeanStd::from_vec(v)?;
+    if let (Some(rms), Some(saved)) = (learner.value_rms.as_mut(), meta.value_rms.as_ref()) {
+        *rms = saved.clone();
     }
     learner.refresh_reference()?;
     Ok((learner, meta))

@@ -215,7 +215,7 @@ impl TrainConfig {
                 "num_envs, num_steps, num_minibatches and update_epochs must be at least 1".into(),
             );
         }
-        if self.group_size == 0 || self.num_envs % self.group_size != 0 {
+        if self.group_size == 0 || !self.num_envs.is_multiple_of(self.group_size) {
             return bad(format!(
                 "num_envs ({}) must be a multiple of group_size ({})",
                 self.num_envs, self.group_size

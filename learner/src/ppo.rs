@@ -96,7 +96,6 @@ pub struct Learner {
     pub env_steps: u64,
     /// Consecutive refused updates.
     pub bad_updates: u32,
-    rng: ChaCha8Rng,
 }
 
 impl Learner {
@@ -114,7 +113,6 @@ impl Learner {
         )?;
         let value_rms = (cfg.value_norm && arch.parts.critic != CriticKind::None)
             .then(|| RunningMeanStd::new(1));
-        let rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x1ea4_0000);
         let mut l = Self {
             cfg,
             spec,
@@ -128,7 +126,6 @@ impl Learner {
             version: 0,
             env_steps: 0,
             bad_updates: 0,
-            rng,
         };
         l.refresh_reference()?;
         Ok(l)
@@ -435,10 +432,14 @@ impl Learner {
         }
         let mb_size = d.idx.len().div_ceil(cfg.num_minibatches).max(1);
         let mut order = d.idx.clone();
+        // The shuffle stream is a function of (seed, update), so a resumed run shuffles exactly
+        // as the original would have, with no RNG state to checkpoint.
+        let mut rng =
+            ChaCha8Rng::seed_from_u64(crate::nets::derive_seed(cfg.seed ^ 0x1ea4, self.updates));
         let mut count = 0f32;
         let dev = Device::Cpu;
         'epochs: for epoch in 0..cfg.update_epochs {
-            order.shuffle(&mut self.rng);
+            order.shuffle(&mut rng);
             stats.epochs = epoch + 1;
             for mb in order.chunks(mb_size) {
                 let m = mb.len();

@@ -328,14 +328,12 @@ pub fn scenario_for(cfg: &TrainConfig) -> Result<(Arc<dyn Scenario>, NetSpec)> {
 /// Makes a learner, resuming from the run folder's latest checkpoint when asked.
 pub fn make_learner(cfg: &TrainConfig, opts: &RunOptions) -> Result<(Learner, u64)> {
     let (_, spec) = scenario_for(cfg)?;
-    if opts.resume {
-        if let Some(dir) = &opts.run_dir {
-            if let Ok(path) = checkpoint::resolve(dir) {
-                let (learner, meta) = checkpoint::restore(&path, spec)?;
-                tracing::info!(path = %path.display(), updates = meta.updates, "resumed");
-                return Ok((learner, meta.episodes));
-            }
-        }
+    if let (true, Some(dir)) = (opts.resume, &opts.run_dir)
+        && let Ok(path) = checkpoint::resolve(dir)
+    {
+        let (learner, meta) = checkpoint::restore(&path, spec)?;
+        tracing::info!(path = %path.display(), updates = meta.updates, "resumed");
+        return Ok((learner, meta.episodes));
     }
     Ok((Learner::new(cfg.clone(), spec)?, 0))
 }

@@ -95,9 +95,9 @@ impl Default for RewardConfig {
     fn default() -> Self {
         Self {
             dist: 10.0,
-            coop: 0.05,
+            coop: 0.01,
             goal: 5.0,
-            explore: 0.02,
+            explore: 0.005,
             approach: 1.0,
             time: 0.01,
         }
@@ -183,7 +183,7 @@ impl Default for ScenarioConfig {
             goals: Vec::new(),
             max_steps: 400,
             dt: 0.1,
-            substeps: 2,
+            substeps: 1,
             gravity: 9.81,
             obs_boxes: 3,
             obs_robots: 3,
