@@ -1,5 +1,6 @@
 //! The `boxpush` command line: thin parsing over the workspace crates.
 
+mod dist_cmd;
 mod sim_cmd;
 mod train_cmd;
 
@@ -28,6 +29,14 @@ enum Cmd {
     /// Config tools.
     #[command(subcommand)]
     Config(ConfigCmd),
+    /// Run the learner process (gRPC Learner + Policy services).
+    Learner(dist_cmd::LearnerArgs),
+    /// Run a rollout actor process.
+    Actor(dist_cmd::ActorArgs),
+    /// Serve a checkpoint's policy over gRPC.
+    Serve(dist_cmd::ServeArgs),
+    /// Query a policy server once.
+    Act(dist_cmd::ActArgs),
 }
 
 #[derive(Subcommand)]
@@ -64,6 +73,10 @@ fn main() {
         Cmd::Train(a) => train_cmd::train(a),
         Cmd::Eval(a) => train_cmd::eval(a),
         Cmd::Config(ConfigCmd::Show(c)) => train_cmd::config_show(c),
+        Cmd::Learner(a) => dist_cmd::learner(a),
+        Cmd::Actor(a) => dist_cmd::actor(a),
+        Cmd::Serve(a) => dist_cmd::serve(a),
+        Cmd::Act(a) => dist_cmd::act(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

@@ -59,6 +59,12 @@ pub struct TrainArgs {
     /// Train in this process (the rollout worker and the learner share one loop).
     #[arg(long)]
     pub inline: bool,
+    /// Actor processes for the local cluster (without --inline).
+    #[arg(long, default_value_t = 2)]
+    pub actors: usize,
+    /// Learner address for the local cluster (default: a free loopback port).
+    #[arg(long)]
+    pub listen: Option<std::net::SocketAddr>,
     /// Run folder for config.json, metrics.jsonl, timings.jsonl and checkpoints/.
     #[arg(long)]
     pub run_dir: Option<PathBuf>,
@@ -75,11 +81,6 @@ pub struct TrainArgs {
 
 /// Runs `boxpush train`.
 pub fn train(a: TrainArgs) -> Result<()> {
-    if !a.inline {
-        bail!(
-            "distributed training (learner + actor processes over gRPC) is not built yet; run with --inline"
-        );
-    }
     let cfg = a.cfg.resolve()?;
     if a.resume && a.run_dir.is_none() {
         bail!("--resume needs --run-dir");
@@ -96,6 +97,11 @@ pub fn train(a: TrainArgs) -> Result<()> {
     });
     if let Some(d) = &run_dir {
         eprintln!("run folder: {}", d.display());
+    }
+    if !a.inline {
+        return crate::dist_cmd::train_cluster(
+            &a.cfg, a.actors, a.listen, run_dir, a.resume, a.quiet,
+        );
     }
     let summary = train_inline(
         cfg,

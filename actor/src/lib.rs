@@ -1,1 +1,48 @@
-//! boxpush-actor: placeholder crate, filled by later issues.
+//! boxpush-actor: the rollout actor process.
+//!
+//! - [`client`]: connecting to the learner (TLS, bearer token) and capped exponential backoff.
+//! - [`worker`]: the actor loop: register, watch weights, collect chunks with the shared
+//!   rollout code, stream them with bounded buffering, reconnect on failure, flush on SIGTERM.
+
+pub mod client;
+pub mod worker;
+
+/// Errors of the actor process.
+#[derive(Debug, thiserror::Error)]
+pub enum ActorError {
+    /// The learner refused us for good (e.g. protocol mismatch): retrying cannot help.
+    #[error("learner refused the actor: {msg}")]
+    Fatal { msg: String },
+    /// Anything that a reconnect may fix.
+    #[error("{msg}")]
+    Transient { msg: String },
+}
+
+impl From<tonic::Status> for ActorError {
+    fn from(s: tonic::Status) -> Self {
+        match s.code() {
+            tonic::Code::FailedPrecondition
+            | tonic::Code::Unauthenticated
+            | tonic::Code::PermissionDenied => Self::Fatal {
+                msg: format!("{:?}: {}", s.code(), s.message()),
+            },
+            _ => Self::Transient {
+                msg: format!("{:?}: {}", s.code(), s.message()),
+            },
+        }
+    }
+}
+
+impl From<tonic::transport::Error> for ActorError {
+    fn from(e: tonic::transport::Error) -> Self {
+        Self::Transient {
+            msg: format!("transport: {e}"),
+        }
+    }
+}
+
+impl From<boxpush_learner::LearnerError> for ActorError {
+    fn from(e: boxpush_learner::LearnerError) -> Self {
+        Self::Fatal { msg: e.to_string() }
+    }
+}

@@ -24,6 +24,7 @@
 //! - [`records`]: run folders (config.json, metrics.jsonl, timings.jsonl).
 //! - [`train`]: the training driver over a trajectory sink and a weight source.
 //! - [`eval`]: evaluation of a checkpoint.
+//! - [`service`]: the learner process's gRPC services (Learner, Policy, health, reflection).
 
 pub mod advantage;
 pub mod algo;
@@ -39,6 +40,7 @@ pub mod optim;
 pub mod ppo;
 pub mod records;
 pub mod rollout;
+pub mod service;
 pub mod special;
 pub mod train;
 

@@ -157,31 +157,7 @@ impl Learner {
     /// Checks a chunk against the scenario this learner trains on. Returns the reason if it
     /// must be rejected; accepted chunks are safe to feed to [`Learner::update`].
     pub fn check(&self, t: &Trajectory) -> std::result::Result<(), String> {
-        let s = &self.spec;
-        if t.agents != s.agents
-            || t.obs_dim != s.obs_dim
-            || t.state_dim != s.state_dim
-            || t.action_dim != s.action_dim
-        {
-            return Err(format!(
-                "shape mismatch: chunk has agents={} obs_dim={} state_dim={} action_dim={}, scenario expects {} {} {} {}",
-                t.agents,
-                t.obs_dim,
-                t.state_dim,
-                t.action_dim,
-                s.agents,
-                s.obs_dim,
-                s.state_dim,
-                s.action_dim
-            ));
-        }
-        if self.arch.parts.grouped && t.group_size != self.cfg.group_size {
-            return Err(format!(
-                "group_size {} but the learner uses {}",
-                t.group_size, self.cfg.group_size
-            ));
-        }
-        t.validate()
+        check_chunk(&self.spec, &self.cfg, t)
     }
 
     /// One update on `batch` (chunks already checked). On a non-finite loss or gradient the
@@ -535,6 +511,39 @@ impl Learner {
         }
         Ok(stats)
     }
+}
+
+/// Checks a chunk's shapes against the network spec, its grouping against the config, and its
+/// internal consistency and finiteness ([`Trajectory::validate`]).
+pub fn check_chunk(
+    s: &NetSpec,
+    cfg: &TrainConfig,
+    t: &Trajectory,
+) -> std::result::Result<(), String> {
+    if t.agents != s.agents
+        || t.obs_dim != s.obs_dim
+        || t.state_dim != s.state_dim
+        || t.action_dim != s.action_dim
+    {
+        return Err(format!(
+            "shape mismatch: chunk has agents={} obs_dim={} state_dim={} action_dim={}, scenario expects {} {} {} {}",
+            t.agents,
+            t.obs_dim,
+            t.state_dim,
+            t.action_dim,
+            s.agents,
+            s.obs_dim,
+            s.state_dim,
+            s.action_dim
+        ));
+    }
+    if cfg.algo.parts().grouped && t.group_size != cfg.group_size {
+        return Err(format!(
+            "group_size {} but the learner uses {}",
+            t.group_size, cfg.group_size
+        ));
+    }
+    t.validate()
 }
 
 /// A batch ready for minibatching: rows are env steps, columns robots.

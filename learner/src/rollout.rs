@@ -2,12 +2,13 @@
 //! [`Trajectory`] chunks. Inline training and actor processes use exactly this code.
 
 use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use boxpush_sim::trajectory::Bootstrap;
-use boxpush_sim::{EpisodeStats, Scenario, Trajectory, VecEnv, VecEnvConfig};
+use boxpush_sim::{Scenario, Trajectory, VecEnv, VecEnvConfig};
 
 use crate::error::{LearnerError, Result};
 use crate::model::Actor;
@@ -17,8 +18,7 @@ pub struct Collector {
     env: VecEnv,
     rng: ChaCha8Rng,
     grouped: bool,
-    /// Episodes finished since the last [`Collector::drain_episodes`].
-    episodes: Vec<EpisodeStats>,
+    stop: Option<Arc<AtomicBool>>,
 }
 
 impl Collector {
@@ -45,18 +45,19 @@ impl Collector {
             env,
             rng: ChaCha8Rng::seed_from_u64(seed ^ 0xac70_0000),
             grouped: group_size > 1,
-            episodes: Vec::new(),
+            stop: None,
         })
+    }
+
+    /// When `flag` is set, [`Collector::collect`] returns early with the steps taken so far
+    /// (an actor flushing its partial data on SIGTERM).
+    pub fn set_stop_flag(&mut self, flag: Arc<AtomicBool>) {
+        self.stop = Some(flag);
     }
 
     /// The envs.
     pub fn env(&self) -> &VecEnv {
         &self.env
-    }
-
-    /// Episodes finished since the last call.
-    pub fn drain_episodes(&mut self) -> Vec<EpisodeStats> {
-        std::mem::take(&mut self.episodes)
     }
 
     /// Collects `steps` steps with `actor`. In grouped mode a group is held once its episode
@@ -98,11 +99,20 @@ impl Collector {
             group_size: self.env.config().group_size,
             policy_version: version,
             actor_id: actor_id.to_string(),
+            episodes: Vec::new(),
         };
         for i in 0..e {
             self.env.set_held(i, false);
         }
         for step in 0..steps {
+            if self
+                .stop
+                .as_ref()
+                .is_some_and(|s| s.load(Ordering::Relaxed))
+            {
+                t.steps = step;
+                break;
+            }
             t.obs.extend_from_slice(&self.env.obs);
             t.state.extend_from_slice(&self.env.state);
             let (actions, logp) = actor.act(&self.env.obs, &mut self.rng, false)?;
@@ -138,7 +148,7 @@ impl Collector {
                         }
                     }
                 }
-                self.episodes.push(ep);
+                t.episodes.push(ep);
             }
         }
         t.last_obs = self.env.obs.clone();

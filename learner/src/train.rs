@@ -98,9 +98,9 @@ impl Worker {
         Ok(())
     }
 
-    /// Finished episodes since the last call.
-    pub fn drain_episodes(&mut self) -> Vec<EpisodeStats> {
-        self.collector.drain_episodes()
+    /// See [`Collector::set_stop_flag`].
+    pub fn set_stop_flag(&mut self, flag: Arc<std::sync::atomic::AtomicBool>) {
+        self.collector.set_stop_flag(flag);
     }
 
     /// The local policy.
@@ -338,60 +338,93 @@ pub fn make_learner(cfg: &TrainConfig, opts: &RunOptions) -> Result<(Learner, u6
     Ok((Learner::new(cfg.clone(), spec)?, 0))
 }
 
-/// Trains in one process: one worker and the learner over a [`LocalLink`].
-pub fn train_inline(cfg: TrainConfig, opts: &RunOptions) -> Result<TrainSummary> {
-    let (scenario, _) = scenario_for(&cfg)?;
-    let (mut learner, episodes) = make_learner(&cfg, opts)?;
-    let cfg = learner.cfg.clone();
-    let mut records = match &opts.run_dir {
-        Some(d) => Some(RunDir::open(d, &cfg)?),
-        None => None,
-    };
-    let mut worker = Worker::new(&cfg, scenario, learner.updates, "inline")?;
-    let mut link = LocalLink::default();
-    link.publish(learner.version, learner.actor_weights()?);
-    let mut window = EpisodeWindow::new(cfg.stats_window);
-    window.total = episodes;
-    let mut progress = Progress::new(cfg.total_timesteps, opts.quiet);
-    let start = Instant::now();
-    let start_steps = learner.env_steps;
-    let mut last_ckpt = None;
-    let mut refused = 0u64;
-    let mut done_here = 0u64;
-    while learner.env_steps < cfg.total_timesteps && opts.max_updates.is_none_or(|m| done_here < m)
-    {
-        let t0 = Instant::now();
-        worker.sync(&mut link)?;
-        worker.collect_into(&mut link)?;
-        let rollout_ms = t0.elapsed().as_secs_f64() * 1e3;
-        window.extend(worker.drain_episodes());
-        let batch: Vec<Trajectory> = link
-            .take()
-            .into_iter()
-            .filter(|t| match learner.check(t) {
-                Ok(()) => true,
-                Err(reason) => {
-                    tracing::warn!(%reason, "chunk rejected");
-                    false
+/// The learner side of a run, shared by inline training and the learner process: checks
+/// chunks, updates, writes records and checkpoints.
+pub struct Trainer {
+    /// The learner.
+    pub learner: Learner,
+    /// Recent episodes.
+    pub window: EpisodeWindow,
+    records: Option<RunDir>,
+    start: Instant,
+    start_steps: u64,
+    /// Last checkpoint written.
+    pub last_checkpoint: Option<PathBuf>,
+    /// Updates refused for non-finite values.
+    pub refused: u64,
+    /// Chunks rejected by [`Learner::check`].
+    pub rejected_chunks: u64,
+    progress: Progress,
+}
+
+impl Trainer {
+    /// Builds (or resumes) the learner and opens the run folder.
+    pub fn new(cfg: &TrainConfig, opts: &RunOptions) -> Result<Self> {
+        let (learner, episodes) = make_learner(cfg, opts)?;
+        let records = match &opts.run_dir {
+            Some(d) => Some(RunDir::open(d, &learner.cfg)?),
+            None => None,
+        };
+        let mut window = EpisodeWindow::new(learner.cfg.stats_window);
+        window.total = episodes;
+        Ok(Self {
+            progress: Progress::new(learner.cfg.total_timesteps, opts.quiet),
+            start_steps: learner.env_steps,
+            learner,
+            window,
+            records,
+            start: Instant::now(),
+            last_checkpoint: None,
+            refused: 0,
+            rejected_chunks: 0,
+        })
+    }
+
+    /// Whether the step budget is used up.
+    pub fn done(&self) -> bool {
+        self.learner.env_steps >= self.learner.cfg.total_timesteps
+    }
+
+    /// Env steps per second since this process started training.
+    pub fn sps(&self) -> f64 {
+        (self.learner.env_steps - self.start_steps) as f64
+            / self.start.elapsed().as_secs_f64().max(1e-9)
+    }
+
+    /// One update on `batch`; `rollout_ms` is how long collecting it took (for timings.jsonl).
+    pub fn step(
+        &mut self,
+        batch: Vec<Trajectory>,
+        rollout_ms: f64,
+    ) -> Result<crate::ppo::UpdateStats> {
+        let mut ok = Vec::with_capacity(batch.len());
+        for t in batch {
+            match self.learner.check(&t) {
+                Ok(()) => {
+                    self.window.extend(t.episodes.iter().copied());
+                    ok.push(t);
                 }
-            })
-            .collect();
+                Err(reason) => {
+                    self.rejected_chunks += 1;
+                    tracing::warn!(%reason, actor = %t.actor_id, "chunk rejected");
+                }
+            }
+        }
         let t1 = Instant::now();
-        let (stats, times) = learner.update(&batch)?;
+        let (stats, times) = self.learner.update(&ok)?;
         let update_ms = t1.elapsed().as_secs_f64() * 1e3;
         if stats.refused.is_some() {
-            refused += 1;
+            self.refused += 1;
         }
-        done_here += 1;
-        link.publish(learner.version, learner.actor_weights()?);
-        let sps =
-            (learner.env_steps - start_steps) as f64 / start.elapsed().as_secs_f64().max(1e-9);
-        let (ret, success, ..) = window.summary();
-        progress.update(learner.env_steps, sps, ret, success, learner.updates);
-        if let Some(r) = records.as_mut() {
-            r.metrics(&metrics_row(&learner, &window, &stats, sps))?;
+        let sps = self.sps();
+        let (ret, success, ..) = self.window.summary();
+        let l = &self.learner;
+        self.progress
+            .update(l.env_steps, sps, ret, success, l.updates);
+        if let Some(r) = self.records.as_mut() {
+            r.metrics(&metrics_row(l, &self.window, &stats, sps))?;
             r.timings(&json!({
-                "update": learner.updates,
+                "update": l.updates,
                 "rollout": rollout_ms,
                 "update_total": update_ms,
                 "advantages": times.advantages,
@@ -400,32 +433,66 @@ pub fn train_inline(cfg: TrainConfig, opts: &RunOptions) -> Result<TrainSummary>
                 "optimizer_step": times.optimizer_step,
                 "ref_forward": times.ref_forward,
             }))?;
-            if cfg.checkpoint_interval > 0
-                && learner.updates.is_multiple_of(cfg.checkpoint_interval)
-            {
-                match checkpoint::save(&r.checkpoints(), &learner, window.total) {
-                    Ok(p) => last_ckpt = Some(p),
+            let every = l.cfg.checkpoint_interval;
+            if stats.refused.is_none() && every > 0 && l.updates.is_multiple_of(every) {
+                match checkpoint::save(&r.checkpoints(), l, self.window.total) {
+                    Ok(p) => self.last_checkpoint = Some(p),
                     // A full disk must not kill the run: keep training, say so.
                     Err(e) => tracing::error!(error = %e, "checkpoint failed; training continues"),
                 }
             }
         }
+        Ok(stats)
     }
-    progress.finish();
-    if let Some(r) = records.as_ref() {
-        last_ckpt = Some(checkpoint::save(&r.checkpoints(), &learner, window.total)?);
+
+    /// Writes a final checkpoint (if there is a run folder).
+    pub fn checkpoint(&mut self) -> Result<Option<PathBuf>> {
+        if let Some(r) = self.records.as_ref() {
+            self.last_checkpoint = Some(checkpoint::save(
+                &r.checkpoints(),
+                &self.learner,
+                self.window.total,
+            )?);
+        }
+        Ok(self.last_checkpoint.clone())
     }
-    let (mean_return, success_rate, boxes_delivered_frac, ..) = window.summary();
-    let wall_s = start.elapsed().as_secs_f64();
-    Ok(TrainSummary {
-        updates: learner.updates,
-        env_steps: learner.env_steps,
-        success_rate,
-        mean_return,
-        boxes_delivered_frac,
-        wall_s,
-        sps: (learner.env_steps - start_steps) as f64 / wall_s.max(1e-9),
-        checkpoint: last_ckpt,
-        refused_updates: refused,
-    })
+
+    /// Final checkpoint and summary.
+    pub fn finish(mut self) -> Result<TrainSummary> {
+        self.progress.finish();
+        let checkpoint = self.checkpoint()?;
+        let (mean_return, success_rate, boxes_delivered_frac, ..) = self.window.summary();
+        Ok(TrainSummary {
+            updates: self.learner.updates,
+            env_steps: self.learner.env_steps,
+            success_rate,
+            mean_return,
+            boxes_delivered_frac,
+            wall_s: self.start.elapsed().as_secs_f64(),
+            sps: self.sps(),
+            checkpoint,
+            refused_updates: self.refused,
+        })
+    }
+}
+
+/// Trains in one process: one worker and the learner over a [`LocalLink`].
+pub fn train_inline(cfg: TrainConfig, opts: &RunOptions) -> Result<TrainSummary> {
+    let mut trainer = Trainer::new(&cfg, opts)?;
+    let cfg = trainer.learner.cfg.clone();
+    let (scenario, _) = scenario_for(&cfg)?;
+    let mut worker = Worker::new(&cfg, scenario, trainer.learner.updates, "inline")?;
+    let mut link = LocalLink::default();
+    link.publish(trainer.learner.version, trainer.learner.actor_weights()?);
+    let mut done_here = 0u64;
+    while !trainer.done() && opts.max_updates.is_none_or(|m| done_here < m) {
+        let t0 = Instant::now();
+        worker.sync(&mut link)?;
+        worker.collect_into(&mut link)?;
+        let rollout_ms = t0.elapsed().as_secs_f64() * 1e3;
+        trainer.step(link.take(), rollout_ms)?;
+        done_here += 1;
+        link.publish(trainer.learner.version, trainer.learner.actor_weights()?);
+    }
+    trainer.finish()
 }

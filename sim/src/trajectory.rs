@@ -5,6 +5,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::vec_env::EpisodeStats;
+
 /// A bootstrap observation for a step whose episode was truncated (the real next state before
 /// auto-reset, which GAE bootstraps from at truncation but not at termination).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -62,6 +64,8 @@ pub struct Trajectory {
     pub policy_version: u64,
     /// Producer.
     pub actor_id: String,
+    /// Episodes that finished during this chunk (for the learner's success statistics).
+    pub episodes: Vec<EpisodeStats>,
 }
 
 impl Trajectory {

@@ -46,7 +46,7 @@ impl Default for VecEnvConfig {
 }
 
 /// Summary of one finished episode.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct EpisodeStats {
     /// Env index.
     pub env: usize,

@@ -1,0 +1,139 @@
+//! Connecting to the learner, and retrying when it is not there.
+
+use std::time::Duration;
+
+use rand::Rng;
+use tonic::Request;
+use tonic::metadata::MetadataValue;
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint};
+
+use boxpush_proto::MAX_MESSAGE_BYTES;
+use boxpush_proto::pb::learner_client::LearnerClient;
+use boxpush_proto::pb::policy_client::PolicyClient;
+
+use crate::ActorError;
+
+/// How to reach a boxpush server.
+#[derive(Clone, Debug, Default)]
+pub struct Connect {
+    /// `http://host:port` or `https://host:port`.
+    pub url: String,
+    /// Bearer token (`authorization: Bearer …`).
+    pub token: Option<String>,
+    /// PEM CA certificate for TLS.
+    pub tls_ca: Option<Vec<u8>>,
+}
+
+/// Adds the bearer token to every request.
+#[derive(Clone)]
+pub struct Bearer(Option<MetadataValue<tonic::metadata::Ascii>>);
+
+impl tonic::service::Interceptor for Bearer {
+    fn call(&mut self, mut req: Request<()>) -> Result<Request<()>, tonic::Status> {
+        if let Some(v) = &self.0 {
+            req.metadata_mut().insert("authorization", v.clone());
+        }
+        Ok(req)
+    }
+}
+
+/// A learner client with the token interceptor.
+pub type Learner = LearnerClient<InterceptedService<Channel, Bearer>>;
+/// A policy client with the token interceptor.
+pub type Policy = PolicyClient<InterceptedService<Channel, Bearer>>;
+
+impl Connect {
+    async fn channel(&self) -> Result<(Channel, Bearer), ActorError> {
+        let mut ep = Endpoint::from_shared(self.url.clone())
+            .map_err(|e| ActorError::Fatal {
+                msg: format!("bad URL `{}`: {e}", self.url),
+            })?
+            .connect_timeout(Duration::from_secs(5))
+            .tcp_nodelay(true)
+            .http2_keep_alive_interval(Duration::from_secs(10))
+            .keep_alive_timeout(Duration::from_secs(20));
+        if let Some(ca) = &self.tls_ca {
+            ep = ep.tls_config(ClientTlsConfig::new().ca_certificate(Certificate::from_pem(ca)))?;
+        }
+        let bearer = match &self.token {
+            Some(t) => Some(
+                format!("Bearer {t}")
+                    .parse()
+                    .map_err(|_| ActorError::Fatal {
+                        msg: "token is not valid ASCII metadata".into(),
+                    })?,
+            ),
+            None => None,
+        };
+        Ok((ep.connect().await?, Bearer(bearer)))
+    }
+
+    /// Connects a `Learner` client.
+    pub async fn learner(&self) -> Result<Learner, ActorError> {
+        let (ch, b) = self.channel().await?;
+        Ok(LearnerClient::with_interceptor(ch, b)
+            .max_decoding_message_size(MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(MAX_MESSAGE_BYTES))
+    }
+
+    /// Connects a `Policy` client.
+    pub async fn policy(&self) -> Result<Policy, ActorError> {
+        let (ch, b) = self.channel().await?;
+        Ok(PolicyClient::with_interceptor(ch, b)
+            .max_decoding_message_size(MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(MAX_MESSAGE_BYTES))
+    }
+}
+
+/// Capped exponential backoff with full jitter (AWS architecture blog's "full jitter").
+#[derive(Clone, Debug)]
+pub struct Backoff {
+    base: Duration,
+    cap: Duration,
+    attempt: u32,
+}
+
+impl Backoff {
+    /// Starts at `base`, never waits more than `cap`.
+    pub fn new(base: Duration, cap: Duration) -> Self {
+        Self {
+            base,
+            cap,
+            attempt: 0,
+        }
+    }
+
+    /// The next wait: uniform in [0, min(cap, base·2^attempt)].
+    pub fn next_delay(&mut self) -> Duration {
+        let exp = self.base.saturating_mul(1u32 << self.attempt.min(16));
+        self.attempt = self.attempt.saturating_add(1);
+        let ceiling = exp.min(self.cap);
+        let f: f64 = rand::rng().random_range(0.0..=1.0);
+        ceiling.mul_f64(f).max(Duration::from_millis(10))
+    }
+
+    /// After a success.
+    pub fn reset(&mut self) {
+        self.attempt = 0;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn backoff_is_capped_and_grows() {
+        let mut b = Backoff::new(Duration::from_millis(100), Duration::from_secs(2));
+        let mut max_seen = Duration::ZERO;
+        for _ in 0..50 {
+            let d = b.next_delay();
+            assert!(d <= Duration::from_secs(2));
+            max_seen = max_seen.max(d);
+        }
+        assert!(max_seen > Duration::from_millis(400));
+        b.reset();
+        assert!(b.next_delay() <= Duration::from_millis(100));
+    }
+}

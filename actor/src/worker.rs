@@ -1,0 +1,262 @@
+//! The actor loop.
+
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use tokio::sync::mpsc;
+use tokio_stream::StreamExt;
+
+use boxpush_learner::config::TrainConfig;
+use boxpush_learner::train::{TrajectorySink, WeightSource, Worker, scenario_for};
+use boxpush_proto::convert::chunk_from_trajectory;
+use boxpush_proto::{PROTOCOL_VERSION, pb};
+use boxpush_sim::Trajectory;
+
+use crate::ActorError;
+use crate::client::{Backoff, Connect};
+
+/// Settings of one actor process.
+#[derive(Clone, Debug)]
+pub struct ActorOptions {
+    /// Where the learner is.
+    pub connect: Connect,
+    /// Name in logs.
+    pub actor_id: String,
+    /// Override the learner's `num_envs`.
+    pub envs: Option<usize>,
+    /// Override the learner's `threads`.
+    pub threads: Option<usize>,
+    /// Chunks in flight before collection waits (bounded buffering).
+    pub max_in_flight: usize,
+}
+
+/// Latest weights from `WatchWeights`, taken by the worker between chunks.
+#[derive(Clone, Default)]
+struct WeightSlot(Arc<Mutex<Option<(u64, Vec<u8>)>>>);
+
+impl WeightSource for WeightSlot {
+    fn latest(&mut self) -> boxpush_learner::Result<Option<(u64, Vec<u8>)>> {
+        Ok(self.0.lock().unwrap_or_else(|p| p.into_inner()).take())
+    }
+}
+
+/// Collected chunks land here before going on the wire.
+#[derive(Default)]
+struct Outbox(Option<Trajectory>);
+
+impl TrajectorySink for Outbox {
+    fn submit(&mut self, traj: Trajectory) -> boxpush_learner::Result<()> {
+        self.0 = Some(traj);
+        Ok(())
+    }
+}
+
+/// How a session ended.
+enum Ended {
+    /// Stop was requested and partial data flushed.
+    Stopped,
+}
+
+/// Runs the actor until SIGTERM/Ctrl-C (or a fatal refusal), reconnecting as needed.
+pub async fn run_actor(opts: ActorOptions) -> Result<(), ActorError> {
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        tokio::spawn(async move {
+            boxpush_learner::service::shutdown_signal().await;
+            tracing::info!("signal received: flushing and exiting");
+            stop.store(true, Ordering::Relaxed);
+        });
+    }
+    let run_id = uuid::Uuid::new_v4().to_string();
+    let mut backoff = Backoff::new(Duration::from_millis(100), Duration::from_secs(5));
+    let mut worker: Option<(String, Worker)> = None;
+    let chunk_ids = AtomicU64::new(0);
+    while !stop.load(Ordering::Relaxed) {
+        match session(&opts, &run_id, &mut worker, &stop, &chunk_ids, &mut backoff).await {
+            Ok(Ended::Stopped) => break,
+            Err(ActorError::Fatal { msg }) => return Err(ActorError::Fatal { msg }),
+            Err(ActorError::Transient { msg }) => {
+                let d = backoff.next_delay();
+                tracing::warn!(error = %msg, retry_in_ms = d.as_millis() as u64, "learner unreachable; retrying");
+                tokio::select! {
+                    _ = tokio::time::sleep(d) => {},
+                    _ = wait_flag(&stop) => {},
+                }
+            }
+        }
+    }
+    tracing::info!("actor stopped");
+    Ok(())
+}
+
+async fn wait_flag(f: &AtomicBool) {
+    while !f.load(Ordering::Relaxed) {
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+async fn session(
+    opts: &ActorOptions,
+    run_id: &str,
+    worker: &mut Option<(String, Worker)>,
+    stop: &Arc<AtomicBool>,
+    chunk_ids: &AtomicU64,
+    backoff: &mut Backoff,
+) -> Result<Ended, ActorError> {
+    let mut client = opts.connect.learner().await?;
+    let reg = client
+        .register(pb::RegisterRequest {
+            protocol_version: PROTOCOL_VERSION,
+            actor_id: opts.actor_id.clone(),
+            run_id: run_id.to_string(),
+            capabilities: vec![
+                format!("envs={}", opts.envs.unwrap_or(0)),
+                format!("threads={}", opts.threads.unwrap_or(0)),
+            ],
+        })
+        .await?
+        .into_inner();
+    backoff.reset();
+    tracing::info!(version = reg.policy_version, "registered with learner");
+    // (Re)build the envs only when the run's config changed (e.g. a different learner).
+    if worker.as_ref().is_none_or(|(c, _)| *c != reg.config_json) {
+        let mut cfg: TrainConfig =
+            serde_json::from_str(&reg.config_json).map_err(|e| ActorError::Fatal {
+                msg: format!("learner sent a config this actor cannot read: {e}"),
+            })?;
+        if let Some(e) = opts.envs {
+            cfg.num_envs = e.div_ceil(cfg.group_size) * cfg.group_size;
+        }
+        if let Some(t) = opts.threads {
+            cfg.threads = t;
+        }
+        let (scenario, _) = scenario_for(&cfg)?;
+        let index = uuid::Uuid::parse_str(run_id)
+            .map(|u| u.as_u64_pair().0 % 1_000_000)
+            .unwrap_or(0);
+        let mut w = Worker::new(&cfg, scenario, index, &opts.actor_id)?;
+        w.set_stop_flag(stop.clone());
+        *worker = Some((reg.config_json.clone(), w));
+    }
+    let Some((_, w)) = worker.as_mut() else {
+        return Err(ActorError::Fatal {
+            msg: "no worker".into(),
+        });
+    };
+
+    // Weights: a background stream keeps the newest version in a slot.
+    let slot = WeightSlot::default();
+    let mut weights = client
+        .watch_weights(pb::WatchWeightsRequest {
+            session: reg.session.clone(),
+            after_version: 0,
+        })
+        .await?
+        .into_inner();
+    let first = weights.next().await.ok_or_else(|| ActorError::Transient {
+        msg: "weights stream closed".into(),
+    })??;
+    *slot.0.lock().unwrap_or_else(|p| p.into_inner()) = Some((first.version, first.safetensors));
+    let watch_slot = slot.clone();
+    let watcher = tokio::spawn(async move {
+        while let Some(msg) = weights.next().await {
+            match msg {
+                Ok(wm) => {
+                    *watch_slot.0.lock().unwrap_or_else(|p| p.into_inner()) =
+                        Some((wm.version, wm.safetensors))
+                }
+                Err(e) => return Err::<(), ActorError>(ActorError::from(e)),
+            }
+        }
+        Err(ActorError::Transient {
+            msg: "weights stream ended".into(),
+        })
+    });
+
+    // Trajectories: a bounded channel feeds the client stream; acks are read concurrently.
+    let (tx, rx) = mpsc::channel::<pb::TrajectoryChunk>(opts.max_in_flight.max(1));
+    let mut acks = client
+        .push_trajectories(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await?
+        .into_inner();
+    // Backpressure that bounds staleness: a chunk is sent only once the previous one is acked
+    // (the learner acks when the chunk is in its training queue), so a busy learner slows the
+    // actor down instead of letting old data pile up in transport buffers.
+    let (acked_tx, mut acked_rx) = tokio::sync::watch::channel(0u64);
+    let acker = tokio::spawn(async move {
+        let mut accepted = 0u64;
+        while let Some(ack) = acks.next().await {
+            let ack = ack.map_err(ActorError::from)?;
+            acked_tx.send_replace(ack.chunk_id + 1);
+            if ack.accepted {
+                accepted += 1;
+            } else {
+                tracing::warn!(chunk = ack.chunk_id, reason = %ack.reason, "learner rejected a chunk");
+            }
+        }
+        Ok::<u64, ActorError>(accepted)
+    });
+
+    let mut slot_src = slot.clone();
+    let first_id = chunk_ids.load(Ordering::Relaxed);
+    let result = loop {
+        if watcher.is_finished() || acker.is_finished() {
+            break Err(ActorError::Transient {
+                msg: "learner stream closed".into(),
+            });
+        }
+        let before = w.version;
+        let mut out = Outbox::default();
+        let collected = tokio::task::block_in_place(|| {
+            w.sync(&mut slot_src)?;
+            w.collect_into(&mut out)
+        });
+        if let Err(e) = collected {
+            break Err(ActorError::Transient {
+                msg: format!("rollout: {e}"),
+            });
+        }
+        if w.version != before {
+            tracing::info!(version = w.version, "applied new weights");
+        }
+        let Some(t) = out.0 else { continue };
+        if t.steps > 0 {
+            let id = chunk_ids.fetch_add(1, Ordering::Relaxed);
+            if id > first_id {
+                let waited =
+                    tokio::time::timeout(Duration::from_secs(30), acked_rx.wait_for(|a| *a >= id))
+                        .await;
+                if !matches!(waited, Ok(Ok(_))) {
+                    break Err(ActorError::Transient {
+                        msg: "no ack from the learner".into(),
+                    });
+                }
+            }
+            if tx
+                .send(chunk_from_trajectory(&t, &reg.session, id))
+                .await
+                .is_err()
+            {
+                break Err(ActorError::Transient {
+                    msg: "trajectory stream closed".into(),
+                });
+            }
+        }
+        if stop.load(Ordering::Relaxed) {
+            break Ok(Ended::Stopped);
+        }
+    };
+    drop(tx);
+    watcher.abort();
+    if matches!(result, Ok(Ended::Stopped)) {
+        // Closing the stream lets the learner ack what is in flight; wait briefly for it.
+        if let Ok(Ok(Ok(n))) = tokio::time::timeout(Duration::from_secs(5), acker).await {
+            tracing::info!(accepted = n, "flushed");
+        }
+    } else {
+        acker.abort();
+    }
+    result
+}

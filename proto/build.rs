@@ -1,0 +1,18 @@
+//! Compiles `boxpush/v1/boxpush.proto` with protox (pure Rust: no system protoc needed) and
+//! writes the descriptor set used by gRPC server reflection.
+use std::path::PathBuf;
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let fds = protox::compile(["boxpush/v1/boxpush.proto"], ["."])?;
+    let out = PathBuf::from(std::env::var("OUT_DIR")?);
+    std::fs::write(
+        out.join("boxpush_descriptor.bin"),
+        prost::Message::encode_to_vec(&fds),
+    )?;
+    tonic_prost_build::configure()
+        .build_server(true)
+        .build_client(true)
+        .compile_fds(fds)?;
+    println!("cargo:rerun-if-changed=boxpush");
+    Ok(())
+}

@@ -1,0 +1,171 @@
+//! Conversions between wire messages and crate types.
+
+use boxpush_sim::scenario::NUM_COMPONENTS;
+use boxpush_sim::trajectory::Bootstrap;
+use boxpush_sim::{EpisodeStats, Trajectory};
+
+use crate::pb;
+
+/// Wire chunk from a trajectory (the session and chunk id are the sender's).
+pub fn chunk_from_trajectory(t: &Trajectory, session: &str, chunk_id: u64) -> pb::TrajectoryChunk {
+    pb::TrajectoryChunk {
+        session: session.to_string(),
+        actor_id: t.actor_id.clone(),
+        chunk_id,
+        policy_version: t.policy_version,
+        steps: t.steps as u32,
+        envs: t.envs as u32,
+        agents: t.agents as u32,
+        obs_dim: t.obs_dim as u32,
+        state_dim: t.state_dim as u32,
+        action_dim: t.action_dim as u32,
+        group_size: t.group_size as u32,
+        obs: t.obs.clone(),
+        state: t.state.clone(),
+        actions: t.actions.clone(),
+        logp: t.logp.clone(),
+        rewards: t.rewards.clone(),
+        terminated: t.terminated.clone(),
+        truncated: t.truncated.clone(),
+        valid: t.valid.clone(),
+        bootstrap: t
+            .bootstrap
+            .iter()
+            .map(|b| pb::Bootstrap {
+                t: b.t,
+                env: b.env,
+                obs: b.obs.clone(),
+                state: b.state.clone(),
+            })
+            .collect(),
+        last_obs: t.last_obs.clone(),
+        last_state: t.last_state.clone(),
+        episodes: t
+            .episodes
+            .iter()
+            .map(|e| pb::EpisodeSummary {
+                env: e.env as u32,
+                group: e.group as u32,
+                ret: e.ret,
+                length: e.length,
+                success: e.success,
+                delivered_frac: e.delivered_frac,
+                components: e.components.to_vec(),
+            })
+            .collect(),
+    }
+}
+
+impl TryFrom<pb::TrajectoryChunk> for Trajectory {
+    type Error = String;
+
+    /// Moves the arrays (no copies) and checks every length and value ([`Trajectory::validate`]).
+    fn try_from(c: pb::TrajectoryChunk) -> Result<Self, String> {
+        let t = Trajectory {
+            steps: c.steps as usize,
+            envs: c.envs as usize,
+            agents: c.agents as usize,
+            obs_dim: c.obs_dim as usize,
+            state_dim: c.state_dim as usize,
+            action_dim: c.action_dim as usize,
+            obs: c.obs,
+            state: c.state,
+            actions: c.actions,
+            logp: c.logp,
+            rewards: c.rewards,
+            terminated: c.terminated,
+            truncated: c.truncated,
+            valid: c.valid,
+            bootstrap: c
+                .bootstrap
+                .into_iter()
+                .map(|b| Bootstrap {
+                    t: b.t,
+                    env: b.env,
+                    obs: b.obs,
+                    state: b.state,
+                })
+                .collect(),
+            last_obs: c.last_obs,
+            last_state: c.last_state,
+            group_size: c.group_size as usize,
+            policy_version: c.policy_version,
+            actor_id: c.actor_id,
+            episodes: c
+                .episodes
+                .into_iter()
+                .map(|e| {
+                    let mut components = [0.0; NUM_COMPONENTS];
+                    for (d, s) in components.iter_mut().zip(&e.components) {
+                        *d = *s;
+                    }
+                    EpisodeStats {
+                        env: e.env as usize,
+                        group: e.group as usize,
+                        ret: e.ret,
+                        length: e.length,
+                        success: e.success,
+                        delivered_frac: e.delivered_frac,
+                        components,
+                    }
+                })
+                .collect(),
+        };
+        t.validate()?;
+        Ok(t)
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_trip_and_rejection() {
+        let t = Trajectory {
+            steps: 2,
+            envs: 1,
+            agents: 1,
+            obs_dim: 2,
+            state_dim: 1,
+            action_dim: 1,
+            obs: vec![0.0, 1.0, 2.0, 3.0],
+            state: vec![0.5, 0.6],
+            actions: vec![0.1, 0.2],
+            logp: vec![-1.0, -2.0],
+            rewards: vec![1.0, 2.0],
+            terminated: vec![false, false],
+            truncated: vec![false, true],
+            valid: vec![true, true],
+            bootstrap: vec![Bootstrap {
+                t: 1,
+                env: 0,
+                obs: vec![4.0, 5.0],
+                state: vec![0.7],
+            }],
+            last_obs: vec![6.0, 7.0],
+            last_state: vec![0.8],
+            group_size: 1,
+            policy_version: 3,
+            actor_id: "a".into(),
+            episodes: vec![EpisodeStats {
+                env: 0,
+                ret: 3.0,
+                length: 2,
+                ..EpisodeStats::default()
+            }],
+        };
+        let c = chunk_from_trajectory(&t, "s", 9);
+        assert_eq!(c.chunk_id, 9);
+        let back = Trajectory::try_from(c.clone()).unwrap();
+        assert_eq!(back, t);
+        let mut bad = c;
+        bad.obs[1] = f32::INFINITY;
+        assert!(
+            Trajectory::try_from(bad)
+                .unwrap_err()
+                .contains("not finite")
+        );
+    }
+}

@@ -1,0 +1,343 @@
+//! `boxpush learner`, `actor`, `serve`, `act` and the local-cluster `train`.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::{Context, Result, bail};
+use boxpush_actor::client::Connect;
+use boxpush_actor::worker::{ActorOptions, run_actor};
+use boxpush_learner::service::{ServeOptions, run_learner, serve_checkpoint};
+use boxpush_learner::train::RunOptions;
+use clap::Args;
+use nix::sys::signal::{Signal, kill};
+use nix::unistd::Pid;
+use tokio::process::{Child, Command};
+
+use crate::train_cmd::ConfigArgs;
+
+fn runtime() -> Result<tokio::runtime::Runtime> {
+    Ok(tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?)
+}
+
+/// Security flags of a server.
+#[derive(Args, Clone, Debug)]
+pub struct ServerSecurity {
+    /// Require `authorization: Bearer TOKEN` on every Learner/Policy RPC.
+    #[arg(long, env = "BOXPUSH_TOKEN", hide_env_values = true)]
+    pub token: Option<String>,
+    /// TLS certificate (PEM).
+    #[arg(long, requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// TLS private key (PEM).
+    #[arg(long, requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
+}
+
+impl ServerSecurity {
+    fn options(&self, listen: SocketAddr) -> Result<ServeOptions> {
+        let tls = match (&self.tls_cert, &self.tls_key) {
+            (Some(c), Some(k)) => Some((
+                std::fs::read(c).with_context(|| format!("reading {}", c.display()))?,
+                std::fs::read(k).with_context(|| format!("reading {}", k.display()))?,
+            )),
+            _ => None,
+        };
+        Ok(ServeOptions {
+            listen: Some(listen),
+            token: self.token.clone(),
+            tls,
+        })
+    }
+}
+
+/// Client-side connection flags.
+#[derive(Args, Clone, Debug)]
+pub struct ClientSecurity {
+    /// Bearer token.
+    #[arg(long, env = "BOXPUSH_TOKEN", hide_env_values = true)]
+    pub token: Option<String>,
+    /// CA certificate (PEM) to verify a TLS server.
+    #[arg(long)]
+    pub tls_ca: Option<PathBuf>,
+}
+
+impl ClientSecurity {
+    fn connect(&self, url: &str) -> Result<Connect> {
+        Ok(Connect {
+            url: url.to_string(),
+            token: self.token.clone(),
+            tls_ca: match &self.tls_ca {
+                Some(p) => {
+                    Some(std::fs::read(p).with_context(|| format!("reading {}", p.display()))?)
+                }
+                None => None,
+            },
+        })
+    }
+}
+
+/// `boxpush learner`.
+#[derive(Args, Debug)]
+pub struct LearnerArgs {
+    #[command(flatten)]
+    pub cfg: ConfigArgs,
+    /// Address to serve Learner and Policy on.
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    pub listen: SocketAddr,
+    /// Run folder.
+    #[arg(long)]
+    pub run_dir: Option<PathBuf>,
+    /// Continue from the latest checkpoint in --run-dir.
+    #[arg(long)]
+    pub resume: bool,
+    /// Drop data produced by a policy more than this many versions old. With A actors each
+    /// chunk triggers an update, so in steady state data is about A versions old.
+    #[arg(long, default_value_t = 4)]
+    pub max_policy_lag: u64,
+    /// No progress output.
+    #[arg(long)]
+    pub quiet: bool,
+    #[command(flatten)]
+    pub sec: ServerSecurity,
+}
+
+/// Runs the learner process.
+pub fn learner(a: LearnerArgs) -> Result<()> {
+    let cfg = a.cfg.resolve()?;
+    let net = a.sec.options(a.listen)?;
+    let run = RunOptions {
+        run_dir: a.run_dir,
+        resume: a.resume,
+        max_updates: None,
+        quiet: a.quiet,
+    };
+    let rt = runtime()?;
+    let summary = rt.block_on(run_learner(cfg, run, net, a.max_policy_lag));
+    rt.shutdown_timeout(Duration::from_secs(2));
+    let summary = summary?;
+    println!("{}", serde_json::to_string(&summary)?);
+    Ok(())
+}
+
+/// `boxpush actor`.
+#[derive(Args, Debug)]
+pub struct ActorArgs {
+    /// Learner URL, e.g. http://127.0.0.1:50051.
+    #[arg(long)]
+    pub learner: String,
+    /// Envs in this actor (default: the learner's num_envs).
+    #[arg(long)]
+    pub envs: Option<usize>,
+    /// Env-stepping threads.
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Name in logs (default: host-pid).
+    #[arg(long)]
+    pub id: Option<String>,
+    #[command(flatten)]
+    pub sec: ClientSecurity,
+}
+
+/// Runs an actor process.
+pub fn actor(a: ActorArgs) -> Result<()> {
+    let id =
+        a.id.unwrap_or_else(|| format!("actor-{}", std::process::id()));
+    let opts = ActorOptions {
+        connect: a.sec.connect(&a.learner)?,
+        actor_id: id,
+        envs: a.envs,
+        threads: a.threads,
+        max_in_flight: 1,
+    };
+    runtime()?.block_on(run_actor(opts))?;
+    Ok(())
+}
+
+/// `boxpush serve`.
+#[derive(Args, Debug)]
+pub struct ServeArgs {
+    /// Checkpoint file, checkpoints/ folder or run folder.
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// Address.
+    #[arg(long, default_value = "127.0.0.1:50052")]
+    pub listen: SocketAddr,
+    #[command(flatten)]
+    pub sec: ServerSecurity,
+}
+
+/// Serves a checkpoint's policy.
+pub fn serve(a: ServeArgs) -> Result<()> {
+    let net = a.sec.options(a.listen)?;
+    runtime()?.block_on(serve_checkpoint(&a.checkpoint, net))?;
+    Ok(())
+}
+
+/// `boxpush act`.
+#[derive(Args, Debug)]
+pub struct ActArgs {
+    /// Policy server URL.
+    #[arg(long)]
+    pub policy: String,
+    /// JSON file: `{"obs": [[...per agent...], ...]}` for one env, or a list of such envs, or a
+    /// flat list of floats.
+    #[arg(long)]
+    pub obs_json: PathBuf,
+    /// Use the mode instead of sampling.
+    #[arg(long)]
+    pub deterministic: bool,
+    #[command(flatten)]
+    pub sec: ClientSecurity,
+}
+
+/// Queries the policy once and prints the answer as JSON.
+pub fn act(a: ActArgs) -> Result<()> {
+    let text = std::fs::read_to_string(&a.obs_json)
+        .with_context(|| format!("reading {}", a.obs_json.display()))?;
+    let v: serde_json::Value = serde_json::from_str(&text).context("obs file is not JSON")?;
+    let v = v.get("obs").cloned().unwrap_or(v);
+    let mut flat = Vec::new();
+    fn walk(v: &serde_json::Value, out: &mut Vec<f32>) -> Result<()> {
+        match v {
+            serde_json::Value::Array(a) => a.iter().try_for_each(|x| walk(x, out)),
+            serde_json::Value::Number(n) => {
+                out.push(n.as_f64().context("bad number")? as f32);
+                Ok(())
+            }
+            other => bail!("obs must contain only numbers, found {other}"),
+        }
+    }
+    walk(&v, &mut flat)?;
+    let connect = a.sec.connect(&a.policy)?;
+    runtime()?.block_on(async move {
+        let mut client = connect.policy().await?;
+        let info = client.get_policy_info(boxpush_proto::pb::PolicyInfoRequest {}).await?.into_inner();
+        let per_env = (info.agents * info.obs_dim) as usize;
+        let num_envs = if per_env > 0 { flat.len().div_ceil(per_env) } else { 1 };
+        let r = client
+            .act(boxpush_proto::pb::ActRequest {
+                obs: flat,
+                num_envs: num_envs as u32,
+                deterministic: a.deterministic,
+                seed: 0,
+            })
+            .await
+            .map_err(|s| anyhow::anyhow!("{:?}: {}", s.code(), s.message()))?
+            .into_inner();
+        let ad = info.action_dim as usize;
+        let actions: Vec<Vec<f32>> = r.actions.chunks(ad.max(1)).map(|c| c.to_vec()).collect();
+        println!(
+            "{}",
+            serde_json::json!({"policy_version": r.policy_version, "scenario": info.scenario, "actions": actions})
+        );
+        Ok::<(), anyhow::Error>(())
+    })
+}
+
+/// Distributed `boxpush train`: a learner and N actor child processes on loopback.
+pub fn train_cluster(
+    cfg: &ConfigArgs,
+    actors: usize,
+    listen: Option<SocketAddr>,
+    run_dir: Option<PathBuf>,
+    resume: bool,
+    quiet: bool,
+) -> Result<()> {
+    let listen = match listen {
+        Some(l) => l,
+        None => {
+            // Pick a free loopback port for the learner.
+            let l = std::net::TcpListener::bind("127.0.0.1:0")?;
+            l.local_addr()?
+        }
+    };
+    let exe = std::env::current_exe()?;
+    let mut largs: Vec<String> = vec!["learner".into(), "--listen".into(), listen.to_string()];
+    if let Some(s) = &cfg.scenario {
+        largs.extend(["--scenario".into(), s.clone()]);
+    }
+    if let Some(a) = &cfg.algo {
+        largs.extend(["--algo".into(), a.clone()]);
+    }
+    if let Some(d) = &cfg.dist {
+        largs.extend(["--dist".into(), d.clone()]);
+    }
+    if let Some(c) = &cfg.config {
+        largs.extend(["--config".into(), c.display().to_string()]);
+    }
+    for s in &cfg.set {
+        largs.extend(["--set".into(), s.clone()]);
+    }
+    if let Some(d) = &run_dir {
+        largs.extend(["--run-dir".into(), d.display().to_string()]);
+    }
+    if resume {
+        largs.push("--resume".into());
+    }
+    if quiet {
+        largs.push("--quiet".into());
+    }
+    // Validate the config here so a typo fails before any process starts.
+    cfg.resolve()?;
+    let url = format!("http://{listen}");
+    runtime()?.block_on(async move {
+        let mut learner = Command::new(&exe)
+            .args(&largs)
+            .kill_on_drop(true)
+            .spawn()
+            .context("starting the learner")?;
+        let spawn_actor = |i: usize| -> Result<Child> {
+            Command::new(&exe)
+                .args(["actor", "--learner", &url, "--id", &format!("actor-{i}")])
+                .env("RAYON_NUM_THREADS", "1")
+                .kill_on_drop(true)
+                .spawn()
+                .context("starting an actor")
+        };
+        let mut children: Vec<Child> = (0..actors).map(spawn_actor).collect::<Result<_>>()?;
+        eprintln!("learner on {listen} with {actors} actors (Ctrl-C stops all)");
+        let mut interrupted = false;
+        let status = loop {
+            tokio::select! {
+                st = learner.wait() => break st?,
+                _ = boxpush_learner::service::shutdown_signal(), if !interrupted => {
+                    interrupted = true;
+                    eprintln!("stopping: actors flush, learner checkpoints");
+                    for c in children.iter().chain(std::iter::once(&learner)) {
+                        terminate(c);
+                    }
+                }
+                _ = tokio::time::sleep(Duration::from_millis(500)) => {
+                    for (i, c) in children.iter_mut().enumerate() {
+                        if let Ok(Some(st)) = c.try_wait()
+                            && !interrupted
+                        {
+                            tracing::warn!(actor = i, status = %st, "actor died; restarting it");
+                            *c = spawn_actor(i)?;
+                        }
+                    }
+                }
+            }
+        };
+        for c in &children {
+            terminate(c);
+        }
+        for c in children.iter_mut() {
+            let _ = tokio::time::timeout(Duration::from_secs(10), c.wait()).await;
+        }
+        if !status.success() && !interrupted {
+            bail!("learner exited with {status}");
+        }
+        Ok(())
+    })
+}
+
+fn terminate(c: &Child) {
+    if let Some(pid) = c.id() {
+        let _ = kill(Pid::from_raw(pid as i32), Signal::SIGTERM);
+    }
+}
