@@ -33,7 +33,10 @@ pub struct ActorOptions {
 
 /// Latest weights from `WatchWeights`, taken by the worker between chunks.
 #[derive(Clone, Default)]
-struct WeightSlot(Arc<Mutex<Option<(u64, Vec<u8>)>>>);
+struct WeightSlot(Arc<Mutex<Option<Versioned>>>);
+
+/// A weights version and its safetensors bytes.
+type Versioned = (u64, Vec<u8>);
 
 impl WeightSource for WeightSlot {
     fn latest(&mut self) -> boxpush_learner::Result<Option<(u64, Vec<u8>)>> {

@@ -36,9 +36,30 @@ pub fn git_commit() -> String {
 }
 
 impl RunDir {
-    /// Creates (or, when resuming, reopens) a run folder and writes `config.json`.
-    pub fn open(root: &Path, cfg: &TrainConfig) -> Result<Self> {
+    /// Creates (or, when resuming, reopens) a run folder and writes `config.json`. When resuming
+    /// from a checkpoint taken at update `U`, rows for updates after `U` are removed: those
+    /// updates died with the old process and will be redone, so the records never count an
+    /// update twice.
+    pub fn open(root: &Path, cfg: &TrainConfig, resumed_at: Option<u64>) -> Result<Self> {
         std::fs::create_dir_all(root.join("checkpoints")).map_err(io(root))?;
+        if let Some(u) = resumed_at {
+            for name in ["metrics.jsonl", "timings.jsonl"] {
+                let p = root.join(name);
+                if let Ok(text) = std::fs::read_to_string(&p) {
+                    let kept: String = text
+                        .lines()
+                        .filter(|l| {
+                            serde_json::from_str::<serde_json::Value>(l)
+                                .ok()
+                                .and_then(|v| v["update"].as_u64())
+                                .is_some_and(|n| n <= u)
+                        })
+                        .map(|l| format!("{l}\n"))
+                        .collect();
+                    std::fs::write(&p, kept).map_err(io(&p))?;
+                }
+            }
+        }
         let config = serde_json::json!({ "config": cfg, "git_commit": git_commit() });
         let path = root.join("config.json");
         std::fs::write(&path, serde_json::to_vec_pretty(&config)?).map_err(io(&path))?;

@@ -56,11 +56,14 @@ pub struct PolicyState {
     batcher: mpsc::Sender<ActJob>,
 }
 
+/// Actions, log-probs and the policy version that produced them.
+type ActResult = std::result::Result<(Vec<f32>, Vec<f32>, u64), Status>;
+
 struct ActJob {
     obs: Vec<f32>,
     deterministic: bool,
     seed: u64,
-    reply: oneshot::Sender<std::result::Result<(Vec<f32>, Vec<f32>, u64), Status>>,
+    reply: oneshot::Sender<ActResult>,
 }
 
 impl PolicyState {

@@ -361,8 +361,9 @@ impl Trainer {
     /// Builds (or resumes) the learner and opens the run folder.
     pub fn new(cfg: &TrainConfig, opts: &RunOptions) -> Result<Self> {
         let (learner, episodes) = make_learner(cfg, opts)?;
+        let resumed_at = (opts.resume && learner.updates > 0).then_some(learner.updates);
         let records = match &opts.run_dir {
-            Some(d) => Some(RunDir::open(d, &learner.cfg)?),
+            Some(d) => Some(RunDir::open(d, &learner.cfg, resumed_at)?),
             None => None,
         };
         let mut window = EpisodeWindow::new(learner.cfg.stats_window);

@@ -1,0 +1,354 @@
+//! End-to-end tests of the distributed system: real learner and actor processes on 127.0.0.1,
+//! real gRPC, real faults (kill -9).
+#![allow(clippy::unwrap_used)]
+
+mod common;
+
+use boxpush_proto::pb;
+use boxpush_proto::pb::learner_client::LearnerClient;
+use boxpush_proto::pb::policy_client::PolicyClient;
+use common::*;
+use tonic::Code;
+
+fn register_req(version: u32) -> pb::RegisterRequest {
+    pb::RegisterRequest {
+        protocol_version: version,
+        actor_id: "test".into(),
+        run_id: "r".into(),
+        capabilities: vec![],
+    }
+}
+
+/// A one-step chunk of push-one (obs 21, state 16, action 2) with the given session.
+fn tiny_chunk(session: &str, id: u64, version: u64) -> pb::TrajectoryChunk {
+    pb::TrajectoryChunk {
+        session: session.into(),
+        actor_id: "test".into(),
+        chunk_id: id,
+        policy_version: version,
+        steps: 1,
+        envs: 1,
+        agents: 1,
+        obs_dim: 21,
+        state_dim: 16,
+        action_dim: 2,
+        group_size: 1,
+        obs: vec![0.1; 21],
+        state: vec![0.0; 16],
+        actions: vec![0.0, 0.5],
+        logp: vec![-1.0],
+        rewards: vec![0.1],
+        terminated: vec![false],
+        truncated: vec![false],
+        valid: vec![true],
+        bootstrap: vec![],
+        last_obs: vec![0.2; 21],
+        last_state: vec![0.0; 16],
+        episodes: vec![],
+    }
+}
+
+async fn push(
+    client: &mut LearnerClient<tonic::transport::Channel>,
+    chunks: Vec<pb::TrajectoryChunk>,
+) -> Result<Vec<pb::PushAck>, tonic::Status> {
+    let n = chunks.len();
+    let mut acks = client
+        .push_trajectories(tokio_stream::iter(chunks))
+        .await?
+        .into_inner();
+    let mut out = Vec::new();
+    while out.len() < n {
+        match acks.message().await? {
+            Some(a) => out.push(a),
+            None => break,
+        }
+    }
+    Ok(out)
+}
+
+async fn first_weights(client: &mut LearnerClient<tonic::transport::Channel>) -> pb::Weights {
+    let mut s = client
+        .watch_weights(pb::WatchWeightsRequest {
+            session: String::new(),
+            after_version: 0,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    s.message().await.unwrap().unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn happy_path_two_actors_policy_and_health() {
+    let dir = tmp("happy");
+    let port = free_port();
+    let _l = learner(port, &dir, &[]);
+    let a0 = actor(port, &dir, "a0");
+    let a1 = actor(port, &dir, "a1");
+    wait_until(90, "both actors to run version >= 3", || {
+        applied_version(&a0.log_text()) >= 3 && applied_version(&a1.log_text()) >= 3
+    });
+    let ch = channel(port).await;
+    // Health reports SERVING for the whole server and for both services.
+    let mut health = tonic_health::pb::health_client::HealthClient::new(ch.clone());
+    for service in ["", "boxpush.v1.Learner", "boxpush.v1.Policy"] {
+        let r = health
+            .check(tonic_health::pb::HealthCheckRequest {
+                service: service.into(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(
+            r.status,
+            tonic_health::pb::health_check_response::ServingStatus::Serving as i32,
+            "{service}"
+        );
+    }
+    let mut policy = PolicyClient::new(ch.clone());
+    let info = policy
+        .get_policy_info(pb::PolicyInfoRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        (
+            info.scenario.as_str(),
+            info.agents,
+            info.obs_dim,
+            info.action_dim
+        ),
+        ("push-one", 1, 21, 2)
+    );
+    let r = policy
+        .act(pb::ActRequest {
+            obs: vec![0.1; 3 * 21],
+            num_envs: 3,
+            deterministic: true,
+            seed: 0,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(r.actions.len(), 3 * 2);
+    assert!(r.actions.iter().all(|a| a.is_finite()));
+    assert!(r.policy_version >= 3, "{}", r.policy_version);
+    let err = policy
+        .act(pb::ActRequest {
+            obs: vec![0.1; 20],
+            num_envs: 1,
+            deterministic: true,
+            seed: 0,
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument);
+    assert!(
+        err.message().contains("obs_dim=21") && err.message().contains("self.pos"),
+        "{}",
+        err.message()
+    );
+    let rows = metrics(&dir);
+    assert!(rows.len() >= 3);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_input_is_rejected_and_the_model_untouched() {
+    let dir = tmp("bad");
+    let port = free_port();
+    let mut l = learner(port, &dir, &[]);
+    let ch = channel(port).await;
+    let mut client = LearnerClient::new(ch.clone())
+        .max_encoding_message_size(200 * 1024 * 1024)
+        .max_decoding_message_size(64 * 1024 * 1024);
+    let err = client.register(register_req(99)).await.unwrap_err();
+    assert_eq!(err.code(), Code::FailedPrecondition);
+    assert!(
+        err.message().contains("99") && err.message().contains('1'),
+        "{}",
+        err.message()
+    );
+    let reg = client
+        .register(register_req(boxpush_proto::PROTOCOL_VERSION))
+        .await
+        .unwrap()
+        .into_inner();
+    let before = first_weights(&mut client).await;
+
+    let mut wrong_shape = tiny_chunk(&reg.session, 1, 0);
+    wrong_shape.obs_dim = 20;
+    wrong_shape.obs.truncate(20);
+    wrong_shape.last_obs.truncate(20);
+    let mut nan = tiny_chunk(&reg.session, 2, 0);
+    nan.obs[4] = f32::NAN;
+    let mut inf = tiny_chunk(&reg.session, 3, 0);
+    inf.rewards[0] = f32::INFINITY;
+    let unknown = tiny_chunk("no-such-session", 4, 0);
+    let future = tiny_chunk(&reg.session, 5, 7);
+    let mut short = tiny_chunk(&reg.session, 6, 0);
+    short.actions.pop();
+    let good = tiny_chunk(&reg.session, 7, 0);
+    let dup = tiny_chunk(&reg.session, 7, 0);
+    let acks = push(
+        &mut client,
+        vec![wrong_shape, nan, inf, unknown, future, short, good, dup],
+    )
+    .await
+    .unwrap();
+    let verdicts: Vec<(bool, &str)> = acks
+        .iter()
+        .map(|a| (a.accepted, a.reason.as_str()))
+        .collect();
+    assert_eq!(acks.len(), 8, "{verdicts:?}");
+    assert!(verdicts[0].1.contains("shape mismatch"), "{verdicts:?}");
+    assert!(verdicts[1].1.contains("not finite"), "{verdicts:?}");
+    assert!(verdicts[2].1.contains("not finite"), "{verdicts:?}");
+    assert!(
+        verdicts[3].1.contains("unknown actor session"),
+        "{verdicts:?}"
+    );
+    assert!(verdicts[4].1.contains("newer"), "{verdicts:?}");
+    assert!(verdicts[5].1.contains("actions has"), "{verdicts:?}");
+    assert!(verdicts[6].0, "{verdicts:?}");
+    assert!(verdicts[7].1.contains("duplicate"), "{verdicts:?}");
+    assert_eq!((acks[7].accepted_total, acks[7].rejected_total), (1, 7));
+
+    // An oversized message: RESOURCE_EXHAUSTED, and the learner keeps serving.
+    let mut huge = tiny_chunk(&reg.session, 8, 0);
+    huge.obs = vec![0.5; 20 * 1024 * 1024];
+    let err = push(&mut client, vec![huge]).await.unwrap_err();
+    assert_eq!(err.code(), Code::ResourceExhausted, "{err}");
+    let mut policy = PolicyClient::new(ch.clone()).max_encoding_message_size(200 * 1024 * 1024);
+    let err = policy
+        .act(pb::ActRequest {
+            obs: vec![0.1; 21 * 1024 * 1024],
+            num_envs: 1024 * 1024,
+            deterministic: true,
+            seed: 0,
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::ResourceExhausted, "{err}");
+
+    // Nothing reached the optimiser: same version, same bytes.
+    let after = first_weights(&mut client).await;
+    assert_eq!(
+        (after.version, after.safetensors == before.safetensors),
+        (before.version, true)
+    );
+    assert!(l.alive());
+    assert!(
+        client
+            .register(register_req(boxpush_proto::PROTOCOL_VERSION))
+            .await
+            .is_ok()
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_token_guards_every_rpc_but_health() {
+    let dir = tmp("token");
+    let port = free_port();
+    let _l = learner(port, &dir, &["--token", "s3cret"]);
+    let ch = channel(port).await;
+    let err = LearnerClient::new(ch.clone())
+        .register(register_req(1))
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::Unauthenticated);
+    let err = PolicyClient::new(ch.clone())
+        .get_policy_info(pb::PolicyInfoRequest {})
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::Unauthenticated);
+    let mut wrong = tonic::Request::new(register_req(1));
+    wrong
+        .metadata_mut()
+        .insert("authorization", "Bearer nope".parse().unwrap());
+    assert_eq!(
+        LearnerClient::new(ch.clone())
+            .register(wrong)
+            .await
+            .unwrap_err()
+            .code(),
+        Code::Unauthenticated
+    );
+    let mut ok = tonic::Request::new(register_req(1));
+    ok.metadata_mut()
+        .insert("authorization", "Bearer s3cret".parse().unwrap());
+    assert!(LearnerClient::new(ch.clone()).register(ok).await.is_ok());
+    let mut health = tonic_health::pb::health_client::HealthClient::new(ch);
+    assert!(
+        health
+            .check(tonic_health::pb::HealthCheckRequest {
+                service: String::new()
+            })
+            .await
+            .is_ok()
+    );
+}
+
+#[test]
+fn an_actor_killed_mid_stream_does_not_stop_training() {
+    let dir = tmp("kill-actor");
+    let port = free_port();
+    let _l = learner(port, &dir, &[]);
+    let mut a0 = actor(port, &dir, "a0");
+    wait_until(60, "a few updates", || metrics(&dir).len() >= 3);
+    a0.kill9();
+    let at_kill = metrics(&dir).len();
+    let a1 = actor(port, &dir, "a1");
+    wait_until(60, "training to continue with the new actor", || {
+        metrics(&dir).len() >= at_kill + 3
+    });
+    let log = a1.log_text();
+    // The new actor got the then-current weights on registering.
+    let registered: u64 = log
+        .lines()
+        .find(|l| l.contains("registered with learner"))
+        .and_then(|l| l.rsplit("version=").next()?.trim().parse().ok())
+        .unwrap();
+    assert!(registered >= 2, "{log}");
+}
+
+#[test]
+fn the_learner_killed_and_resumed_keeps_its_counter_and_actors_reconnect() {
+    let dir = tmp("kill-learner");
+    let port = free_port();
+    let mut l = learner(port, &dir, &["--set", "checkpoint_interval=2"]);
+    let mut a = actor(port, &dir, "a0");
+    wait_until(60, "a checkpoint", || metrics(&dir).len() >= 5);
+    l.kill9();
+    let ckpts: Vec<u64> = std::fs::read_dir(dir.join("run/checkpoints"))
+        .unwrap()
+        .filter_map(|e| {
+            let n = e.ok()?.file_name().into_string().ok()?;
+            n.strip_suffix(".json")?
+                .strip_prefix("update_")?
+                .parse()
+                .ok()
+        })
+        .collect();
+    let last = *ckpts.iter().max().unwrap();
+    let before_restart = metrics(&dir).len() as u64;
+    assert!(before_restart >= last);
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    assert!(a.alive(), "the actor must survive the learner's death");
+    let _l2 = learner(port, &dir, &["--set", "checkpoint_interval=2", "--resume"]);
+    wait_until(60, "training to resume", || {
+        metrics(&dir).len() as u64 >= last + 4
+    });
+    assert!(a.alive());
+    let rows = metrics(&dir);
+    let updates: Vec<u64> = rows.iter().map(|r| r["update"].as_u64().unwrap()).collect();
+    // One row per update, strictly increasing: updates lost with the old process were dropped
+    // from the records and redone once, never counted twice.
+    assert!(updates.windows(2).all(|w| w[1] == w[0] + 1), "{updates:?}");
+    assert_eq!(updates[0], 1);
+    let log = a.log_text();
+    assert!(
+        log.matches("registered with learner").count() >= 2,
+        "actor did not reconnect:\n{log}"
+    );
+}

@@ -1,0 +1,155 @@
+//! Spawning real boxpush processes on 127.0.0.1 for end-to-end tests.
+#![allow(dead_code, clippy::unwrap_used)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// A child process whose stderr goes to a log file; killed (SIGKILL) on drop.
+pub struct Proc {
+    pub child: Child,
+    pub log: PathBuf,
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+impl Proc {
+    pub fn log_text(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+
+    /// SIGKILL, as `kill -9` would.
+    pub fn kill9(&mut self) {
+        self.child.kill().unwrap();
+        self.child.wait().unwrap();
+    }
+
+    pub fn alive(&mut self) -> bool {
+        self.child.try_wait().unwrap().is_none()
+    }
+}
+
+pub fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("boxpush-e2e-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+pub fn spawn(args: &[&str], log: &Path) -> Proc {
+    let f = std::fs::File::create(log).unwrap();
+    let child = Command::new(env!("CARGO_BIN_EXE_boxpush"))
+        .args(args)
+        .env("NO_COLOR", "1")
+        .env("RUST_LOG", "info")
+        .env("RAYON_NUM_THREADS", "1")
+        .stdout(Stdio::null())
+        .stderr(f)
+        .spawn()
+        .unwrap();
+    Proc {
+        child,
+        log: log.to_path_buf(),
+    }
+}
+
+/// Small, fast training settings: updates every 128 env steps.
+pub const FAST: &[&str] = &[
+    "--scenario",
+    "push-one",
+    "--set",
+    "num_envs=4",
+    "--set",
+    "num_steps=32",
+    "--set",
+    "total_timesteps=100000000",
+    "--quiet",
+];
+
+pub fn learner(port: u16, dir: &Path, extra: &[&str]) -> Proc {
+    let listen = format!("127.0.0.1:{port}");
+    let run = dir.join("run");
+    let mut args = vec![
+        "learner",
+        "--listen",
+        &listen,
+        "--run-dir",
+        run.to_str().unwrap(),
+    ];
+    args.extend_from_slice(FAST);
+    args.extend_from_slice(extra);
+    let n = std::fs::read_dir(dir).map(|d| d.count()).unwrap_or(0);
+    spawn(&args, &dir.join(format!("learner-{n}.log")))
+}
+
+pub fn actor(port: u16, dir: &Path, id: &str) -> Proc {
+    let url = format!("http://127.0.0.1:{port}");
+    spawn(
+        &["actor", "--learner", &url, "--id", id],
+        &dir.join(format!("{id}.log")),
+    )
+}
+
+/// Rows of metrics.jsonl.
+pub fn metrics(dir: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(dir.join("run/metrics.jsonl"))
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect()
+}
+
+/// Polls `f` until it returns true or `secs` pass.
+pub fn wait_until(secs: u64, what: &str, mut f: impl FnMut() -> bool) {
+    let start = Instant::now();
+    while !f() {
+        assert!(
+            start.elapsed() < Duration::from_secs(secs),
+            "timed out waiting for {what}"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+/// Highest `version=N` an actor log says it applied.
+pub fn applied_version(log: &str) -> u64 {
+    log.lines()
+        .filter(|l| l.contains("applied new weights"))
+        .filter_map(|l| l.rsplit("version=").next()?.trim().parse().ok())
+        .max()
+        .unwrap_or(0)
+}
+
+pub async fn channel(port: u16) -> tonic::transport::Channel {
+    let url = format!("http://127.0.0.1:{port}");
+    let start = Instant::now();
+    loop {
+        match tonic::transport::Endpoint::from_shared(url.clone())
+            .unwrap()
+            .connect()
+            .await
+        {
+            Ok(c) => return c,
+            Err(e) => {
+                assert!(
+                    start.elapsed() < Duration::from_secs(30),
+                    "cannot connect: {e}"
+                );
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+        }
+    }
+}
