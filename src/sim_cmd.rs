@@ -77,6 +77,20 @@ pub struct RolloutArgs {
 /// Benchmark subcommands.
 #[derive(Subcommand)]
 pub enum BenchCmd {
+    /// Training SPS of `train --inline` against `train --actors N`, same config, one run each.
+    Train {
+        #[command(flatten)]
+        cfg: crate::train_cmd::ConfigArgs,
+        /// Env steps per run.
+        #[arg(long, default_value_t = 500_000)]
+        steps: u64,
+        /// Actor processes of the distributed run.
+        #[arg(long, default_value_t = 2)]
+        actors: usize,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
     /// Raw simulator throughput with zero actions.
     Sim {
         #[command(flatten)]
@@ -180,6 +194,48 @@ pub fn run_sim(cmd: SimCmd) -> Result<()> {
 /// Runs a `bench` subcommand.
 pub fn run_bench(cmd: BenchCmd) -> Result<()> {
     match cmd {
+        BenchCmd::Train { mut cfg, steps, actors, json } => {
+            cfg.set.push(format!("total_timesteps={steps}"));
+            cfg.set.push("checkpoint_interval=0".into());
+            let resolved = cfg.resolve()?;
+            let dir = std::env::temp_dir().join(format!("boxpush-bench-train-{}", std::process::id()));
+            let _ = std::fs::remove_dir_all(&dir);
+            let t = Instant::now();
+            let inline = boxpush_learner::train::train_inline(
+                resolved.clone(),
+                &boxpush_learner::train::RunOptions {
+                    run_dir: Some(dir.join("inline")),
+                    quiet: true,
+                    ..Default::default()
+                },
+            )?;
+            let inline_wall = t.elapsed().as_secs_f64();
+            let t = Instant::now();
+            crate::dist_cmd::train_cluster(&cfg, actors, None, Some(dir.join("cluster")), false, true)?;
+            let cluster_wall = t.elapsed().as_secs_f64();
+            let rows = std::fs::read_to_string(dir.join("cluster/metrics.jsonl"))?;
+            let last: serde_json::Value = serde_json::from_str(rows.lines().last().unwrap_or("{}"))?;
+            let cluster_sps = last["charts/SPS"].as_f64().unwrap_or(0.0);
+            let out = json!({
+                "scenario": resolved.scenario,
+                "algo": resolved.algo.to_string(),
+                "steps": steps,
+                "actors": actors,
+                "inline_sps": inline.sps,
+                "inline_wall_s": inline_wall,
+                "inline_success": inline.success_rate,
+                "distributed_sps": cluster_sps,
+                "distributed_wall_s": cluster_wall,
+                "distributed_success": last["charts/success_rate"],
+                "distributed_over_inline": cluster_sps / inline.sps.max(1e-9),
+            });
+            let _ = std::fs::remove_dir_all(&dir);
+            if json {
+                println!("{out}");
+            } else {
+                println!("{}", serde_json::to_string_pretty(&out)?);
+            }
+        }
         BenchCmd::Sim {
             scen,
             envs,
