@@ -194,11 +194,17 @@ pub fn run_sim(cmd: SimCmd) -> Result<()> {
 /// Runs a `bench` subcommand.
 pub fn run_bench(cmd: BenchCmd) -> Result<()> {
     match cmd {
-        BenchCmd::Train { mut cfg, steps, actors, json } => {
+        BenchCmd::Train {
+            mut cfg,
+            steps,
+            actors,
+            json,
+        } => {
             cfg.set.push(format!("total_timesteps={steps}"));
             cfg.set.push("checkpoint_interval=0".into());
             let resolved = cfg.resolve()?;
-            let dir = std::env::temp_dir().join(format!("boxpush-bench-train-{}", std::process::id()));
+            let dir =
+                std::env::temp_dir().join(format!("boxpush-bench-train-{}", std::process::id()));
             let _ = std::fs::remove_dir_all(&dir);
             let t = Instant::now();
             let inline = boxpush_learner::train::train_inline(
@@ -211,10 +217,18 @@ pub fn run_bench(cmd: BenchCmd) -> Result<()> {
             )?;
             let inline_wall = t.elapsed().as_secs_f64();
             let t = Instant::now();
-            crate::dist_cmd::train_cluster(&cfg, actors, None, Some(dir.join("cluster")), false, true)?;
+            crate::dist_cmd::train_cluster(
+                &cfg,
+                actors,
+                None,
+                Some(dir.join("cluster")),
+                false,
+                true,
+            )?;
             let cluster_wall = t.elapsed().as_secs_f64();
             let rows = std::fs::read_to_string(dir.join("cluster/metrics.jsonl"))?;
-            let last: serde_json::Value = serde_json::from_str(rows.lines().last().unwrap_or("{}"))?;
+            let last: serde_json::Value =
+                serde_json::from_str(rows.lines().last().unwrap_or("{}"))?;
             let cluster_sps = last["charts/SPS"].as_f64().unwrap_or(0.0);
             let out = json!({
                 "scenario": resolved.scenario,
