@@ -166,6 +166,9 @@ pub struct ServeArgs {
     /// Address.
     #[arg(long, default_value = "127.0.0.1:50052")]
     pub listen: SocketAddr,
+    /// Concurrent Act requests one forward pass may combine (1 disables batching).
+    #[arg(long, default_value_t = boxpush_learner::service::DEFAULT_MAX_BATCH)]
+    pub max_batch: usize,
     #[command(flatten)]
     pub sec: ServerSecurity,
 }
@@ -173,7 +176,7 @@ pub struct ServeArgs {
 /// Serves a checkpoint's policy.
 pub fn serve(a: ServeArgs) -> Result<()> {
     let net = a.sec.options(a.listen)?;
-    runtime()?.block_on(serve_checkpoint(&a.checkpoint, net))?;
+    runtime()?.block_on(serve_checkpoint(&a.checkpoint, net, a.max_batch))?;
     Ok(())
 }
 

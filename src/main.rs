@@ -1,5 +1,6 @@
 //! The `boxpush` command line: thin parsing over the workspace crates.
 
+mod bench_grpc;
 mod dist_cmd;
 mod sim_cmd;
 mod train_cmd;

@@ -77,6 +77,19 @@ pub struct RolloutArgs {
 /// Benchmark subcommands.
 #[derive(Subcommand)]
 pub enum BenchCmd {
+    /// Learner ingest (1/2/4 pushing clients) and Act latency (1/8/32 clients, with and
+    /// without server-side batching) over real gRPC on loopback.
+    Grpc {
+        /// Scenario.
+        #[arg(long, default_value = "warehouse")]
+        scenario: String,
+        /// Seconds per ingest measurement (Act uses half).
+        #[arg(long, default_value_t = 4.0)]
+        seconds: f64,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
     /// Training SPS of `train --inline` against `train --actors N`, same config, one run each.
     Train {
         #[command(flatten)]
@@ -194,6 +207,23 @@ pub fn run_sim(cmd: SimCmd) -> Result<()> {
 /// Runs a `bench` subcommand.
 pub fn run_bench(cmd: BenchCmd) -> Result<()> {
     match cmd {
+        BenchCmd::Grpc {
+            scenario,
+            seconds,
+            json,
+        } => {
+            let rt = tokio::runtime::Builder::new_multi_thread()
+                .worker_threads(2)
+                .enable_all()
+                .build()?;
+            let out = rt.block_on(crate::bench_grpc::run(&scenario, seconds))?;
+            rt.shutdown_timeout(std::time::Duration::from_secs(1));
+            if json {
+                println!("{out}");
+            } else {
+                println!("{}", serde_json::to_string_pretty(&out)?);
+            }
+        }
         BenchCmd::Train {
             mut cfg,
             steps,

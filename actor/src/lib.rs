@@ -35,9 +35,14 @@ impl From<tonic::Status> for ActorError {
 
 impl From<tonic::transport::Error> for ActorError {
     fn from(e: tonic::transport::Error) -> Self {
-        Self::Transient {
-            msg: format!("transport: {e}"),
+        // tonic's Display is just "transport error"; the source chain says what happened.
+        let mut msg = format!("transport: {e}");
+        let mut src = std::error::Error::source(&e);
+        while let Some(s) = src {
+            msg.push_str(&format!(": {s}"));
+            src = s.source();
         }
+        Self::Transient { msg }
     }
 }
 

@@ -54,6 +54,7 @@ pub struct PolicyState {
     checkpoint: String,
     cache: Mutex<Option<(u64, VarMap, Actor)>>,
     batcher: mpsc::Sender<ActJob>,
+    max_batch: usize,
 }
 
 /// Actions, log-probs and the policy version that produced them.
@@ -73,6 +74,7 @@ impl PolicyState {
         env: EnvSpec,
         weights: watch::Receiver<WeightsMsg>,
         checkpoint: String,
+        max_batch: usize,
     ) -> Result<Arc<Self>> {
         let spec = NetSpec::from_env(&env)?;
         let (tx, rx) = mpsc::channel(1024);
@@ -85,6 +87,7 @@ impl PolicyState {
             checkpoint,
             cache: Mutex::new(None),
             batcher: tx,
+            max_batch: max_batch.max(1),
         });
         // The worker holds a weak reference: when the server drops the state, the channel closes
         // and the worker ends (a strong one would keep itself alive and block runtime shutdown).
@@ -99,7 +102,7 @@ impl PolicyState {
         while let Some(first) = rx.blocking_recv() {
             let Some(this) = this.upgrade() else { return };
             let mut jobs = vec![first];
-            while jobs.len() < 256 {
+            while jobs.len() < this.max_batch {
                 match rx.try_recv() {
                     Ok(j) => jobs.push(j),
                     Err(_) => break,
@@ -702,6 +705,7 @@ pub async fn run_learner(
                 .as_ref()
                 .map(|p| p.display().to_string())
                 .unwrap_or_default(),
+            DEFAULT_MAX_BATCH,
         )?,
     };
     let core_state = state.clone();
@@ -810,8 +814,16 @@ fn core_loop(
     trainer.finish()
 }
 
-/// Runs the `Policy` service alone from a checkpoint (`boxpush serve`).
-pub async fn serve_checkpoint(path: &std::path::Path, net: ServeOptions) -> Result<()> {
+/// Requests one `Act` forward pass may combine.
+pub const DEFAULT_MAX_BATCH: usize = 256;
+
+/// Runs the `Policy` service alone from a checkpoint (`boxpush serve`); `max_batch = 1`
+/// disables server-side batching (for benchmarks).
+pub async fn serve_checkpoint(
+    path: &std::path::Path,
+    net: ServeOptions,
+    max_batch: usize,
+) -> Result<()> {
     let path = crate::checkpoint::resolve(path)?;
     let (meta, _) = crate::checkpoint::load(&path)?;
     let scenario = boxpush_sim::scenarios::build(&meta.config.scenario, meta.config.env.clone())
@@ -827,6 +839,7 @@ pub async fn serve_checkpoint(path: &std::path::Path, net: ServeOptions) -> Resu
             scenario.spec().clone(),
             wrx,
             path.display().to_string(),
+            max_batch,
         )?,
     };
     serve_router(&net, None, policy, shutdown_signal()).await

@@ -1,3 +1,6 @@
+//! Prints a trace of one heuristic episode (positions, contacts, actions every 10 steps):
+//! `cargo run --release -p boxpush-sim --example trace -- pair-large 3`. A debugging aid for the
+//! scripted baseline.
 #![allow(clippy::unwrap_used)]
 use boxpush_sim::policy::Baseline;
 use boxpush_sim::{VecEnv, VecEnvConfig, scenarios};

@@ -92,13 +92,10 @@ pub fn record(
     let mut actions = vec![0.0; spec.agents * spec.action_dim];
     loop {
         policy.act(&env, &mut actions);
-        // Snapshot before auto-reset replaces the world: step, and if the episode ended, the
-        // final pose is taken from the final world state kept in the recording of the last step.
-        let before = env.world(0).t;
         env.step(&actions)?;
+        // Auto-reset has already replaced the world of an episode that just ended, so the
+        // recording stops one control step (0.1 s) before the final pose.
         if env.terminated[0] || env.truncated[0] {
-            // The world was reset; the last frame is the one before (close enough at 10 Hz).
-            let _ = before;
             break;
         }
         rec.frames.push(snap(&env));

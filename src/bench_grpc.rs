@@ -1,0 +1,226 @@
+//! `boxpush bench grpc`: learner ingest from 1/2/4 pushing clients and `Act` latency with
+//! 1/8/32 concurrent clients, with and without server-side batching. Servers are real child
+//! processes on 127.0.0.1; clients are real gRPC clients in this process.
+
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use boxpush_actor::client::Connect;
+use boxpush_learner::config::TrainConfig;
+use boxpush_learner::ppo::Learner;
+use boxpush_learner::train::{LocalLink, Worker, scenario_for};
+use boxpush_proto::convert::chunk_from_trajectory;
+use boxpush_proto::{PROTOCOL_VERSION, pb};
+use prost::Message;
+use serde_json::json;
+
+struct Server(Child);
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn spawn(args: &[String]) -> Result<Server> {
+    Ok(Server(
+        Command::new(std::env::current_exe()?)
+            .args(args)
+            .env("RAYON_NUM_THREADS", "1")
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()?,
+    ))
+}
+
+fn port() -> Result<u16> {
+    Ok(std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port())
+}
+
+async fn connect(url: &str) -> Result<Connect> {
+    let c = Connect {
+        url: url.into(),
+        ..Connect::default()
+    };
+    for _ in 0..100 {
+        if c.learner().await.is_ok() {
+            return Ok(c);
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    anyhow::bail!("server at {url} did not come up")
+}
+
+/// Runs the benchmark and returns its JSON report.
+pub async fn run(scenario: &str, seconds: f64) -> Result<serde_json::Value> {
+    let cfg = TrainConfig::resolve(Some(scenario), Some("ippo"), None, &[])?;
+    // One real chunk, collected once, reused by every pushing client.
+    let (sc, spec) = scenario_for(&cfg)?;
+    let learner = Learner::new(cfg.clone(), spec)?;
+    let mut worker = Worker::new(&cfg, sc, 0, "bench")?;
+    let mut link = LocalLink::default();
+    link.publish(0, learner.actor_weights()?);
+    worker.sync(&mut link)?;
+    worker.collect_into(&mut link)?;
+    let traj = link.take().remove(0);
+    let chunk_steps = traj.env_steps() as u64;
+    let chunk_bytes = chunk_from_trajectory(&traj, "", 0).encoded_len() as u64;
+
+    let mut ingest = Vec::new();
+    for clients in [1usize, 2, 4] {
+        let p = port()?;
+        let _srv = spawn(&[
+            "learner".into(),
+            "--listen".into(),
+            format!("127.0.0.1:{p}"),
+            "--scenario".into(),
+            scenario.into(),
+            "--set".into(),
+            "total_timesteps=1000000000000".into(),
+            "--max-policy-lag".into(),
+            "1000000".into(),
+            "--quiet".into(),
+        ])?;
+        let c = connect(&format!("http://127.0.0.1:{p}")).await?;
+        let accepted = Arc::new(AtomicU64::new(0));
+        let deadline = Instant::now() + Duration::from_secs_f64(seconds);
+        let mut tasks = Vec::new();
+        for k in 0..clients {
+            let (c, accepted, traj) = (c.clone(), accepted.clone(), traj.clone());
+            tasks.push(tokio::spawn(async move {
+                let mut client = c.learner().await?;
+                let reg = client
+                    .register(pb::RegisterRequest {
+                        protocol_version: PROTOCOL_VERSION,
+                        actor_id: format!("bench-{k}"),
+                        run_id: format!("bench-{k}"),
+                        capabilities: vec![],
+                    })
+                    .await?
+                    .into_inner();
+                let mut weights = client
+                    .watch_weights(pb::WatchWeightsRequest {
+                        session: reg.session.clone(),
+                        after_version: 0,
+                    })
+                    .await?
+                    .into_inner();
+                let version = Arc::new(AtomicU64::new(0));
+                let v2 = version.clone();
+                tokio::spawn(async move {
+                    while let Ok(Some(w)) = weights.message().await {
+                        v2.store(w.version, Ordering::Relaxed);
+                    }
+                });
+                let (tx, rx) = tokio::sync::mpsc::channel(1);
+                let mut acks = client
+                    .push_trajectories(tokio_stream::wrappers::ReceiverStream::new(rx))
+                    .await?
+                    .into_inner();
+                let mut id = 0u64;
+                while Instant::now() < deadline {
+                    let mut t = traj.clone();
+                    t.policy_version = version.load(Ordering::Relaxed);
+                    tx.send(chunk_from_trajectory(&t, &reg.session, id)).await?;
+                    id += 1;
+                    match acks.message().await? {
+                        Some(a) if a.accepted => {
+                            accepted.fetch_add(1, Ordering::Relaxed);
+                        }
+                        _ => {}
+                    }
+                }
+                Ok::<(), anyhow::Error>(())
+            }));
+        }
+        let start = Instant::now();
+        for t in tasks {
+            t.await??;
+        }
+        let secs = start.elapsed().as_secs_f64();
+        let n = accepted.load(Ordering::Relaxed);
+        ingest.push(json!({
+            "clients": clients,
+            "chunks_per_s": n as f64 / secs,
+            "env_steps_per_s": (n * chunk_steps) as f64 / secs,
+            "mb_per_s": (n * chunk_bytes) as f64 / secs / 1e6,
+        }));
+    }
+
+    // Act latency: a checkpoint of a fresh model, served with and without batching.
+    let dir = std::env::temp_dir().join(format!("boxpush-bench-grpc-{}", std::process::id()));
+    let ckpt = boxpush_learner::checkpoint::save(&dir, &learner, 0)?;
+    let obs = traj.obs[..traj.agents * traj.obs_dim].to_vec();
+    let mut act = Vec::new();
+    for max_batch in [1usize, 256] {
+        let p = port()?;
+        let _srv = spawn(&[
+            "serve".into(),
+            "--checkpoint".into(),
+            ckpt.display().to_string(),
+            "--listen".into(),
+            format!("127.0.0.1:{p}"),
+            "--max-batch".into(),
+            max_batch.to_string(),
+        ])?;
+        let c = connect(&format!("http://127.0.0.1:{p}")).await?;
+        for clients in [1usize, 8, 32] {
+            let deadline = Instant::now() + Duration::from_secs_f64(seconds / 2.0);
+            let mut tasks = Vec::new();
+            for _ in 0..clients {
+                let (c, obs) = (c.clone(), obs.clone());
+                tasks.push(tokio::spawn(async move {
+                    let mut client = c.policy().await?;
+                    let mut lat = Vec::new();
+                    while Instant::now() < deadline {
+                        let t = Instant::now();
+                        client
+                            .act(pb::ActRequest {
+                                obs: obs.clone(),
+                                num_envs: 1,
+                                deterministic: true,
+                                seed: 0,
+                            })
+                            .await?;
+                        lat.push(t.elapsed().as_secs_f64() * 1e6);
+                    }
+                    Ok::<Vec<f64>, anyhow::Error>(lat)
+                }));
+            }
+            let start = Instant::now();
+            let mut all = Vec::new();
+            for t in tasks {
+                all.extend(t.await??);
+            }
+            let secs = start.elapsed().as_secs_f64();
+            all.sort_by(f64::total_cmp);
+            let pct = |q: f64| {
+                all.get(((all.len() as f64 - 1.0) * q) as usize)
+                    .copied()
+                    .unwrap_or(0.0)
+            };
+            act.push(json!({
+                "server_batching": max_batch > 1,
+                "clients": clients,
+                "qps": all.len() as f64 / secs,
+                "p50_us": pct(0.5),
+                "p99_us": pct(0.99),
+            }));
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok::<serde_json::Value, anyhow::Error>(json!({
+        "scenario": scenario,
+        "chunk_env_steps": chunk_steps,
+        "chunk_bytes": chunk_bytes,
+        "ingest": ingest,
+        "act": act,
+    }))
+    .context("bench grpc")
+}
