@@ -99,16 +99,7 @@ impl FromStr for DistKind {
     }
 }
 
-fn check_same_shape(what: &str, want: &Tensor, got: &Tensor) -> Result<()> {
-    if want.dims() != got.dims() {
-        return Err(LearnerError::shape(
-            what,
-            format!("{:?}", want.dims()),
-            format!("{:?}", got.dims()),
-        ));
-    }
-    Ok(())
-}
+use crate::error::check_same_shape;
 
 fn check_rank2(what: &str, t: &Tensor) -> Result<(usize, usize)> {
     t.dims2()

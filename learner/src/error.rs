@@ -69,3 +69,19 @@ impl LearnerError {
 
 /// The crate's result alias.
 pub type Result<T> = std::result::Result<T, LearnerError>;
+
+/// Fails with [`LearnerError::Shape`] unless `got` has the shape of `want`.
+pub(crate) fn check_same_shape(
+    what: &str,
+    want: &candle_core::Tensor,
+    got: &candle_core::Tensor,
+) -> Result<()> {
+    if want.dims() != got.dims() {
+        return Err(LearnerError::shape(
+            what,
+            format!("{:?}", want.dims()),
+            format!("{:?}", got.dims()),
+        ));
+    }
+    Ok(())
+}

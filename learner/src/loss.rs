@@ -24,16 +24,7 @@ pub struct SurrogateOut {
     pub clipfrac: f32,
 }
 
-fn check_same(what: &str, want: &Tensor, got: &Tensor) -> Result<()> {
-    if want.dims() != got.dims() {
-        return Err(LearnerError::shape(
-            what,
-            format!("{:?}", want.dims()),
-            format!("{:?}", got.dims()),
-        ));
-    }
-    Ok(())
-}
+use crate::error::check_same_shape as check_same;
 
 /// The PPO clipped surrogate objective (Schulman et al. 2017, eq. 7), negated for
 /// minimisation, as cleanrl computes `pg_loss`.
