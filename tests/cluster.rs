@@ -151,6 +151,22 @@ async fn happy_path_two_actors_policy_and_health() {
     );
     let rows = metrics(&dir);
     assert!(rows.len() >= 3);
+    // Data from a policy more than max_policy_lag (4) versions old is rejected as stale.
+    wait_until(60, "version 6", || applied_version(&a0.log_text()) >= 6);
+    let mut client = LearnerClient::new(ch.clone());
+    let reg = client
+        .register(register_req(boxpush_proto::PROTOCOL_VERSION))
+        .await
+        .unwrap()
+        .into_inner();
+    let acks = push(&mut client, vec![tiny_chunk(&reg.session, 0, 0)])
+        .await
+        .unwrap();
+    assert!(
+        !acks[0].accepted && acks[0].reason.contains("stale"),
+        "{:?}",
+        acks[0]
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
