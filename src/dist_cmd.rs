@@ -48,7 +48,8 @@ impl ServerSecurity {
         };
         Ok(ServeOptions {
             listen: Some(listen),
-            token: self.token.clone(),
+            // An empty BOXPUSH_TOKEN (e.g. compose's `${BOXPUSH_TOKEN:-}`) means no token.
+            token: self.token.clone().filter(|t| !t.is_empty()),
             tls,
         })
     }
@@ -69,7 +70,7 @@ impl ClientSecurity {
     fn connect(&self, url: &str) -> Result<Connect> {
         Ok(Connect {
             url: url.to_string(),
-            token: self.token.clone(),
+            token: self.token.clone().filter(|t| !t.is_empty()),
             tls_ca: match &self.tls_ca {
                 Some(p) => {
                     Some(std::fs::read(p).with_context(|| format!("reading {}", p.display()))?)
