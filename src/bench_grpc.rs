@@ -63,7 +63,7 @@ pub async fn run(scenario: &str, seconds: f64) -> Result<serde_json::Value> {
     // One real chunk, collected once, reused by every pushing client.
     let (sc, spec) = scenario_for(&cfg)?;
     let learner = Learner::new(cfg.clone(), spec)?;
-    let mut worker = Worker::new(&cfg, sc, 0, "bench")?;
+    let mut worker = Worker::new(&cfg.rollout(), sc, 0, "bench")?;
     let mut link = LocalLink::default();
     link.publish(0, learner.actor_weights()?);
     worker.sync(&mut link)?;

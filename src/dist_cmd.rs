@@ -13,6 +13,7 @@ use clap::Args;
 use nix::sys::signal::{Signal, kill};
 use nix::unistd::Pid;
 use tokio::process::{Child, Command};
+use tokio_util::sync::CancellationToken;
 
 use crate::train_cmd::ConfigArgs;
 
@@ -154,7 +155,15 @@ pub fn actor(a: ActorArgs) -> Result<()> {
         threads: a.threads,
         max_in_flight: 1,
     };
-    runtime()?.block_on(run_actor(opts))?;
+    runtime()?.block_on(async move {
+        let token = CancellationToken::new();
+        let on_signal = token.clone();
+        tokio::spawn(async move {
+            boxpush_learner::service::shutdown_signal().await;
+            on_signal.cancel();
+        });
+        run_actor(opts, token).await
+    })?;
     Ok(())
 }
 

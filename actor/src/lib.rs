@@ -46,8 +46,8 @@ impl From<tonic::transport::Error> for ActorError {
     }
 }
 
-impl From<boxpush_learner::LearnerError> for ActorError {
-    fn from(e: boxpush_learner::LearnerError) -> Self {
+impl From<boxpush_policy::PolicyError> for ActorError {
+    fn from(e: boxpush_policy::PolicyError) -> Self {
         Self::Fatal { msg: e.to_string() }
     }
 }

@@ -6,9 +6,10 @@ use std::time::Duration;
 
 use tokio::sync::mpsc;
 use tokio_stream::StreamExt;
+use tokio_util::sync::CancellationToken;
 
-use boxpush_learner::config::TrainConfig;
-use boxpush_learner::train::{TrajectorySink, WeightSource, Worker, scenario_for};
+use boxpush_policy::RolloutConfig;
+use boxpush_policy::worker::{TrajectorySink, WeightSource, Worker};
 use boxpush_proto::convert::chunk_from_trajectory;
 use boxpush_proto::{PROTOCOL_VERSION, pb};
 use boxpush_sim::Trajectory;
@@ -39,7 +40,7 @@ struct WeightSlot(Arc<Mutex<Option<Versioned>>>);
 type Versioned = (u64, Vec<u8>);
 
 impl WeightSource for WeightSlot {
-    fn latest(&mut self) -> boxpush_learner::Result<Option<(u64, Vec<u8>)>> {
+    fn latest(&mut self) -> boxpush_policy::Result<Option<(u64, Vec<u8>)>> {
         Ok(self.0.lock().unwrap_or_else(|p| p.into_inner()).take())
     }
 }
@@ -49,7 +50,7 @@ impl WeightSource for WeightSlot {
 struct Outbox(Option<Trajectory>);
 
 impl TrajectorySink for Outbox {
-    fn submit(&mut self, traj: Trajectory) -> boxpush_learner::Result<()> {
+    fn submit(&mut self, traj: Trajectory) -> boxpush_policy::Result<()> {
         self.0 = Some(traj);
         Ok(())
     }
@@ -61,14 +62,15 @@ enum Ended {
     Stopped,
 }
 
-/// Runs the actor until SIGTERM/Ctrl-C (or a fatal refusal), reconnecting as needed.
-pub async fn run_actor(opts: ActorOptions) -> Result<(), ActorError> {
+/// Runs the actor until `shutdown` is cancelled (SIGTERM/Ctrl-C in the CLI) or the learner
+/// refuses it for good, reconnecting as needed.
+pub async fn run_actor(opts: ActorOptions, shutdown: CancellationToken) -> Result<(), ActorError> {
     let stop = Arc::new(AtomicBool::new(false));
     {
         let stop = stop.clone();
         tokio::spawn(async move {
-            boxpush_learner::service::shutdown_signal().await;
-            tracing::info!("signal received: flushing and exiting");
+            shutdown.cancelled().await;
+            tracing::info!("stop requested: flushing and exiting");
             stop.store(true, Ordering::Relaxed);
         });
     }
@@ -124,9 +126,12 @@ async fn session(
     backoff.reset();
     tracing::info!(version = reg.policy_version, "registered with learner");
     // (Re)build the envs only when the run's config changed (e.g. a different learner).
-    if worker.as_ref().is_none_or(|(c, _)| *c != reg.config_json) {
-        let mut cfg: TrainConfig =
-            serde_json::from_str(&reg.config_json).map_err(|e| ActorError::Fatal {
+    if worker
+        .as_ref()
+        .is_none_or(|(c, _)| *c != reg.actor_config_json)
+    {
+        let mut cfg: RolloutConfig =
+            serde_json::from_str(&reg.actor_config_json).map_err(|e| ActorError::Fatal {
                 msg: format!("learner sent a config this actor cannot read: {e}"),
             })?;
         if let Some(e) = opts.envs {
@@ -135,13 +140,13 @@ async fn session(
         if let Some(t) = opts.threads {
             cfg.threads = t;
         }
-        let (scenario, _) = scenario_for(&cfg)?;
+        let (scenario, _) = cfg.scenario()?;
         let index = uuid::Uuid::parse_str(run_id)
             .map(|u| u.as_u64_pair().0 % 1_000_000)
             .unwrap_or(0);
         let mut w = Worker::new(&cfg, scenario, index, &opts.actor_id)?;
         w.set_stop_flag(stop.clone());
-        *worker = Some((reg.config_json.clone(), w));
+        *worker = Some((reg.actor_config_json.clone(), w));
     }
     let Some((_, w)) = worker.as_mut() else {
         return Err(ActorError::Fatal {

@@ -256,6 +256,36 @@ impl TrainConfig {
         }
     }
 
+    /// The policy architecture this config trains.
+    pub fn arch(&self) -> boxpush_policy::model::Arch {
+        let parts = self.algo.parts();
+        boxpush_policy::model::Arch {
+            graph: parts.graph,
+            per_robot: parts.per_robot,
+            hidden: self.hidden.clone(),
+            agent_id: self.agent_id,
+            gnn_dim: self.gnn_dim,
+            comm_radius: (self.comm_radius > 0.0).then_some(self.comm_radius),
+            dist: self.dist,
+            init_log_std: self.init_log_std,
+            seed: self.seed,
+        }
+    }
+
+    /// What rollout workers need of this config (sent to actors when they register).
+    pub fn rollout(&self) -> boxpush_policy::RolloutConfig {
+        boxpush_policy::RolloutConfig {
+            scenario: self.scenario.clone(),
+            env: self.env.clone(),
+            arch: self.arch(),
+            num_envs: self.num_envs,
+            steps: self.rollout_len(),
+            group_size: self.group_size,
+            seed: self.seed,
+            threads: self.threads,
+        }
+    }
+
     /// Pretty TOML for `boxpush config show`.
     pub fn to_toml(&self) -> Result<String> {
         toml::to_string_pretty(self).map_err(|e| LearnerError::config(e.to_string()))

@@ -44,6 +44,10 @@ pub enum LearnerError {
     /// A safetensors (de)serialisation failure.
     #[error("safetensors: {0}")]
     Safetensors(#[from] safetensors::SafeTensorError),
+
+    /// An error from the inference side (networks, distributions, weights, rollouts).
+    #[error(transparent)]
+    Policy(#[from] boxpush_policy::PolicyError),
 }
 
 impl LearnerError {
@@ -76,12 +80,5 @@ pub(crate) fn check_same_shape(
     want: &candle_core::Tensor,
     got: &candle_core::Tensor,
 ) -> Result<()> {
-    if want.dims() != got.dims() {
-        return Err(LearnerError::shape(
-            what,
-            format!("{:?}", want.dims()),
-            format!("{:?}", got.dims()),
-        ));
-    }
-    Ok(())
+    Ok(boxpush_policy::error::check_same_shape(what, want, got)?)
 }

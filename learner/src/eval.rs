@@ -10,7 +10,7 @@ use boxpush_sim::{VecEnv, VecEnvConfig};
 
 use crate::checkpoint;
 use crate::error::{LearnerError, Result};
-use crate::model::{Arch, Model, NetSpec, import};
+use crate::model::{NetSpec, actor_only, import};
 
 /// Evaluation result (`--json`).
 #[derive(Clone, Debug, Serialize)]
@@ -52,7 +52,7 @@ pub fn evaluate(
         .map_err(|e| LearnerError::config(e.to_string()))?;
     let spec = NetSpec::from_env(scenario.spec())?;
     checkpoint::check_compatible(&meta, &spec)?;
-    let (varmap, actor) = Model::actor_only(&Arch::from_config(&meta.config), &spec)?;
+    let (varmap, actor) = actor_only(&meta.config.arch(), &spec)?;
     import(
         &varmap,
         "actor.",

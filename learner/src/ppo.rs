@@ -101,8 +101,8 @@ pub struct Learner {
 impl Learner {
     /// A freshly initialised learner.
     pub fn new(cfg: TrainConfig, spec: NetSpec) -> Result<Self> {
-        let arch = Arch::from_config(&cfg);
-        let model = Model::new(&arch, &spec)?;
+        let arch = cfg.arch();
+        let model = Model::new(&arch, cfg.algo.parts().critic, &spec)?;
         let vars = model.named_vars();
         let opt = Adam::new(
             vars.clone(),
@@ -111,7 +111,7 @@ impl Learner {
                 ..AdamConfig::default()
             },
         )?;
-        let value_rms = (cfg.value_norm && arch.parts.critic != CriticKind::None)
+        let value_rms = (cfg.value_norm && cfg.algo.parts().critic != CriticKind::None)
             .then(|| RunningMeanStd::new(1));
         let mut l = Self {
             cfg,
@@ -133,7 +133,7 @@ impl Learner {
 
     /// Safetensors bytes of the actor (what rollout workers load).
     pub fn actor_weights(&self) -> Result<Vec<u8>> {
-        export(&self.model.varmap, "actor.")
+        Ok(export(&self.model.varmap, "actor.")?)
     }
 
     /// Rebuilds the frozen reference policy from the current actor (KL term of GRPO/TGRPO).
@@ -283,7 +283,7 @@ impl Learner {
     /// Advantages and (denormalised) values `[T·E·N]` of one chunk.
     fn advantages(&self, t: &Trajectory) -> Result<(Vec<f32>, Vec<f32>)> {
         let (steps, e, n) = (t.steps, t.envs, t.agents);
-        let parts = self.arch.parts;
+        let parts = self.cfg.algo.parts();
         match parts.advantage {
             AdvantageKind::Gae => {
                 let critic = self

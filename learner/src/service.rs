@@ -27,7 +27,7 @@ use tonic::{Request, Response, Status, Streaming};
 
 use crate::config::TrainConfig;
 use crate::error::{LearnerError, Result};
-use crate::model::{Actor, Arch, Model, NetSpec, import};
+use crate::model::{Actor, Arch, NetSpec, actor_only, import};
 use crate::train::{RunOptions, Trainer};
 
 /// Current weights: version and safetensors bytes.
@@ -80,7 +80,7 @@ impl PolicyState {
         let (tx, rx) = mpsc::channel(1024);
         let state = Arc::new(Self {
             env,
-            arch: Arch::from_config(cfg),
+            arch: cfg.arch(),
             spec,
             cfg: cfg.clone(),
             weights,
@@ -147,7 +147,7 @@ impl PolicyState {
         let w = self.weights.borrow().clone();
         let mut cache = self.cache.lock().unwrap_or_else(|p| p.into_inner());
         if cache.as_ref().is_none_or(|(v, ..)| *v != w.0) {
-            let (vm, actor) = Model::actor_only(&self.arch, &self.spec).map_err(internal)?;
+            let (vm, actor) = actor_only(&self.arch, &self.spec).map_err(internal)?;
             import(&vm, "actor.", &w.1).map_err(internal)?;
             *cache = Some((w.0, vm, actor));
         }
@@ -397,6 +397,8 @@ impl pb::learner_server::Learner for LearnerSvc {
             protocol_version: PROTOCOL_VERSION,
             session,
             config_json: serde_json::to_string(&self.state.cfg).map_err(internal)?,
+            actor_config_json: serde_json::to_string(&self.state.cfg.rollout())
+                .map_err(internal)?,
             policy_version: version,
             min_policy_version: version.saturating_sub(self.state.max_policy_lag),
         }))

@@ -104,7 +104,7 @@ fn checkpoint_round_trip_gives_identical_actions_and_updates() {
     let c = cfg("pair-large", "mappo", &["num_envs=8", "num_steps=16"]);
     let (scenario, spec) = scenario_for(&c).unwrap();
     let mut learner = Learner::new(c.clone(), spec.clone()).unwrap();
-    let mut worker = Worker::new(&c, scenario, 0, "t").unwrap();
+    let mut worker = Worker::new(&c.rollout(), scenario, 0, "t").unwrap();
     let mut link = LocalLink::default();
     for _ in 0..2 {
         let batch = collect(&c, &learner, &mut worker, &mut link);
@@ -184,7 +184,7 @@ fn non_finite_updates_are_refused_and_the_weights_kept() {
     );
     let (scenario, spec) = scenario_for(&c).unwrap();
     let mut learner = Learner::new(c.clone(), spec).unwrap();
-    let mut worker = Worker::new(&c, scenario, 0, "t").unwrap();
+    let mut worker = Worker::new(&c.rollout(), scenario, 0, "t").unwrap();
     let mut link = LocalLink::default();
     let mut batch = collect(&c, &learner, &mut worker, &mut link);
     // Finite but absurd rewards overflow the advantages to inf/NaN inside the update.
@@ -209,7 +209,7 @@ fn bad_chunks_are_rejected_with_a_reason() {
     let c = cfg("pair-large", "ippo", &["num_envs=2", "num_steps=4"]);
     let (scenario, spec) = scenario_for(&c).unwrap();
     let learner = Learner::new(c.clone(), spec).unwrap();
-    let mut worker = Worker::new(&c, scenario, 0, "t").unwrap();
+    let mut worker = Worker::new(&c.rollout(), scenario, 0, "t").unwrap();
     let mut link = LocalLink::default();
     let good = collect(&c, &learner, &mut worker, &mut link).remove(0);
     assert!(learner.check(&good).is_ok());
@@ -241,7 +241,7 @@ fn every_algorithm_and_distribution_runs_an_update() {
             );
             let (scenario, spec) = scenario_for(&c).unwrap();
             let mut learner = Learner::new(c.clone(), spec).unwrap();
-            let mut worker = Worker::new(&c, scenario, 0, "t").unwrap();
+            let mut worker = Worker::new(&c.rollout(), scenario, 0, "t").unwrap();
             let mut link = LocalLink::default();
             for _ in 0..2 {
                 let batch = collect(&c, &learner, &mut worker, &mut link);

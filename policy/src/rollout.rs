@@ -10,7 +10,7 @@ use rand_chacha::ChaCha8Rng;
 use boxpush_sim::trajectory::Bootstrap;
 use boxpush_sim::{Scenario, Trajectory, VecEnv, VecEnvConfig};
 
-use crate::error::{LearnerError, Result};
+use crate::error::Result;
 use crate::model::Actor;
 
 /// Owns the envs and the sampling RNG of one rollout worker.
@@ -39,8 +39,7 @@ impl Collector {
                 group_size,
                 threads,
             },
-        )
-        .map_err(|e| LearnerError::config(e.to_string()))?;
+        )?;
         Ok(Self {
             env,
             rng: ChaCha8Rng::seed_from_u64(seed ^ 0xac70_0000),
@@ -116,9 +115,7 @@ impl Collector {
             t.obs.extend_from_slice(&self.env.obs);
             t.state.extend_from_slice(&self.env.state);
             let (actions, logp) = actor.act(&self.env.obs, &mut self.rng, false)?;
-            self.env
-                .step(&actions)
-                .map_err(|err| LearnerError::config(err.to_string()))?;
+            self.env.step(&actions)?;
             t.actions.extend_from_slice(&actions);
             t.logp.extend_from_slice(&logp);
             t.rewards.extend_from_slice(&self.env.reward);

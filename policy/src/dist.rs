@@ -29,7 +29,7 @@ use rand::Rng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
-use crate::error::{LearnerError, Result};
+use crate::error::{PolicyError, Result};
 use crate::special::{digamma, lbeta, softplus};
 
 /// `ln(2π) / 2`.
@@ -82,7 +82,7 @@ impl fmt::Display for DistKind {
 }
 
 impl FromStr for DistKind {
-    type Err = LearnerError;
+    type Err = PolicyError;
 
     fn from_str(s: &str) -> Result<Self> {
         let wanted = s.trim().to_ascii_lowercase();
@@ -91,7 +91,7 @@ impl FromStr for DistKind {
             .find(|k| k.name() == wanted)
             .ok_or_else(|| {
                 let valid: Vec<&str> = DistKind::ALL.iter().map(|k| k.name()).collect();
-                LearnerError::config(format!(
+                PolicyError::config(format!(
                     "unknown action distribution {s:?}; valid: {}",
                     valid.join(", ")
                 ))
@@ -103,7 +103,7 @@ use crate::error::check_same_shape;
 
 fn check_rank2(what: &str, t: &Tensor) -> Result<(usize, usize)> {
     t.dims2()
-        .map_err(|_| LearnerError::shape(what, "[M, A] (rank 2)", format!("{:?}", t.dims())))
+        .map_err(|_| PolicyError::shape(what, "[M, A] (rank 2)", format!("{:?}", t.dims())))
 }
 
 /// Fills an `[M, A]` tensor (dtype and device of `like`) with values drawn on the host.
@@ -135,7 +135,7 @@ impl DiagNormal {
     pub fn new(mean: Tensor, log_std: &Tensor) -> Result<Self> {
         check_rank2("normal mean", &mean)?;
         let log_std = log_std.broadcast_as(mean.shape()).map_err(|_| {
-            LearnerError::shape(
+            PolicyError::shape(
                 "normal log_std",
                 format!("broadcastable to {:?}", mean.dims()),
                 format!("{:?}", log_std.dims()),
@@ -211,7 +211,7 @@ impl Beta {
         check_same_shape("beta beta", &alpha, &beta)?;
         for (what, t) in [("beta low", &low), ("beta high", &high)] {
             if t.dims() != [a_dim] {
-                return Err(LearnerError::shape(
+                return Err(PolicyError::shape(
                     what,
                     format!("[{a_dim}]"),
                     format!("{:?}", t.dims()),
@@ -337,7 +337,7 @@ impl Beta {
         let mut x = Vec::with_capacity(a.len());
         for (&ai, &bi) in a.iter().zip(&b) {
             let d = rand_distr::Beta::new(ai, bi).map_err(|e| {
-                LearnerError::non_finite(format!("beta parameters ({ai}, {bi}): {e}"))
+                PolicyError::non_finite(format!("beta parameters ({ai}, {bi}): {e}"))
             })?;
             x.push(d.sample(rng));
         }
@@ -373,7 +373,7 @@ impl ActionDist {
         let a_dim = low.dim(0)?;
         let want = kind.head_dim(a_dim, log_std.is_none());
         if width != want {
-            return Err(LearnerError::shape(
+            return Err(PolicyError::shape(
                 format!("{kind} policy head"),
                 format!("[M, {want}] for action dim {a_dim}"),
                 format!("{:?}", head.dims()),
@@ -396,7 +396,7 @@ impl ActionDist {
                     high.clone(),
                 )?))
             }
-            (DistKind::Beta, Some(_)) => Err(LearnerError::config(
+            (DistKind::Beta, Some(_)) => Err(PolicyError::config(
                 "the beta distribution takes no log_std parameter",
             )),
         }
@@ -447,7 +447,7 @@ impl ActionDist {
         match (self, other) {
             (Self::Normal(p), Self::Normal(q)) => p.kl(q),
             (Self::Beta(p), Self::Beta(q)) => p.kl(q),
-            _ => Err(LearnerError::config(format!(
+            _ => Err(PolicyError::config(format!(
                 "KL between different families: {} vs {}",
                 self.kind(),
                 other.kind()

@@ -8,7 +8,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
 use super::{derive_seed, name_hash};
-use crate::error::{LearnerError, Result};
+use crate::error::{PolicyError, Result};
 
 /// Shape and initialisation of a [`GroupedLinear`].
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -41,7 +41,7 @@ impl GroupedLinear {
     /// Builds (or fetches) the layer's variables under `vb`.
     pub fn new(vb: VarBuilder, cfg: GroupedLinearConfig) -> Result<Self> {
         if cfg.groups == 0 || cfg.in_dim == 0 || cfg.out_dim == 0 {
-            return Err(LearnerError::config(format!(
+            return Err(PolicyError::config(format!(
                 "degenerate linear layer {cfg:?}"
             )));
         }
@@ -81,7 +81,7 @@ impl GroupedLinear {
             &[_, i] if groups == 1 && i == in_dim => {
                 Ok(self.forward(&x.unsqueeze(0)?)?.squeeze(0)?)
             }
-            other => Err(LearnerError::shape(
+            other => Err(PolicyError::shape(
                 "grouped linear input",
                 format!("[{groups}, M, {in_dim}]"),
                 format!("{other:?}"),

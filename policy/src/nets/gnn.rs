@@ -16,7 +16,7 @@ use candle_nn::VarBuilder;
 
 use super::linear::{GroupedLinear, GroupedLinearConfig};
 use super::mlp::{Mlp, MlpConfig};
-use crate::error::{LearnerError, Result};
+use crate::error::{PolicyError, Result};
 
 /// Number of edge features: `p_j − p_i` (2), `|p_j − p_i|` (1), `v_j − v_i` (2).
 pub const EDGE_DIM: usize = 5;
@@ -138,7 +138,7 @@ impl GraphLayer {
     ) -> Result<Tensor> {
         let (b, n, d) = h.dims3()?;
         if d != self.cfg.embed_dim || (self.cfg.groups != 1 && n != self.cfg.groups) {
-            return Err(LearnerError::shape(
+            return Err(PolicyError::shape(
                 "graph layer embeddings",
                 format!(
                     "[B, {}, {}]",
@@ -157,7 +157,7 @@ impl GraphLayer {
             ("graph layer velocities", vel),
         ] {
             if t.dims() != [b, n, 2] {
-                return Err(LearnerError::shape(
+                return Err(PolicyError::shape(
                     what,
                     format!("[{b}, {n}, 2]"),
                     format!("{:?}", t.dims()),

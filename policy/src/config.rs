@@ -1,0 +1,43 @@
+//! What a rollout worker needs to know about a run: the scenario, the policy's architecture
+//! and the shape of the chunks it collects. The learner derives it from its training config
+//! and sends it to actors in `RegisterResponse.actor_config_json`; actors never see the
+//! learner's own hyperparameters.
+
+use std::sync::Arc;
+
+use boxpush_sim::{Scenario, ScenarioConfig};
+use serde::{Deserialize, Serialize};
+
+use crate::error::Result;
+use crate::model::{Arch, NetSpec};
+
+/// The actor's view of a run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RolloutConfig {
+    /// Registered scenario name.
+    pub scenario: String,
+    /// The scenario's full config.
+    pub env: ScenarioConfig,
+    /// Policy architecture (what the weights fit).
+    pub arch: Arch,
+    /// Envs per worker.
+    pub num_envs: usize,
+    /// Steps per env per chunk.
+    pub steps: usize,
+    /// Envs per group (GRPO/TGRPO group reset); 1 otherwise.
+    pub group_size: usize,
+    /// Run seed; workers derive their env and sampling seeds from it and their index.
+    pub seed: u64,
+    /// Env-stepping threads per worker.
+    pub threads: usize,
+}
+
+impl RolloutConfig {
+    /// Builds the scenario and the network spec this config describes.
+    pub fn scenario(&self) -> Result<(Arc<dyn Scenario>, NetSpec)> {
+        let scenario = boxpush_sim::scenarios::build(&self.scenario, self.env.clone())?;
+        let spec = NetSpec::from_env(scenario.spec())?;
+        Ok((scenario, spec))
+    }
+}

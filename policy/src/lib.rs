@@ -1,0 +1,28 @@
+//! boxpush-policy: everything needed to *run* a policy, nothing needed to train one.
+//!
+//! Actor processes and policy servers link this crate (with `sim`), never the learner. Module
+//! map (everything is f32 and device-agnostic: functions take the device from their inputs):
+//!
+//! - [`error`]: the crate's error enum [`PolicyError`] and [`Result`] alias.
+//! - [`special`]: `lgamma`, `digamma` and `softplus` composed from differentiable candle ops
+//!   (candle 0.11 has no such kernels, and the Beta policy needs their gradients).
+//! - [`dist`]: action distributions (diagonal Gaussian, scaled Beta) with log-prob, entropy,
+//!   KL, mode and seeded host-side sampling.
+//! - [`nets`]: grouped (shared or per-robot) linear layers, MLPs and the GPPO/HetGPPO graph
+//!   layer.
+//! - [`model`]: the actor, the trunk the learner's critic reuses, weight export/import.
+//! - [`config`]: [`RolloutConfig`], the actor's view of a run.
+//! - [`rollout`]: the rollout collector shared by inline training and actor processes.
+//! - [`worker`]: a rollout worker and the sink/source traits it talks through.
+
+pub mod config;
+pub mod dist;
+pub mod error;
+pub mod model;
+pub mod nets;
+pub mod rollout;
+pub mod special;
+pub mod worker;
+
+pub use config::RolloutConfig;
+pub use error::{PolicyError, Result};
