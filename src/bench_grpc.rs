@@ -186,6 +186,7 @@ pub async fn run(scenario: &str, seconds: f64) -> Result<serde_json::Value> {
                                 num_envs: 1,
                                 deterministic: true,
                                 seed: 0,
+                                plans: vec![],
                             })
                             .await?;
                         lat.push(t.elapsed().as_secs_f64() * 1e6);

@@ -7,8 +7,10 @@ use std::time::Duration;
 use anyhow::{Context, Result, bail};
 use boxpush_actor::client::Connect;
 use boxpush_actor::worker::{ActorOptions, run_actor};
-use boxpush_learner::service::{ServeOptions, run_learner, serve_checkpoint};
-use boxpush_learner::train::RunOptions;
+use boxpush_learner::server::{
+    LearnerOptions, Limits, ServeOptions, run_learner, serve_checkpoint, shutdown_signal,
+};
+use boxpush_learner::train::{RunOptions, resume_config};
 use clap::Args;
 use nix::sys::signal::{Signal, kill};
 use nix::unistd::Pid;
@@ -24,27 +26,31 @@ fn runtime() -> Result<tokio::runtime::Runtime> {
         .build()?)
 }
 
+fn read(p: &std::path::Path) -> Result<Vec<u8>> {
+    std::fs::read(p).with_context(|| format!("reading {}", p.display()))
+}
+
 /// Security flags of a server.
 #[derive(Args, Clone, Debug)]
 pub struct ServerSecurity {
     /// Require `authorization: Bearer TOKEN` on every Learner/Policy RPC.
     #[arg(long, env = "BOXPUSH_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
-    /// TLS certificate (PEM).
-    #[arg(long, requires = "tls_key")]
+    /// TLS certificate chain (PEM), e.g. `server.pem` from `boxpush certs`.
+    #[arg(long, requires = "tls_key", env = "BOXPUSH_TLS_CERT")]
     pub tls_cert: Option<PathBuf>,
-    /// TLS private key (PEM).
-    #[arg(long, requires = "tls_cert")]
+    /// TLS private key (PEM), e.g. `server-key.pem` from `boxpush certs`.
+    #[arg(long, requires = "tls_cert", env = "BOXPUSH_TLS_KEY")]
     pub tls_key: Option<PathBuf>,
+    /// Mutual TLS: accept only clients presenting a certificate signed by this CA (PEM).
+    #[arg(long, requires = "tls_cert", env = "BOXPUSH_TLS_CLIENT_CA")]
+    pub tls_client_ca: Option<PathBuf>,
 }
 
 impl ServerSecurity {
     fn options(&self, listen: SocketAddr) -> Result<ServeOptions> {
         let tls = match (&self.tls_cert, &self.tls_key) {
-            (Some(c), Some(k)) => Some((
-                std::fs::read(c).with_context(|| format!("reading {}", c.display()))?,
-                std::fs::read(k).with_context(|| format!("reading {}", k.display()))?,
-            )),
+            (Some(c), Some(k)) => Some((read(c)?, read(k)?)),
             _ => None,
         };
         Ok(ServeOptions {
@@ -52,6 +58,7 @@ impl ServerSecurity {
             // An empty BOXPUSH_TOKEN (e.g. compose's `${BOXPUSH_TOKEN:-}`) means no token.
             token: self.token.clone().filter(|t| !t.is_empty()),
             tls,
+            tls_client_ca: self.tls_client_ca.as_deref().map(read).transpose()?,
         })
     }
 }
@@ -62,24 +69,42 @@ pub struct ClientSecurity {
     /// Bearer token.
     #[arg(long, env = "BOXPUSH_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
-    /// CA certificate (PEM) to verify a TLS server.
-    #[arg(long)]
+    /// CA certificate (PEM) to verify a TLS server, e.g. `ca.pem` from `boxpush certs`.
+    #[arg(long, env = "BOXPUSH_TLS_CA")]
     pub tls_ca: Option<PathBuf>,
+    /// Client certificate (PEM) for mutual TLS.
+    #[arg(long, requires = "tls_key", env = "BOXPUSH_TLS_CERT")]
+    pub tls_cert: Option<PathBuf>,
+    /// Client private key (PEM) for mutual TLS.
+    #[arg(long, requires = "tls_cert", env = "BOXPUSH_TLS_KEY")]
+    pub tls_key: Option<PathBuf>,
 }
 
 impl ClientSecurity {
     fn connect(&self, url: &str) -> Result<Connect> {
+        let tls_identity = match (&self.tls_cert, &self.tls_key) {
+            (Some(c), Some(k)) => Some((read(c)?, read(k)?)),
+            _ => None,
+        };
         Ok(Connect {
             url: url.to_string(),
             token: self.token.clone().filter(|t| !t.is_empty()),
-            tls_ca: match &self.tls_ca {
-                Some(p) => {
-                    Some(std::fs::read(p).with_context(|| format!("reading {}", p.display()))?)
-                }
-                None => None,
-            },
+            tls_ca: self.tls_ca.as_deref().map(read).transpose()?,
+            tls_ca_path: self.tls_ca.as_ref().map(|p| p.display().to_string()),
+            tls_identity,
         })
     }
+}
+
+/// A token cancelled on Ctrl-C or SIGTERM.
+fn signal_token() -> CancellationToken {
+    let token = CancellationToken::new();
+    let t = token.clone();
+    tokio::spawn(async move {
+        shutdown_signal().await;
+        t.cancel();
+    });
+    token
 }
 
 /// `boxpush learner`.
@@ -96,10 +121,19 @@ pub struct LearnerArgs {
     /// Continue from the latest checkpoint in --run-dir.
     #[arg(long)]
     pub resume: bool,
-    /// Drop data produced by a policy more than this many versions old. With A actors each
-    /// chunk triggers an update, so in steady state data is about A versions old.
+    /// Refuse chunks from a policy more than this many versions old (younger lagged data is
+    /// corrected by decoupled PPO's importance weights).
     #[arg(long, default_value_t = 4)]
     pub max_policy_lag: u64,
+    /// Refuse chunks with a reward beyond ±this per step.
+    #[arg(long, default_value_t = 1000.0)]
+    pub max_abs_reward: f32,
+    /// Refuse chunks with an observation or state entry beyond ±this.
+    #[arg(long, default_value_t = 1000.0)]
+    pub max_abs_obs: f32,
+    /// After the budget is spent, keep serving Policy and health (until a signal).
+    #[arg(long)]
+    pub serve_after_done: bool,
     /// No progress output.
     #[arg(long)]
     pub quiet: bool,
@@ -107,9 +141,34 @@ pub struct LearnerArgs {
     pub sec: ServerSecurity,
 }
 
+/// The effective config of a train/learner command: the run's own config when resuming
+/// (with safe overrides), else the flags'.
+pub fn effective_config(
+    cfg: &ConfigArgs,
+    run_dir: Option<&std::path::Path>,
+    resume: bool,
+) -> Result<boxpush_learner::config::TrainConfig> {
+    if let (true, Some(dir)) = (resume, run_dir) {
+        if cfg.config.is_some() {
+            bail!("--config cannot be combined with --resume: the run's own config is used");
+        }
+        let flags = [
+            ("scenario", cfg.scenario.as_deref()),
+            ("algo", cfg.algo.as_deref()),
+            ("dist", cfg.dist.as_deref()),
+            ("hierarchy", cfg.hierarchy.as_deref()),
+        ];
+        if let Some(c) = resume_config(dir, &flags, &cfg.set)? {
+            return Ok(c);
+        }
+        tracing::warn!(dir = %dir.display(), "no checkpoint to resume from; starting the run");
+    }
+    cfg.resolve()
+}
+
 /// Runs the learner process.
 pub fn learner(a: LearnerArgs) -> Result<()> {
-    let cfg = a.cfg.resolve()?;
+    let cfg = effective_config(&a.cfg, a.run_dir.as_deref(), a.resume)?;
     let net = a.sec.options(a.listen)?;
     let run = RunOptions {
         run_dir: a.run_dir,
@@ -117,8 +176,24 @@ pub fn learner(a: LearnerArgs) -> Result<()> {
         max_updates: None,
         quiet: a.quiet,
     };
+    let opts = LearnerOptions {
+        limits: Limits {
+            max_policy_lag: a.max_policy_lag,
+            bounds: boxpush_learner::ppo::ChunkBounds {
+                max_abs_reward: a.max_abs_reward,
+                max_abs_obs: a.max_abs_obs,
+                ..Default::default()
+            },
+            ..Limits::default()
+        },
+        serve_after_done: a.serve_after_done,
+        ..LearnerOptions::default()
+    };
     let rt = runtime()?;
-    let summary = rt.block_on(run_learner(cfg, run, net, a.max_policy_lag));
+    let summary = rt.block_on(async move {
+        let shutdown = signal_token();
+        run_learner(cfg, run, net, opts, shutdown).await
+    });
     rt.shutdown_timeout(Duration::from_secs(2));
     let summary = summary?;
     println!("{}", serde_json::to_string(&summary)?);
@@ -137,33 +212,35 @@ pub struct ActorArgs {
     /// Env-stepping threads.
     #[arg(long)]
     pub threads: Option<usize>,
-    /// Name in logs (default: host-pid).
+    /// Name in logs and sessions; unique per learner (default: hostname-pid-random, so
+    /// actors in containers, which are all pid 1, still differ).
     #[arg(long)]
     pub id: Option<String>,
     #[command(flatten)]
     pub sec: ClientSecurity,
 }
 
-/// Runs an actor process.
+/// A default actor id that is unique across hosts and containers.
+fn default_actor_id() -> String {
+    let host = nix::unistd::gethostname()
+        .ok()
+        .and_then(|h| h.into_string().ok())
+        .unwrap_or_else(|| "host".into());
+    let nonce: u32 = rand::random();
+    format!("{host}-{}-{:04x}", std::process::id(), nonce & 0xffff)
+}
+
+/// Runs an actor process. Returns normally when the run completes or a signal stops it; an
+/// error retrying cannot fix is returned (the CLI prints it and exits non-zero).
 pub fn actor(a: ActorArgs) -> Result<()> {
-    let id =
-        a.id.unwrap_or_else(|| format!("actor-{}", std::process::id()));
     let opts = ActorOptions {
         connect: a.sec.connect(&a.learner)?,
-        actor_id: id,
+        actor_id: a.id.unwrap_or_else(default_actor_id),
         envs: a.envs,
         threads: a.threads,
         max_in_flight: 1,
     };
-    runtime()?.block_on(async move {
-        let token = CancellationToken::new();
-        let on_signal = token.clone();
-        tokio::spawn(async move {
-            boxpush_learner::service::shutdown_signal().await;
-            on_signal.cancel();
-        });
-        run_actor(opts, token).await
-    })?;
+    runtime()?.block_on(async move { run_actor(opts, signal_token()).await })?;
     Ok(())
 }
 
@@ -177,7 +254,7 @@ pub struct ServeArgs {
     #[arg(long, default_value = "127.0.0.1:50052")]
     pub listen: SocketAddr,
     /// Concurrent Act requests one forward pass may combine (1 disables batching).
-    #[arg(long, default_value_t = boxpush_learner::service::DEFAULT_MAX_BATCH)]
+    #[arg(long, default_value_t = boxpush_learner::server::DEFAULT_MAX_BATCH)]
     pub max_batch: usize,
     #[command(flatten)]
     pub sec: ServerSecurity,
@@ -186,7 +263,9 @@ pub struct ServeArgs {
 /// Serves a checkpoint's policy.
 pub fn serve(a: ServeArgs) -> Result<()> {
     let net = a.sec.options(a.listen)?;
-    runtime()?.block_on(serve_checkpoint(&a.checkpoint, net, a.max_batch))?;
+    runtime()?.block_on(async move {
+        serve_checkpoint(&a.checkpoint, net, a.max_batch, signal_token()).await
+    })?;
     Ok(())
 }
 
@@ -228,15 +307,23 @@ pub fn act(a: ActArgs) -> Result<()> {
     let connect = a.sec.connect(&a.policy)?;
     runtime()?.block_on(async move {
         let mut client = connect.policy().await?;
-        let info = client.get_policy_info(boxpush_proto::pb::PolicyInfoRequest {}).await?.into_inner();
+        let info = client
+            .get_policy_info(boxpush_proto::pb::PolicyInfoRequest {})
+            .await?
+            .into_inner();
         let per_env = (info.agents * info.obs_dim) as usize;
-        let num_envs = if per_env > 0 { flat.len().div_ceil(per_env) } else { 1 };
+        let num_envs = if per_env > 0 {
+            flat.len().div_ceil(per_env)
+        } else {
+            1
+        };
         let r = client
             .act(boxpush_proto::pb::ActRequest {
                 obs: flat,
                 num_envs: num_envs as u32,
                 deterministic: a.deterministic,
                 seed: 0,
+                plans: vec![],
             })
             .await
             .map_err(|s| anyhow::anyhow!("{:?}: {}", s.code(), s.message()))?
@@ -245,7 +332,13 @@ pub fn act(a: ActArgs) -> Result<()> {
         let actions: Vec<Vec<f32>> = r.actions.chunks(ad.max(1)).map(|c| c.to_vec()).collect();
         println!(
             "{}",
-            serde_json::json!({"policy_version": r.policy_version, "scenario": info.scenario, "actions": actions})
+            serde_json::json!({
+                "policy_version": r.policy_version,
+                "scenario": info.scenario,
+                "hierarchy": info.hierarchy,
+                "actions": actions,
+                "assignment": r.plans.iter().map(|p| p.assignment.clone()).collect::<Vec<_>>(),
+            })
         );
         Ok::<(), anyhow::Error>(())
     })
@@ -278,6 +371,9 @@ pub fn train_cluster(
     }
     if let Some(d) = &cfg.dist {
         largs.extend(["--dist".into(), d.clone()]);
+    }
+    if let Some(h) = &cfg.hierarchy {
+        largs.extend(["--hierarchy".into(), h.clone()]);
     }
     if let Some(c) = &cfg.config {
         largs.extend(["--config".into(), c.display().to_string()]);
@@ -314,10 +410,11 @@ pub fn train_cluster(
         let mut children: Vec<Child> = (0..actors).map(spawn_actor).collect::<Result<_>>()?;
         eprintln!("learner on {listen} with {actors} actors (Ctrl-C stops all)");
         let mut interrupted = false;
+        let mut finished = vec![false; children.len()];
         let status = loop {
             tokio::select! {
                 st = learner.wait() => break st?,
-                _ = boxpush_learner::service::shutdown_signal(), if !interrupted => {
+                _ = shutdown_signal(), if !interrupted => {
                     interrupted = true;
                     eprintln!("stopping: actors flush, learner checkpoints");
                     for c in children.iter().chain(std::iter::once(&learner)) {
@@ -326,21 +423,30 @@ pub fn train_cluster(
                 }
                 _ = tokio::time::sleep(Duration::from_millis(500)) => {
                     for (i, c) in children.iter_mut().enumerate() {
-                        if let Ok(Some(st)) = c.try_wait()
-                            && !interrupted
-                        {
-                            tracing::warn!(actor = i, status = %st, "actor died; restarting it");
-                            *c = spawn_actor(i)?;
+                        if finished[i] || interrupted {
+                            continue;
+                        }
+                        match c.try_wait() {
+                            // Exit 0: the run is complete (or the actor was stopped); a
+                            // failure is restarted while the learner lives.
+                            Ok(Some(st)) if st.success() => finished[i] = true,
+                            Ok(Some(st)) => {
+                                tracing::warn!(actor = i, status = %st, "actor died; restarting it");
+                                *c = spawn_actor(i)?;
+                            }
+                            _ => {}
                         }
                     }
                 }
             }
         };
-        for c in &children {
-            terminate(c);
-        }
+        // Actors that heard the run is complete exit by themselves; give them a moment, then
+        // stop the rest.
         for c in children.iter_mut() {
-            let _ = tokio::time::timeout(Duration::from_secs(10), c.wait()).await;
+            if tokio::time::timeout(Duration::from_secs(10), c.wait()).await.is_err() {
+                terminate(c);
+                let _ = tokio::time::timeout(Duration::from_secs(10), c.wait()).await;
+            }
         }
         if !status.success() && !interrupted {
             bail!("learner exited with {status}");

@@ -29,6 +29,13 @@ pub enum SimCmd {
         /// random, zero or heuristic.
         #[arg(long, default_value = "heuristic")]
         policy: String,
+        /// Render a trained policy instead: a checkpoint file, checkpoints/ folder or run
+        /// folder (its scenario is used; `--set` may change the scenario config).
+        #[arg(long)]
+        checkpoint: Option<PathBuf>,
+        /// With --checkpoint: sample actions instead of taking the mode.
+        #[arg(long)]
+        stochastic: bool,
         /// Seed of the episode.
         #[arg(long, default_value_t = 0)]
         seed: u64,
@@ -191,12 +198,23 @@ pub fn run_sim(cmd: SimCmd) -> Result<()> {
         SimCmd::Render {
             scen,
             policy,
+            checkpoint,
+            stochastic,
             seed,
             out,
         } => {
-            let scenario = scenarios::make(&scen.scenario, &scen.set)?;
-            let mut policy = policy.parse::<Baseline>()?.build(seed);
-            let frames = boxpush_sim::render::record(scenario, policy.as_mut(), seed)?;
+            let frames = match checkpoint {
+                Some(ck) => {
+                    let (scenario, mut p) =
+                        boxpush_learner::eval::load_policy(&ck, &scen.set, seed, !stochastic)?;
+                    boxpush_sim::render::record(scenario, &mut p, seed)?
+                }
+                None => {
+                    let scenario = scenarios::make(&scen.scenario, &scen.set)?;
+                    let mut policy = policy.parse::<Baseline>()?.build(seed);
+                    boxpush_sim::render::record(scenario, policy.as_mut(), seed)?
+                }
+            };
             boxpush_sim::render::write(&frames, &out)?;
             eprintln!("wrote {} frames to {}", frames.frames.len(), out.display());
         }

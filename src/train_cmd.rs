@@ -20,6 +20,9 @@ pub struct ConfigArgs {
     /// Action distribution: normal or beta.
     #[arg(long)]
     pub dist: Option<String>,
+    /// Box assignment layer (seed 001's hierarchy): none, scripted or learned.
+    #[arg(long)]
+    pub hierarchy: Option<String>,
     /// TOML config file (keys as printed by `boxpush config show`).
     #[arg(long)]
     pub config: Option<PathBuf>,
@@ -41,6 +44,10 @@ impl ConfigArgs {
         if let Some(d) = &self.dist {
             d.parse::<boxpush_learner::dist::DistKind>()?;
             set.push(format!("dist={d}"));
+        }
+        if let Some(h) = &self.hierarchy {
+            h.parse::<boxpush_policy::hierarchy::HierarchyKind>()?;
+            set.push(format!("hierarchy.kind={h}"));
         }
         Ok(TrainConfig::resolve(
             self.scenario.as_deref(),

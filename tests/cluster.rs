@@ -19,7 +19,7 @@ fn register_req(version: u32) -> pb::RegisterRequest {
     }
 }
 
-/// A one-step chunk of push-one (obs 21, state 16, action 2) with the given session.
+/// A one-step chunk of push-one (obs 25, state 18, action 2) with the given session.
 fn tiny_chunk(session: &str, id: u64, version: u64) -> pb::TrajectoryChunk {
     pb::TrajectoryChunk {
         session: session.into(),
@@ -29,21 +29,22 @@ fn tiny_chunk(session: &str, id: u64, version: u64) -> pb::TrajectoryChunk {
         steps: 1,
         envs: 1,
         agents: 1,
-        obs_dim: 21,
-        state_dim: 16,
+        obs_dim: 25,
+        state_dim: 18,
         action_dim: 2,
         group_size: 1,
-        obs: vec![0.1; 21],
-        state: vec![0.0; 16],
+        obs: vec![0.1; 25],
+        state: vec![0.0; 18],
         actions: vec![0.0, 0.5],
         logp: vec![-1.0],
         rewards: vec![0.1],
+        agent_rewards: vec![],
         terminated: vec![false],
         truncated: vec![false],
         valid: vec![true],
         bootstrap: vec![],
-        last_obs: vec![0.2; 21],
-        last_state: vec![0.0; 16],
+        last_obs: vec![0.2; 25],
+        last_state: vec![0.0; 18],
         episodes: vec![],
     }
 }
@@ -119,14 +120,15 @@ async fn happy_path_two_actors_policy_and_health() {
             info.obs_dim,
             info.action_dim
         ),
-        ("push-one", 1, 21, 2)
+        ("push-one", 1, 25, 2)
     );
     let r = policy
         .act(pb::ActRequest {
-            obs: vec![0.1; 3 * 21],
+            obs: vec![0.1; 3 * 25],
             num_envs: 3,
             deterministic: true,
             seed: 0,
+            plans: vec![],
         })
         .await
         .unwrap()
@@ -140,12 +142,13 @@ async fn happy_path_two_actors_policy_and_health() {
             num_envs: 1,
             deterministic: true,
             seed: 0,
+            plans: vec![],
         })
         .await
         .unwrap_err();
     assert_eq!(err.code(), Code::InvalidArgument);
     assert!(
-        err.message().contains("obs_dim=21") && err.message().contains("self.pos"),
+        err.message().contains("obs_dim=25") && err.message().contains("self.pos"),
         "{}",
         err.message()
     );
@@ -238,10 +241,11 @@ async fn bad_input_is_rejected_and_the_model_untouched() {
     let mut policy = PolicyClient::new(ch.clone()).max_encoding_message_size(200 * 1024 * 1024);
     let err = policy
         .act(pb::ActRequest {
-            obs: vec![0.1; 21 * 1024 * 1024],
+            obs: vec![0.1; 25 * 1024 * 1024],
             num_envs: 1024 * 1024,
             deterministic: true,
             seed: 0,
+            plans: vec![],
         })
         .await
         .unwrap_err();

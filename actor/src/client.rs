@@ -6,7 +6,7 @@ use rand::Rng;
 use tonic::Request;
 use tonic::metadata::MetadataValue;
 use tonic::service::interceptor::InterceptedService;
-use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint};
+use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint, Identity};
 
 use boxpush_proto::MAX_MESSAGE_BYTES;
 use boxpush_proto::pb::learner_client::LearnerClient;
@@ -23,6 +23,10 @@ pub struct Connect {
     pub token: Option<String>,
     /// PEM CA certificate for TLS.
     pub tls_ca: Option<Vec<u8>>,
+    /// Where `tls_ca` came from (named in error messages).
+    pub tls_ca_path: Option<String>,
+    /// PEM client certificate and key (mutual TLS).
+    pub tls_identity: Option<(Vec<u8>, Vec<u8>)>,
 }
 
 /// Adds the bearer token to every request.
@@ -53,8 +57,32 @@ impl Connect {
             .tcp_nodelay(true)
             .http2_keep_alive_interval(Duration::from_secs(10))
             .keep_alive_timeout(Duration::from_secs(20));
-        if let Some(ca) = &self.tls_ca {
-            ep = ep.tls_config(ClientTlsConfig::new().ca_certificate(Certificate::from_pem(ca)))?;
+        if self.tls_ca.is_some() || self.tls_identity.is_some() {
+            if self.url.starts_with("http://") {
+                return Err(ActorError::Fatal {
+                    msg: format!(
+                        "TLS options were given but the URL `{}` is plain http://; use https://",
+                        self.url
+                    ),
+                });
+            }
+            let mut tls = ClientTlsConfig::new();
+            if let Some(ca) = &self.tls_ca {
+                tls = tls.ca_certificate(Certificate::from_pem(ca));
+            }
+            if let Some((cert, key)) = &self.tls_identity {
+                tls = tls.identity(Identity::from_pem(cert, key));
+            }
+            ep = ep.tls_config(tls).map_err(|e| ActorError::Fatal {
+                msg: format!("bad TLS settings: {}", crate::error_chain(&e)),
+            })?;
+        } else if self.url.starts_with("https://") {
+            return Err(ActorError::Fatal {
+                msg: format!(
+                    "`{}` is https:// but no --tls-ca was given to verify the learner with",
+                    self.url
+                ),
+            });
         }
         let bearer = match &self.token {
             Some(t) => Some(
@@ -66,7 +94,13 @@ impl Connect {
             ),
             None => None,
         };
-        Ok((ep.connect().await?, Bearer(bearer)))
+        let channel = ep.connect().await.map_err(|e| match ActorError::from(e) {
+            ActorError::Fatal { msg } if crate::is_certificate_problem(&msg) => ActorError::Fatal {
+                msg: crate::certificate_advice(&msg, self.tls_ca_path.as_deref()),
+            },
+            other => other,
+        })?;
+        Ok((channel, Bearer(bearer)))
     }
 
     /// Connects a `Learner` client.

@@ -1,33 +1,60 @@
 //! boxpush-actor: the rollout actor process.
 //!
-//! - [`client`]: connecting to the learner (TLS, bearer token) and capped exponential backoff.
+//! - [`client`]: connecting to the learner (TLS, mutual TLS, bearer token) and capped
+//!   exponential backoff.
 //! - [`worker`]: the actor loop: register, watch weights, collect chunks with the shared
-//!   rollout code, stream them with bounded buffering, reconnect on failure, flush on SIGTERM.
+//!   rollout code, stream them with bounded buffering, reconnect on transient failures, stop
+//!   with a plain message on errors retrying cannot fix, exit cleanly when the run completes,
+//!   flush on shutdown.
 
 pub mod client;
 pub mod worker;
 
-/// Errors of the actor process.
+/// Errors of the actor process, sorted by what to do about them.
 #[derive(Debug, thiserror::Error)]
 pub enum ActorError {
-    /// The learner refused us for good (e.g. protocol mismatch): retrying cannot help.
-    #[error("learner refused the actor: {msg}")]
+    /// Retrying cannot help (a refused token, a certificate that fails verification, another
+    /// protocol version, a scenario this actor cannot build): the actor stops, non-zero.
+    #[error("{msg}")]
     Fatal { msg: String },
-    /// Anything that a reconnect may fix.
+    /// Anything a reconnect may fix (the learner is not up yet, restarting, overloaded).
     #[error("{msg}")]
     Transient { msg: String },
+    /// The actor's own side failed (its envs or its policy copy), not the learner.
+    #[error("actor failed locally: {msg}")]
+    Local { msg: String },
+}
+
+impl ActorError {
+    /// Whether backing off and retrying may help.
+    pub fn is_transient(&self) -> bool {
+        matches!(self, Self::Transient { .. })
+    }
 }
 
 impl From<tonic::Status> for ActorError {
     fn from(s: tonic::Status) -> Self {
+        use tonic::Code;
+        let msg = s.message();
         match s.code() {
-            tonic::Code::FailedPrecondition
-            | tonic::Code::Unauthenticated
-            | tonic::Code::PermissionDenied => Self::Fatal {
-                msg: format!("{:?}: {}", s.code(), s.message()),
+            Code::Unauthenticated => Self::Fatal {
+                msg: format!(
+                    "the learner refused the actor's credentials ({msg}); pass the learner's token with --token or BOXPUSH_TOKEN"
+                ),
+            },
+            Code::PermissionDenied => Self::Fatal {
+                msg: format!("the learner refused the actor: {msg}"),
+            },
+            Code::FailedPrecondition => Self::Fatal {
+                msg: format!("the learner refused the actor: {msg}"),
+            },
+            // A TLS handshake that the server rejected (mutual TLS without a client
+            // certificate) surfaces as UNAVAILABLE/UNKNOWN with the rustls reason inside.
+            _ if is_certificate_problem(msg) => Self::Fatal {
+                msg: certificate_advice(msg, None),
             },
             _ => Self::Transient {
-                msg: format!("{:?}: {}", s.code(), s.message()),
+                msg: format!("{:?}: {msg}", s.code()),
             },
         }
     }
@@ -35,19 +62,92 @@ impl From<tonic::Status> for ActorError {
 
 impl From<tonic::transport::Error> for ActorError {
     fn from(e: tonic::transport::Error) -> Self {
-        // tonic's Display is just "transport error"; the source chain says what happened.
-        let mut msg = format!("transport: {e}");
-        let mut src = std::error::Error::source(&e);
-        while let Some(s) = src {
-            msg.push_str(&format!(": {s}"));
-            src = s.source();
+        let msg = error_chain(&e);
+        if is_certificate_problem(&msg) {
+            Self::Fatal {
+                msg: certificate_advice(&msg, None),
+            }
+        } else {
+            Self::Transient {
+                msg: format!("transport: {msg}"),
+            }
         }
-        Self::Transient { msg }
     }
 }
 
 impl From<boxpush_policy::PolicyError> for ActorError {
     fn from(e: boxpush_policy::PolicyError) -> Self {
-        Self::Fatal { msg: e.to_string() }
+        Self::Local { msg: e.to_string() }
     }
+}
+
+/// tonic's Display is just "transport error"; the source chain says what happened.
+pub fn error_chain(e: &(dyn std::error::Error + 'static)) -> String {
+    let mut msg = e.to_string();
+    let mut src = e.source();
+    while let Some(s) = src {
+        let part = s.to_string();
+        if !msg.contains(&part) {
+            msg.push_str(": ");
+            msg.push_str(&part);
+        }
+        src = s.source();
+    }
+    msg
+}
+
+/// Whether an error text is a TLS certificate or handshake failure (which retrying cannot
+/// fix), as rustls words them.
+pub fn is_certificate_problem(msg: &str) -> bool {
+    [
+        "invalid peer certificate",
+        "CaUsedAsEndEntity",
+        "UnknownIssuer",
+        "NotValidForName",
+        "certificate expired",
+        "Expired",
+        "BadSignature",
+        "UnsupportedCertVersion",
+        "peer sent no certificates",
+        "CertificateRequired",
+        "certificate required",
+        "unknown ca",
+        "UnknownCA",
+        "bad certificate",
+        "BadCertificate",
+        "invalid certificate",
+        "no certificates",
+    ]
+    .iter()
+    .any(|p| msg.contains(p))
+}
+
+/// One plain sentence (or two) on what went wrong with a certificate and what to do.
+pub fn certificate_advice(msg: &str, ca: Option<&str>) -> String {
+    let which = ca.map_or_else(
+        || "the learner's certificate".to_string(),
+        |p| format!("the learner's certificate (checked against --tls-ca {p})"),
+    );
+    let why = if msg.contains("CaUsedAsEndEntity") {
+        "the learner presents a CA certificate as its own server certificate (a self-signed certificate made with `openssl req -x509` is one); TLS needs a server certificate signed by a CA"
+    } else if msg.contains("UnknownIssuer")
+        || msg.contains("unknown ca")
+        || msg.contains("UnknownCA")
+    {
+        "it is not signed by the CA given to this client"
+    } else if msg.contains("NotValidForName") {
+        "it does not name the host this client connected to (its subject alternative names must include it)"
+    } else if msg.contains("xpired") {
+        "it has expired"
+    } else if msg.contains("CertificateRequired")
+        || msg.contains("certificate required")
+        || msg.contains("peer sent no certificates")
+    {
+        "the learner requires a client certificate (mutual TLS) and this client sent none"
+    } else {
+        "it failed verification"
+    };
+    format!(
+        "TLS failed: {which} was refused because {why} ({msg}). Make a CA and certificates with `boxpush certs --out DIR --hosts learner,localhost,127.0.0.1` (add `--client NAME` for mutual TLS), start the learner with --tls-cert DIR/server.pem --tls-key DIR/server-key.pem, and give clients --tls-ca DIR/ca.pem"
+    )
 }

@@ -56,15 +56,21 @@ impl TrajectorySink for Outbox {
     }
 }
 
-/// How a session ended.
-enum Ended {
+/// How an actor (or one of its sessions) ended without error.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Ended {
     /// Stop was requested and partial data flushed.
     Stopped,
+    /// The learner said the run reached its budget.
+    Complete,
 }
 
-/// Runs the actor until `shutdown` is cancelled (SIGTERM/Ctrl-C in the CLI) or the learner
-/// refuses it for good, reconnecting as needed.
-pub async fn run_actor(opts: ActorOptions, shutdown: CancellationToken) -> Result<(), ActorError> {
+/// Runs the actor until `shutdown` is cancelled (SIGTERM/Ctrl-C in the CLI), the run
+/// completes, or an error that retrying cannot fix; reconnects on transient failures.
+pub async fn run_actor(
+    opts: ActorOptions,
+    shutdown: CancellationToken,
+) -> Result<Ended, ActorError> {
     let stop = Arc::new(AtomicBool::new(false));
     {
         let stop = stop.clone();
@@ -78,13 +84,24 @@ pub async fn run_actor(opts: ActorOptions, shutdown: CancellationToken) -> Resul
     let mut backoff = Backoff::new(Duration::from_millis(100), Duration::from_secs(5));
     let mut worker: Option<(String, Worker)> = None;
     let chunk_ids = AtomicU64::new(0);
+    let mut failures = 0u32;
     while !stop.load(Ordering::Relaxed) {
         match session(&opts, &run_id, &mut worker, &stop, &chunk_ids, &mut backoff).await {
             Ok(Ended::Stopped) => break,
-            Err(ActorError::Fatal { msg }) => return Err(ActorError::Fatal { msg }),
-            Err(ActorError::Transient { msg }) => {
+            Ok(Ended::Complete) => {
+                tracing::info!("the run is complete; actor exiting");
+                return Ok(Ended::Complete);
+            }
+            Err(e) if !e.is_transient() => return Err(e),
+            Err(e) => {
                 let d = backoff.next_delay();
-                tracing::warn!(error = %msg, retry_in_ms = d.as_millis() as u64, "learner unreachable; retrying");
+                failures += 1;
+                // The first failure and then every tenth are worth a line; the rest is noise.
+                if failures == 1 || failures.is_multiple_of(10) {
+                    tracing::warn!(error = %e, failures, retry_in_ms = d.as_millis() as u64, "learner unreachable; retrying");
+                } else {
+                    tracing::debug!(error = %e, retry_in_ms = d.as_millis() as u64, "learner unreachable; retrying");
+                }
                 tokio::select! {
                     _ = tokio::time::sleep(d) => {},
                     _ = wait_flag(&stop) => {},
@@ -93,7 +110,7 @@ pub async fn run_actor(opts: ActorOptions, shutdown: CancellationToken) -> Resul
         }
     }
     tracing::info!("actor stopped");
-    Ok(())
+    Ok(Ended::Stopped)
 }
 
 async fn wait_flag(f: &AtomicBool) {
@@ -124,6 +141,9 @@ async fn session(
         .await?
         .into_inner();
     backoff.reset();
+    if reg.run_complete {
+        return Ok(Ended::Complete);
+    }
     tracing::info!(version = reg.policy_version, "registered with learner");
     // (Re)build the envs only when the run's config changed (e.g. a different learner).
     if worker
@@ -166,12 +186,21 @@ async fn session(
     let first = weights.next().await.ok_or_else(|| ActorError::Transient {
         msg: "weights stream closed".into(),
     })??;
+    if first.run_complete {
+        return Ok(Ended::Complete);
+    }
     *slot.0.lock().unwrap_or_else(|p| p.into_inner()) = Some((first.version, first.safetensors));
     let watch_slot = slot.clone();
+    let complete = Arc::new(AtomicBool::new(false));
+    let watch_complete = complete.clone();
     let watcher = tokio::spawn(async move {
         while let Some(msg) = weights.next().await {
             match msg {
                 Ok(wm) => {
+                    if wm.run_complete {
+                        watch_complete.store(true, Ordering::Relaxed);
+                        return Ok(());
+                    }
                     *watch_slot.0.lock().unwrap_or_else(|p| p.into_inner()) =
                         Some((wm.version, wm.safetensors))
                 }
@@ -193,14 +222,29 @@ async fn session(
     // (the learner acks when the chunk is in its training queue), so a busy learner slows the
     // actor down instead of letting old data pile up in transport buffers.
     let (acked_tx, mut acked_rx) = tokio::sync::watch::channel(0u64);
+    let ack_complete = complete.clone();
     let acker = tokio::spawn(async move {
         let mut accepted = 0u64;
         while let Some(ack) = acks.next().await {
-            let ack = ack.map_err(ActorError::from)?;
+            let ack = match ack {
+                Ok(a) => a,
+                // The learner stops taking chunks at the end of the run.
+                Err(s)
+                    if s.code() == tonic::Code::FailedPrecondition
+                        && s.message().contains("run is complete") =>
+                {
+                    ack_complete.store(true, Ordering::Relaxed);
+                    return Ok(accepted);
+                }
+                Err(s) => return Err(ActorError::from(s)),
+            };
             acked_tx.send_replace(ack.chunk_id + 1);
+            if ack.run_complete {
+                ack_complete.store(true, Ordering::Relaxed);
+            }
             if ack.accepted {
                 accepted += 1;
-            } else {
+            } else if !ack.run_complete {
                 tracing::warn!(chunk = ack.chunk_id, reason = %ack.reason, "learner rejected a chunk");
             }
         }
@@ -210,7 +254,13 @@ async fn session(
     let mut slot_src = slot.clone();
     let first_id = chunk_ids.load(Ordering::Relaxed);
     let result = loop {
+        if complete.load(Ordering::Relaxed) {
+            break Ok(Ended::Complete);
+        }
         if watcher.is_finished() || acker.is_finished() {
+            if complete.load(Ordering::Relaxed) {
+                break Ok(Ended::Complete);
+            }
             break Err(ActorError::Transient {
                 msg: "learner stream closed".into(),
             });
@@ -222,12 +272,12 @@ async fn session(
             w.collect_into(&mut out)
         });
         if let Err(e) = collected {
-            break Err(ActorError::Transient {
+            break Err(ActorError::Local {
                 msg: format!("rollout: {e}"),
             });
         }
         if w.version != before {
-            tracing::info!(version = w.version, "applied new weights");
+            tracing::debug!(version = w.version, "applied new weights");
         }
         let Some(t) = out.0 else { continue };
         if t.steps > 0 {
@@ -237,6 +287,9 @@ async fn session(
                     tokio::time::timeout(Duration::from_secs(30), acked_rx.wait_for(|a| *a >= id))
                         .await;
                 if !matches!(waited, Ok(Ok(_))) {
+                    if complete.load(Ordering::Relaxed) {
+                        break Ok(Ended::Complete);
+                    }
                     break Err(ActorError::Transient {
                         msg: "no ack from the learner".into(),
                     });

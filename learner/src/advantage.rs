@@ -259,15 +259,24 @@ impl RunningMeanStd {
         let d = self.dim();
         let nf = n as f64;
         let tot = self.count + nf;
+        let (mut mean, mut var) = (self.mean.clone(), self.var.clone());
         for k in 0..d {
             let col = x.iter().skip(k).step_by(d).map(|&v| f64::from(v));
             let b_mean = col.clone().sum::<f64>() / nf;
             let b_var = col.map(|v| (v - b_mean).powi(2)).sum::<f64>() / nf;
-            let delta = b_mean - self.mean[k];
-            let m2 = self.var[k] * self.count + b_var * nf + delta * delta * self.count * nf / tot;
-            self.mean[k] += delta * nf / tot;
-            self.var[k] = m2 / tot;
+            let delta = b_mean - mean[k];
+            let m2 = var[k] * self.count + b_var * nf + delta * delta * self.count * nf / tot;
+            mean[k] += delta * nf / tot;
+            var[k] = m2 / tot;
         }
+        // A batch that would make the statistics non-finite (overflowing values) is left out
+        // rather than poisoning every later normalisation.
+        if mean.iter().chain(&var).any(|v| !v.is_finite()) {
+            tracing::warn!("running statistics: a batch overflowed and was left out");
+            return Ok(());
+        }
+        self.mean = mean;
+        self.var = var;
         self.count = tot;
         Ok(())
     }

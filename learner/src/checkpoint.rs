@@ -36,6 +36,12 @@ pub struct CheckpointMeta {
     pub state_dim: usize,
     /// Value-normalisation statistics (f64, exact through JSON).
     pub value_rms: Option<RunningMeanStd>,
+    /// Reward-scale statistics.
+    #[serde(default)]
+    pub ret_rms: Option<RunningMeanStd>,
+    /// Observation statistics (the actor's `obs_norm` tensors are derived from these).
+    #[serde(default)]
+    pub obs_stats: Option<boxpush_policy::obs_norm::ObsStats>,
     /// Commit of the code that wrote it.
     pub git_commit: String,
 }
@@ -68,6 +74,8 @@ pub fn save(dir: &Path, learner: &Learner, episodes: u64) -> Result<PathBuf> {
         obs_dim: learner.spec.obs_dim,
         state_dim: learner.spec.state_dim,
         value_rms: learner.value_rms.clone(),
+        ret_rms: learner.ret_rms.clone(),
+        obs_stats: learner.obs_stats.clone(),
         git_commit: crate::records::git_commit(),
     };
     let js = dir.join(format!("{stem}.json"));
@@ -112,10 +120,49 @@ pub fn resolve(path: &Path) -> Result<PathBuf> {
 pub fn load(path: &Path) -> Result<(CheckpointMeta, HashMap<String, Tensor>)> {
     let path = resolve(path)?;
     let js = path.with_extension("json");
-    let meta: CheckpointMeta = serde_json::from_slice(&std::fs::read(&js).map_err(io(&js))?)?;
+    let mut raw: serde_json::Value = serde_json::from_slice(&std::fs::read(&js).map_err(io(&js))?)?;
+    fill_config_defaults(&mut raw)?;
+    let meta: CheckpointMeta = serde_json::from_value(raw)?;
     let bytes = std::fs::read(&path).map_err(io(&path))?;
     let tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)?;
     Ok((meta, tensors))
+}
+
+/// Fills training-config keys that a checkpoint written by an older build lacks with the
+/// defaults of its scenario and algorithm, so older checkpoints keep loading (keys the build
+/// does not know still fail: configs are `deny_unknown_fields`).
+fn fill_config_defaults(meta: &mut serde_json::Value) -> Result<()> {
+    let Some(cfg) = meta.get_mut("config") else {
+        return Ok(());
+    };
+    let (Some(scenario), Some(algo)) = (
+        cfg.get("scenario").and_then(|v| v.as_str()),
+        cfg.get("algo").and_then(|v| v.as_str()),
+    ) else {
+        return Ok(());
+    };
+    let preset = TrainConfig::preset(scenario, algo.parse()?)?;
+    let mut full = serde_json::to_value(&preset)?;
+    overlay(&mut full, cfg.take());
+    *cfg = full;
+    Ok(())
+}
+
+/// Recursively writes `top`'s values over `base` (objects merge key by key).
+fn overlay(base: &mut serde_json::Value, top: serde_json::Value) {
+    match (base, top) {
+        (serde_json::Value::Object(b), serde_json::Value::Object(t)) => {
+            for (k, v) in t {
+                match b.get_mut(&k) {
+                    Some(slot) => overlay(slot, v),
+                    None => {
+                        b.insert(k, v);
+                    }
+                }
+            }
+        }
+        (slot, v) => *slot = v,
+    }
 }
 
 /// Checks that a checkpoint fits a scenario's shapes, with an error naming both.
@@ -139,11 +186,17 @@ pub fn check_compatible(meta: &CheckpointMeta, spec: &NetSpec) -> Result<()> {
     Ok(())
 }
 
-/// Rebuilds a learner from a checkpoint: weights, optimiser state and counters.
-pub fn restore(path: &Path, spec: NetSpec) -> Result<(Learner, CheckpointMeta)> {
+/// Rebuilds a learner from a checkpoint: weights, optimiser state and counters. `config`, when
+/// given, replaces the checkpoint's own (a resume with safe overrides, see
+/// [`TrainConfig::resume_from`]).
+pub fn restore(
+    path: &Path,
+    spec: NetSpec,
+    config: Option<TrainConfig>,
+) -> Result<(Learner, CheckpointMeta)> {
     let (meta, tensors) = load(path)?;
     check_compatible(&meta, &spec)?;
-    let mut learner = Learner::new(meta.config.clone(), spec)?;
+    let mut learner = Learner::new(config.unwrap_or_else(|| meta.config.clone()), spec)?;
     for (name, var) in named_vars(&learner.model.varmap, "") {
         let t = tensors
             .get(&name)
@@ -164,6 +217,13 @@ pub fn restore(path: &Path, spec: NetSpec) -> Result<(Learner, CheckpointMeta)> 
     if let (Some(rms), Some(saved)) = (learner.value_rms.as_mut(), meta.value_rms.as_ref()) {
         *rms = saved.clone();
     }
+    if let (Some(rms), Some(saved)) = (learner.ret_rms.as_mut(), meta.ret_rms.as_ref()) {
+        *rms = saved.clone();
+    }
+    if let (Some(st), Some(saved)) = (learner.obs_stats.as_mut(), meta.obs_stats.as_ref()) {
+        *st = saved.clone();
+    }
     learner.refresh_reference()?;
+    learner.write_obs_norm()?;
     Ok((learner, meta))
 }

@@ -48,6 +48,12 @@ pub struct TrainConfig {
     pub norm_adv: bool,
     /// PPO clip ε.
     pub clip_coef: f32,
+    /// Decoupled PPO (Hilton et al. 2022): clip against the learner's policy at the start of
+    /// each update and weight samples by a truncated π_prox / π_behaviour, so data from an
+    /// older policy (distributed actors) still teaches instead of being dropped.
+    pub decoupled: bool,
+    /// Truncation ρ̄ of decoupled PPO's importance weight (V-trace's ρ̄).
+    pub is_clip: f32,
     /// Clip the value loss (cleanrl `clip_vloss`).
     pub clip_vloss: bool,
     /// Entropy bonus coefficient.
@@ -62,6 +68,19 @@ pub struct TrainConfig {
     pub huber_delta: f32,
     /// Normalise value targets with running statistics (MAPPO's ValueNorm).
     pub value_norm: bool,
+    /// Normalise observations with running statistics that travel with the weights.
+    pub obs_norm: bool,
+    /// Floor on the std observation features are divided by (see `ObsStats::affine`).
+    pub obs_norm_min_std: f32,
+    /// Divide rewards by the running std of the discounted return (cleanrl's
+    /// `NormalizeReward`), so the critic and advantages see unit-scale signals whatever the
+    /// reward weights.
+    pub reward_scale: bool,
+    /// Observation encoder of actor and critic: `mlp` (flat) or `entity` (attention over box
+    /// and robot tokens; weights independent of the number of boxes and robots).
+    pub encoder: boxpush_policy::model::Encoder,
+    /// Embedding width of the entity encoder.
+    pub embed_dim: usize,
     /// Hidden layer widths of actor and critic.
     pub hidden: Vec<usize>,
     /// Append a one-hot robot id to the input of shared networks.
@@ -84,6 +103,11 @@ pub struct TrainConfig {
     pub tgrpo_alpha2: f32,
     /// Env-stepping threads per rollout worker.
     pub threads: usize,
+    /// The box-assignment layer (seed 001's hierarchy): `hierarchy.kind` = none, scripted or
+    /// learned.
+    pub hierarchy: boxpush_policy::hierarchy::HierarchyConfig,
+    /// Checkpoint the run was warm-started from (`train --init-from`); empty for none.
+    pub init_from: String,
     /// Write a checkpoint every N updates (0 = only at the end).
     pub checkpoint_interval: u64,
     /// Stop after this many consecutive refused (non-finite) updates.
@@ -116,13 +140,20 @@ impl TrainConfig {
             update_epochs: 4,
             norm_adv: true,
             clip_coef: 0.2,
+            decoupled: true,
+            is_clip: 1.0,
             clip_vloss: false,
             ent_coef: 0.0,
             vf_coef: 0.5,
             max_grad_norm: 0.5,
             target_kl: 0.0,
             huber_delta: 0.0,
-            value_norm: algo == Algo::Mappo,
+            value_norm: true,
+            obs_norm: true,
+            obs_norm_min_std: 1.0,
+            reward_scale: true,
+            encoder: boxpush_policy::model::Encoder::Mlp,
+            embed_dim: 32,
             hidden: vec![64, 64],
             agent_id: false,
             init_log_std: -0.5,
@@ -134,6 +165,8 @@ impl TrainConfig {
             tgrpo_alpha1: 0.5,
             tgrpo_alpha2: 1.0,
             threads: 1,
+            hierarchy: boxpush_policy::hierarchy::HierarchyConfig::default(),
+            init_from: String::new(),
             checkpoint_interval: 20,
             max_bad_updates: 5,
             stats_window: 100,
@@ -262,6 +295,9 @@ impl TrainConfig {
         boxpush_policy::model::Arch {
             graph: parts.graph,
             per_robot: parts.per_robot,
+            encoder: self.encoder,
+            embed_dim: self.embed_dim,
+            obs_norm: self.obs_norm,
             hidden: self.hidden.clone(),
             agent_id: self.agent_id,
             gnn_dim: self.gnn_dim,
@@ -283,12 +319,92 @@ impl TrainConfig {
             group_size: self.group_size,
             seed: self.seed,
             threads: self.threads,
+            hierarchy: self.hierarchy.clone(),
         }
     }
 
     /// Pretty TOML for `boxpush config show`.
     pub fn to_toml(&self) -> Result<String> {
         toml::to_string_pretty(self).map_err(|e| LearnerError::config(e.to_string()))
+    }
+}
+
+/// Keys that may change when a run resumes: none of them changes a tensor's shape or what the
+/// observations mean, so the checkpoint's weights and optimiser state stay valid.
+pub const RESUME_SAFE_KEYS: &[&str] = &[
+    "total_timesteps",
+    "learning_rate",
+    "anneal_lr",
+    "ent_coef",
+    "vf_coef",
+    "max_grad_norm",
+    "clip_coef",
+    "target_kl",
+    "update_epochs",
+    "num_minibatches",
+    "num_envs",
+    "num_steps",
+    "threads",
+    "checkpoint_interval",
+    "max_bad_updates",
+    "stats_window",
+    "kl_coef",
+    "ref_update_interval",
+    "is_clip",
+    "decoupled",
+    "norm_adv",
+    "clip_vloss",
+    "huber_delta",
+    "gamma",
+    "gae_lambda",
+    "tgrpo_alpha1",
+    "tgrpo_alpha2",
+];
+
+impl TrainConfig {
+    /// The config of a resumed run: the run's own `saved` config, with `overrides` applied
+    /// where they are safe ([`RESUME_SAFE_KEYS`]). A flag or override that would change the
+    /// network's shapes (scenario, algorithm, distribution, hierarchy, widths, scenario
+    /// config) is an error naming it, unless it repeats the saved value.
+    pub fn resume_from(
+        saved: &TrainConfig,
+        flags: &[(&str, Option<&str>)],
+        overrides: &[String],
+    ) -> Result<Self> {
+        let mut tree =
+            serde_json::to_value(saved).map_err(|e| LearnerError::config(e.to_string()))?;
+        for (key, value) in flags {
+            let Some(v) = value else { continue };
+            let have = match *key {
+                "hierarchy" => saved.hierarchy.kind.to_string(),
+                "dist" => saved.dist.to_string(),
+                "algo" => saved.algo.to_string(),
+                "scenario" => saved.scenario.clone(),
+                _ => continue,
+            };
+            if have != *v {
+                return Err(LearnerError::config(format!(
+                    "--{key} {v} conflicts with the run being resumed, which trains {key} = {have}: its checkpoint has the shapes of {have}; start a new run (another --run-dir) to change it"
+                )));
+            }
+        }
+        for o in overrides {
+            let (k, v) = boxpush_sim::config::parse_override(o)
+                .map_err(|e| LearnerError::config(e.to_string()))?;
+            let mut probe = tree.clone();
+            set_path(&mut probe, &k, v).map_err(|e| LearnerError::config(e.to_string()))?;
+            if probe != tree && !RESUME_SAFE_KEYS.contains(&k.as_str()) {
+                return Err(LearnerError::config(format!(
+                    "`{k}` cannot change when a run resumes (it changes the network or what it sees); keys that can: {}",
+                    RESUME_SAFE_KEYS.join(", ")
+                )));
+            }
+            tree = probe;
+        }
+        let cfg: Self = serde_json::from_value(tree)
+            .map_err(|e| LearnerError::config(format!("config: {e}")))?;
+        cfg.validate()?;
+        Ok(cfg)
     }
 }
 

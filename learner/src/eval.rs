@@ -6,11 +6,14 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
+use boxpush_sim::policy::ScriptedPolicy;
 use boxpush_sim::{VecEnv, VecEnvConfig};
 
 use crate::checkpoint;
 use crate::error::{LearnerError, Result};
-use crate::model::{NetSpec, actor_only, import};
+use crate::model::{actor_only, import};
+use boxpush_policy::agent::{Agent, low_level_spec};
+use boxpush_policy::hierarchy::Plan;
 
 /// Evaluation result (`--json`).
 #[derive(Clone, Debug, Serialize)]
@@ -33,6 +36,75 @@ pub struct EvalReport {
     pub policy_version: u64,
 }
 
+/// A checkpoint's policy behind the simulator's [`ScriptedPolicy`] interface, so the
+/// renderer (and anything else that drives a `VecEnv` with a policy) can run it.
+pub struct LearnedPolicy {
+    agent: Agent,
+    plans: Vec<Plan>,
+    rng: ChaCha8Rng,
+    deterministic: bool,
+}
+
+impl ScriptedPolicy for LearnedPolicy {
+    fn act(&mut self, env: &VecEnv, actions: &mut [f32]) {
+        self.plans.resize(env.num_envs(), Plan::default());
+        for i in 0..env.num_envs() {
+            if env.world(i).t == 0 {
+                self.plans[i] = Plan::default();
+            }
+        }
+        match self
+            .agent
+            .act(&env.obs, &mut self.plans, &mut self.rng, self.deterministic)
+        {
+            Ok((st, _)) => actions.copy_from_slice(&st.actions),
+            Err(e) => {
+                tracing::error!(error = %e, "policy failed; acting with zeros");
+                actions.fill(0.0);
+            }
+        }
+    }
+}
+
+/// Loads a checkpoint's policy for `scenario` (the checkpoint's own scenario config unless
+/// `overrides` change it), returning the scenario and the policy.
+pub fn load_policy(
+    path: &Path,
+    overrides: &[String],
+    seed: u64,
+    deterministic: bool,
+) -> Result<(std::sync::Arc<dyn boxpush_sim::Scenario>, LearnedPolicy)> {
+    let path = checkpoint::resolve(path)?;
+    let (meta, _) = checkpoint::load(&path)?;
+    let mut env_cfg = meta.config.env.clone();
+    env_cfg
+        .apply_overrides(overrides)
+        .map_err(|e| LearnerError::config(e.to_string()))?;
+    let scenario = boxpush_sim::scenarios::build(&meta.config.scenario, env_cfg)
+        .map_err(|e| LearnerError::config(e.to_string()))?;
+    let spec = low_level_spec(scenario.spec(), &meta.config.hierarchy)?;
+    checkpoint::check_compatible(&meta, &spec)?;
+    let (varmap, actor) = actor_only(&meta.config.arch(), &spec)?;
+    import(
+        &varmap,
+        "actor.",
+        &std::fs::read(&path).map_err(|source| LearnerError::Io {
+            path: path.display().to_string(),
+            source,
+        })?,
+    )?;
+    let agent = Agent::new(actor, scenario.spec(), &meta.config.hierarchy)?;
+    Ok((
+        scenario,
+        LearnedPolicy {
+            agent,
+            plans: Vec::new(),
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            deterministic,
+        },
+    ))
+}
+
 /// Evaluates the actor of a checkpoint on its own scenario (or on `overrides` of it).
 pub fn evaluate(
     path: &Path,
@@ -44,23 +116,8 @@ pub fn evaluate(
 ) -> Result<EvalReport> {
     let path = checkpoint::resolve(path)?;
     let (meta, _) = checkpoint::load(&path)?;
-    let mut env_cfg = meta.config.env.clone();
-    env_cfg
-        .apply_overrides(overrides)
-        .map_err(|e| LearnerError::config(e.to_string()))?;
-    let scenario = boxpush_sim::scenarios::build(&meta.config.scenario, env_cfg)
-        .map_err(|e| LearnerError::config(e.to_string()))?;
-    let spec = NetSpec::from_env(scenario.spec())?;
-    checkpoint::check_compatible(&meta, &spec)?;
-    let (varmap, actor) = actor_only(&meta.config.arch(), &spec)?;
-    import(
-        &varmap,
-        "actor.",
-        &std::fs::read(&path).map_err(|source| LearnerError::Io {
-            path: path.display().to_string(),
-            source,
-        })?,
-    )?;
+    let (scenario, policy) = load_policy(&path, overrides, seed, deterministic)?;
+    let agent = policy.agent;
     let mut env = VecEnv::new(
         scenario,
         VecEnvConfig {
@@ -74,10 +131,21 @@ pub fn evaluate(
     .map_err(|e| LearnerError::config(e.to_string()))?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut done = Vec::new();
+    let mut plans = vec![Plan::default(); env.num_envs()];
     while done.len() < episodes {
-        let (a, _) = actor.act(&env.obs, &mut rng, deterministic)?;
-        env.step(&a)
+        let (st, targets) = agent.act(&env.obs, &mut plans, &mut rng, deterministic)?;
+        for (i, t) in targets.iter().enumerate() {
+            if !t.is_empty() {
+                env.set_targets(i, t);
+            }
+        }
+        env.step(&st.actions)
             .map_err(|e| LearnerError::config(e.to_string()))?;
+        for (i, plan) in plans.iter_mut().enumerate() {
+            if env.terminated[i] || env.truncated[i] {
+                *plan = Plan::default();
+            }
+        }
         done.extend(env.drain_episodes());
     }
     done.truncate(episodes);

@@ -18,7 +18,7 @@
 //! - [`records`]: run folders (config.json, metrics.jsonl, timings.jsonl).
 //! - [`train`]: the training driver over a trajectory sink and a weight source.
 //! - [`eval`]: evaluation of a checkpoint.
-//! - [`service`]: the learner process's gRPC services (Learner, Policy, health, reflection).
+//! - [`server`]: the learner process's gRPC server (Policy, Learner ingest, transport, lifecycle).
 
 pub mod advantage;
 pub mod algo;
@@ -31,7 +31,7 @@ pub mod model;
 pub mod optim;
 pub mod ppo;
 pub mod records;
-pub mod service;
+pub mod server;
 pub mod train;
 
 pub use boxpush_policy::{dist, nets, rollout, special};

@@ -32,21 +32,36 @@ use crate::error::check_same_shape as check_same;
 /// `new_logp` `[M]` carries gradients; `old_logp` and `adv` `[M]` are rollout data (detached
 /// here defensively). The two diagnostics are computed without gradient and fetched with a
 /// single host sync.
+///
+/// With `weight = Some(w)` this is **decoupled PPO** (Hilton, Cobbe & Schulman 2022, "Batch
+/// size-invariance for policy optimization", eq. 3): `old_logp` is then the *proximal*
+/// policy's log-prob (the learner's policy at the start of the update, which the clip keeps
+/// the new policy close to) and `w = min(π_prox / π_behaviour, ρ̄)` a truncated importance
+/// weight (V-trace's ρ̄, Espeholt et al. 2018) that corrects for data collected by an older
+/// policy: `loss = mean(w · max(−A·r, −A·clip(r)))`. `w = 1` everywhere is plain PPO.
 pub fn clipped_surrogate(
     new_logp: &Tensor,
     old_logp: &Tensor,
     adv: &Tensor,
     clip_coef: f32,
+    weight: Option<&Tensor>,
 ) -> Result<SurrogateOut> {
     check_same("surrogate old_logp", new_logp, old_logp)?;
     check_same("surrogate advantages", new_logp, adv)?;
+    if let Some(w) = weight {
+        check_same("surrogate importance weights", new_logp, w)?;
+    }
     let eps = f64::from(clip_coef);
     let logratio = (new_logp - old_logp.detach())?;
     let ratio = logratio.exp()?;
     let neg_adv = adv.detach().neg()?;
     let pg1 = (&neg_adv * &ratio)?;
     let pg2 = (&neg_adv * ratio.clamp(1.0 - eps, 1.0 + eps)?)?;
-    let loss = pg1.maximum(&pg2)?.mean_all()?;
+    let per_sample = pg1.maximum(&pg2)?;
+    let loss = match weight {
+        Some(w) => (per_sample * w.detach())?.mean_all()?,
+        None => per_sample.mean_all()?,
+    };
 
     let (r, lr) = (ratio.detach(), logratio.detach());
     let approx_kl = ((&r - 1.0)? - &lr)?.mean_all()?;
@@ -210,7 +225,7 @@ mod tests {
         let new: Vec<f32> = old.iter().zip(&r).map(|(o, r)| o + r.ln()).collect();
         let new = Var::new(new.as_slice(), &Device::Cpu).unwrap();
         let adv = t(&[1.0, -1.0, 2.0, 1.0, -2.0, -1.0]);
-        let out = clipped_surrogate(new.as_tensor(), &t(&old), &adv, 0.2).unwrap();
+        let out = clipped_surrogate(new.as_tensor(), &t(&old), &adv, 0.2, None).unwrap();
         let loss = out.loss.to_scalar::<f32>().unwrap();
         assert!((loss - 0.2 / 6.0).abs() < 1e-6, "{loss}");
         assert_eq!(out.clipfrac, 0.5);
@@ -230,7 +245,19 @@ mod tests {
         for (a, b) in g.iter().zip(want) {
             assert!((a - b).abs() < 1e-6, "{g:?}");
         }
-        assert!(clipped_surrogate(new.as_tensor(), &t(&old[..5]), &adv, 0.2).is_err());
+        assert!(clipped_surrogate(new.as_tensor(), &t(&old[..5]), &adv, 0.2, None).is_err());
+        // Decoupled PPO: weights scale each sample's term. w = [1, 0.5, 1, 1, 0, 1] gives
+        // (−0.5 + 0.45 − 2 − 1.2 + 0 + 0.8)/6 = −2.45/6, and scales the gradient likewise.
+        let w = t(&[1.0, 0.5, 1.0, 1.0, 0.0, 1.0]);
+        let out = clipped_surrogate(new.as_tensor(), &t(&old), &adv, 0.2, Some(&w)).unwrap();
+        let loss = out.loss.to_scalar::<f32>().unwrap();
+        assert!((loss + 2.45 / 6.0).abs() < 1e-6, "{loss}");
+        let g = out.loss.backward().unwrap();
+        let g = g.get(new.as_tensor()).unwrap().to_vec1::<f32>().unwrap();
+        let want = [-0.5f32, 0.45, -2.0, 0.0, 0.0, 0.0].map(|x| x / 6.0);
+        for (a, b) in g.iter().zip(want) {
+            assert!((a - b).abs() < 1e-6, "{g:?}");
+        }
     }
 
     /// new_v = [1, 2, 0], old_v = [0.5, 2.5, 0], R = [2, 1, 0.5]; errors e = [−1, 1, −0.5].

@@ -7,7 +7,8 @@ use candle_core::{D, DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 
 pub use boxpush_policy::model::{
-    Actor, Arch, Inputs, NetSpec, Trunk, actor_only, export, import, named_vars, restore, snapshot,
+    Actor, Arch, Inputs, NetSpec, ObsNorm, Trunk, actor_only, export, import, is_buffer,
+    named_vars, restore, snapshot,
 };
 
 use crate::algo::CriticKind;
@@ -19,49 +20,56 @@ pub struct Critic {
     kind: CriticKind,
     spec: NetSpec,
     agent_id: bool,
+    norm: Option<ObsNorm>,
 }
 
 impl Critic {
-    /// Builds the critic (`None` for critic-less algorithms).
+    /// Builds the critic (`None` for critic-less algorithms). It reads observations through
+    /// the actor's normaliser `norm`.
     pub fn new(
         vb: VarBuilder,
         arch: &Arch,
         kind: CriticKind,
         spec: &NetSpec,
+        norm: Option<ObsNorm>,
     ) -> Result<Option<Self>> {
         let agent_id = arch.uses_agent_id(spec.agents);
         let id = if agent_id { spec.agents } else { 0 };
-        let in_dim = match kind {
+        let extra = match kind {
             CriticKind::None => return Ok(None),
-            CriticKind::Local | CriticKind::Graph => spec.obs_dim + id,
+            CriticKind::Local | CriticKind::Graph => id,
             // MAPPO's agent-specific global state: everything plus the robot's own view.
-            CriticKind::Centralized => spec.state_dim + spec.obs_dim + id,
+            CriticKind::Centralized => spec.state_dim + id,
         };
-        let trunk = Trunk::new(vb, arch, spec.agents, in_dim, 1, 1.0)?;
+        let trunk = Trunk::new(vb, arch, spec, extra, 1, 1.0)?;
         Ok(Some(Self {
             trunk,
             kind,
             spec: spec.clone(),
             agent_id,
+            norm,
         }))
     }
 
     /// Values `[B, N]` from flat observations `[B·N·obs_dim]` and states `[B·state_dim]`.
     pub fn values(&self, obs: &Tensor, state: &Tensor) -> Result<Tensor> {
-        let inp = Inputs::new(obs, &self.spec, self.agent_id)?;
-        let x = match self.kind {
-            CriticKind::Centralized => {
-                let (b, n, _) = inp.x.dims3()?;
-                let s = state.reshape((b, 1, self.spec.state_dim))?.broadcast_as((
-                    b,
-                    n,
-                    self.spec.state_dim,
-                ))?;
-                Tensor::cat(&[&s, &inp.x], D::Minus1)?
-            }
-            _ => inp.x.clone(),
+        let inp = Inputs::new(obs, &self.spec, self.agent_id, self.norm.as_ref())?;
+        let (b, n, _) = inp.x.dims3()?;
+        let mut extra: Vec<Tensor> = Vec::new();
+        if self.kind == CriticKind::Centralized {
+            let sd = self.spec.state_dim;
+            extra.push(state.reshape((b, 1, sd))?.broadcast_as((b, n, sd))?);
+        }
+        if let Some(id) = &inp.id {
+            extra.push(id.clone());
+        }
+        let extra = match extra.len() {
+            0 => None,
+            _ => Some(Tensor::cat(&extra, D::Minus1)?),
         };
-        let v = self.trunk.forward(&x, &inp.pos, &inp.vel)?;
+        let v = self
+            .trunk
+            .forward(&inp.x, extra.as_ref(), &inp.pos, &inp.vel)?;
         Ok(v.squeeze(D::Minus1)?)
     }
 }
@@ -82,7 +90,13 @@ impl Model {
         let varmap = VarMap::new();
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
         let actor = Actor::new(vb.pp("actor"), arch, spec)?;
-        let critic = Critic::new(vb.pp("critic"), arch, critic, spec)?;
+        let critic = Critic::new(
+            vb.pp("critic"),
+            arch,
+            critic,
+            spec,
+            actor.obs_norm().cloned(),
+        )?;
         Ok(Self {
             varmap,
             actor,
@@ -90,8 +104,12 @@ impl Model {
         })
     }
 
-    /// Trainable variables, sorted by name (a stable order for the optimiser and checkpoints).
+    /// Trainable variables, sorted by name (a stable order for the optimiser and checkpoints);
+    /// the observation statistics are buffers, not parameters, and are left out.
     pub fn named_vars(&self) -> Vec<(String, Var)> {
         named_vars(&self.varmap, "")
+            .into_iter()
+            .filter(|(k, _)| !is_buffer(k))
+            .collect()
     }
 }

@@ -25,6 +25,8 @@ use crate::error::{LearnerError, Result};
 use crate::loss::{clip_grad_norm, clipped_surrogate, explained_variance, value_loss};
 use crate::model::{Actor, Arch, Model, NetSpec, export, restore, snapshot};
 use crate::optim::{Adam, AdamConfig};
+use boxpush_policy::model::{OBS_NORM_INV_STD, OBS_NORM_MEAN};
+use boxpush_policy::obs_norm::{NormLayout, ObsStats};
 
 /// Losses and diagnostics of one update, in cleanrl's names where cleanrl has them.
 #[derive(Clone, Debug, Default, Serialize)]
@@ -47,6 +49,15 @@ pub struct UpdateStats {
     pub kl_ref: f32,
     /// Pre-clip global gradient norm (mean over minibatches).
     pub grad_norm: f32,
+    /// Mean policy lag of the batch (learner version − the version that collected it),
+    /// weighted by env steps.
+    pub policy_lag_mean: f32,
+    /// Largest policy lag in the batch.
+    pub policy_lag_max: u64,
+    /// Mean decoupled-PPO importance weight min(π_prox / π_behaviour, ρ̄) (1 without lag).
+    pub is_weight_mean: f32,
+    /// Fraction of samples whose importance weight was truncated at ρ̄.
+    pub is_clipfrac: f32,
     /// Learning rate used.
     pub learning_rate: f64,
     /// Epochs actually run (target_kl may stop early).
@@ -88,6 +99,11 @@ pub struct Learner {
     reference: Option<Actor>,
     /// Running return statistics (value normalisation).
     pub value_rms: Option<RunningMeanStd>,
+    /// Running std of the discounted return (reward scaling).
+    pub ret_rms: Option<RunningMeanStd>,
+    /// Observation statistics (shipped to actors inside the weights).
+    pub obs_stats: Option<ObsStats>,
+    norm_layout: Option<NormLayout>,
     /// Updates applied.
     pub updates: u64,
     /// Version of the current weights (bumped by every applied update).
@@ -96,6 +112,10 @@ pub struct Learner {
     pub env_steps: u64,
     /// Consecutive refused updates.
     pub bad_updates: u32,
+    /// Whether more than `max_bad_updates` refused updates in a row end the run (an error).
+    /// Inline training stops a diverging run; the learner process never stops because of
+    /// data a peer sent (it drops the culprits instead).
+    pub stop_on_bad_updates: bool,
 }
 
 impl Learner {
@@ -113,6 +133,14 @@ impl Learner {
         )?;
         let value_rms = (cfg.value_norm && cfg.algo.parts().critic != CriticKind::None)
             .then(|| RunningMeanStd::new(1));
+        let ret_rms = (cfg.reward_scale && cfg.algo.parts().advantage == AdvantageKind::Gae)
+            .then(|| RunningMeanStd::new(1));
+        let norm_layout = if cfg.obs_norm {
+            Some(NormLayout::new(&spec.structure, spec.obs_dim)?)
+        } else {
+            None
+        };
+        let obs_stats = norm_layout.as_ref().map(|l| ObsStats::new(l.slots));
         let mut l = Self {
             cfg,
             spec,
@@ -122,10 +150,14 @@ impl Learner {
             opt,
             reference: None,
             value_rms,
+            ret_rms,
+            obs_stats,
+            norm_layout,
             updates: 0,
             version: 0,
             env_steps: 0,
             bad_updates: 0,
+            stop_on_bad_updates: true,
         };
         l.refresh_reference()?;
         Ok(l)
@@ -143,11 +175,10 @@ impl Learner {
             self.reference = None;
             return Ok(());
         }
+        // Every actor tensor, observation statistics included (they are not in `vars`).
         let mut ts: HashMap<String, Tensor> = HashMap::new();
-        for (k, v) in &self.vars {
-            if k.starts_with("actor.") {
-                ts.insert(k.clone(), v.as_tensor().copy()?.detach());
-            }
+        for (k, v) in crate::model::named_vars(&self.model.varmap, "actor.") {
+            ts.insert(k, v.as_tensor().copy()?.detach());
         }
         let vb = VarBuilder::from_tensors(ts, DType::F32, &Device::Cpu);
         self.reference = Some(Actor::new(vb.pp("actor"), &self.arch, &self.spec)?);
@@ -165,18 +196,21 @@ impl Learner {
     pub fn update(&mut self, batch: &[Trajectory]) -> Result<(UpdateStats, PhaseTimes)> {
         let mut times = PhaseTimes::default();
         let t0 = Instant::now();
-        let data = self.prepare(batch)?;
+        let data = self.prepare(batch, true)?;
         times.advantages = ms(t0);
         let weights_before = snapshot(&self.vars)?;
         let opt_before = self.opt.state()?;
         let step_before = self.opt.step_count();
-        let result = self.optimise(&data, &mut times);
+        let result = self.optimise(&data, &mut times, false);
         let stats = match result {
             Ok(s) if s.refused.is_none() => {
                 self.bad_updates = 0;
                 self.updates += 1;
                 self.version += 1;
                 self.env_steps += data.rows_valid as u64;
+                // The statistics move after the update, so the update itself saw observations
+                // normalised exactly as the behaviour policy did.
+                self.update_obs_stats(batch)?;
                 if self.reference.is_some()
                     && self
                         .updates
@@ -206,7 +240,7 @@ impl Learner {
                 }
             }
         };
-        if self.bad_updates > self.cfg.max_bad_updates {
+        if self.stop_on_bad_updates && self.bad_updates > self.cfg.max_bad_updates {
             return Err(LearnerError::non_finite(format!(
                 "{} consecutive updates were refused (last: {}); stopping",
                 self.bad_updates,
@@ -216,6 +250,56 @@ impl Learner {
         Ok((stats, times))
     }
 
+    /// Merges the valid rows of `batch` into the observation statistics and writes the new
+    /// normalisation into the actor's `obs_norm` tensors.
+    fn update_obs_stats(&mut self, batch: &[Trajectory]) -> Result<()> {
+        let (Some(stats), Some(layout)) = (self.obs_stats.as_mut(), self.norm_layout.as_ref())
+        else {
+            return Ok(());
+        };
+        let row = self.spec.agents * self.spec.obs_dim;
+        let mut next = stats.clone();
+        for t in batch {
+            let valid: Vec<f32> = t
+                .obs
+                .chunks(row)
+                .zip(&t.valid)
+                .filter(|(_, v)| **v)
+                .flat_map(|(o, _)| o.iter().copied())
+                .collect();
+            next.update(layout, &valid)?;
+        }
+        if !next.is_finite() {
+            tracing::warn!("observation statistics went non-finite; keeping the previous ones");
+            return Ok(());
+        }
+        *stats = next;
+        self.write_obs_norm()
+    }
+
+    /// Writes the current observation statistics into the actor's `obs_norm` tensors.
+    pub fn write_obs_norm(&self) -> Result<()> {
+        let (Some(stats), Some(layout)) = (self.obs_stats.as_ref(), self.norm_layout.as_ref())
+        else {
+            return Ok(());
+        };
+        let (mean, inv) = stats.affine(layout, f64::from(self.cfg.obs_norm_min_std));
+        let data = self
+            .model
+            .varmap
+            .data()
+            .lock()
+            .unwrap_or_else(|p| p.into_inner());
+        for (name, values) in [(OBS_NORM_MEAN, mean), (OBS_NORM_INV_STD, inv)] {
+            let key = format!("actor.{name}");
+            let var = data
+                .get(&key)
+                .ok_or_else(|| LearnerError::config(format!("model has no `{key}`")))?;
+            var.set(&Tensor::from_vec(values, self.spec.obs_dim, &Device::Cpu)?)?;
+        }
+        Ok(())
+    }
+
     fn rollback(&mut self, w: &[Tensor], opt: &[(String, Tensor)], _step: u64) -> Result<()> {
         restore(&self.vars, w)?;
         self.opt.load_state(opt.iter().map(|(k, v)| (k, v)))?;
@@ -223,7 +307,10 @@ impl Learner {
     }
 
     /// Flattens chunks into row-major tensors and computes advantages and returns.
-    fn prepare(&mut self, batch: &[Trajectory]) -> Result<Prepared> {
+    fn prepare(&mut self, batch: &[Trajectory], update_stats: bool) -> Result<Prepared> {
+        if update_stats {
+            self.update_return_scale(batch)?;
+        }
         let s = self.spec.clone();
         let (n, od, sd, ad) = (s.agents, s.obs_dim, s.state_dim, s.action_dim);
         let rows: usize = batch.iter().map(|t| t.steps * t.envs).sum();
@@ -255,7 +342,9 @@ impl Learner {
                 .filter(|(_, v)| **v)
                 .flat_map(|(r, _)| r.iter().copied())
                 .collect();
-            rms.update(&valid_ret)?;
+            if update_stats {
+                rms.update(&valid_ret)?;
+            }
             rms.normalize(&mut targets)?;
             rms.normalize(&mut old_v)?;
         }
@@ -266,18 +355,84 @@ impl Learner {
             .filter(|(_, v)| **v)
             .map(|(i, _)| i as u32)
             .collect();
+        let obs = Tensor::from_vec(obs, (rows, n * od), &dev)?;
+        let actions = Tensor::from_vec(actions, (rows, n * ad), &dev)?;
+        let behaviour = Tensor::from_vec(logp, (rows, n), &dev)?;
+        let mut is_clipfrac = 0.0;
+        let (logp, weight) = if self.cfg.decoupled {
+            let prox = self.proximal_logp(&obs, &actions)?;
+            let log_w = (&prox - &behaviour)?;
+            // Truncated where π_prox / π_behaviour exceeds ρ̄ by more than rounding noise.
+            let over = log_w
+                .gt(f64::from(self.cfg.is_clip).ln() + 1e-3)?
+                .to_dtype(DType::F32)?;
+            let valid_rows = Tensor::from_vec(
+                valid
+                    .iter()
+                    .map(|v| f32::from(u8::from(*v)))
+                    .collect::<Vec<_>>(),
+                (rows, 1),
+                &dev,
+            )?;
+            let n_valid = (valid_rows.sum_all()?.to_scalar::<f32>()? * n as f32).max(1.0);
+            is_clipfrac = over
+                .broadcast_mul(&valid_rows)?
+                .sum_all()?
+                .to_scalar::<f32>()?
+                / n_valid;
+            let w = log_w.exp()?.clamp(0.0, f64::from(self.cfg.is_clip))?;
+            (prox, Some(w))
+        } else {
+            (behaviour, None)
+        };
         Ok(Prepared {
-            obs: Tensor::from_vec(obs, (rows, n * od), &dev)?,
+            obs,
             state: Tensor::from_vec(state, (rows, sd), &dev)?,
-            actions: Tensor::from_vec(actions, (rows, n * ad), &dev)?,
-            logp: Tensor::from_vec(logp, (rows, n), &dev)?,
+            actions,
+            logp,
+            weight,
             adv: Tensor::from_vec(adv.clone(), (rows, n), &dev)?,
             targets: Tensor::from_vec(targets, (rows, n), &dev)?,
             old_v: Tensor::from_vec(old_v, (rows, n), &dev)?,
             rows_valid: idx.len(),
             idx,
             ev: explained_variance(&values, &returns),
+            lag_mean: {
+                let steps: usize = batch.iter().map(Trajectory::env_steps).sum();
+                let lagged: f64 = batch
+                    .iter()
+                    .map(|t| {
+                        self.version.saturating_sub(t.policy_version) as f64 * t.env_steps() as f64
+                    })
+                    .sum();
+                (lagged / steps.max(1) as f64) as f32
+            },
+            lag_max: batch
+                .iter()
+                .map(|t| self.version.saturating_sub(t.policy_version))
+                .max()
+                .unwrap_or(0),
+            is_clipfrac,
         })
+    }
+
+    /// Log-probs `[rows, N]` of `actions` under the current policy (decoupled PPO's proximal
+    /// policy), without gradients, in slices so memory stays bounded.
+    fn proximal_logp(&self, obs: &Tensor, actions: &Tensor) -> Result<Tensor> {
+        let (rows, _) = obs.dims2()?;
+        let (n, od, ad) = (self.spec.agents, self.spec.obs_dim, self.spec.action_dim);
+        let mut parts = Vec::new();
+        let step = 4096;
+        let mut at = 0;
+        while at < rows {
+            let m = step.min(rows - at);
+            let o = obs.narrow(0, at, m)?.reshape(m * n * od)?;
+            let a = actions.narrow(0, at, m)?.reshape((m * n, ad))?;
+            let d = self.model.actor.dist(&self.model.actor.inputs(&o)?)?;
+            parts.push(d.log_prob(&a)?.detach().reshape((m, n))?);
+            at += m;
+        }
+        Ok(Tensor::cat(&parts, 0)?)
     }
 
     /// Advantages and (denormalised) values `[T·E·N]` of one chunk.
@@ -323,15 +478,14 @@ impl Learner {
                         next[at..at + n].copy_from_slice(&bv[k * n..(k + 1) * n]);
                     }
                 }
-                // The team reward is every robot's reward; each robot is a GAE column.
-                let rep = |x: &[f32]| -> Vec<f32> {
-                    x.iter().flat_map(|r| std::iter::repeat_n(*r, n)).collect()
-                };
+                // Each robot is a GAE column: its own reward when the chunk carries one (see
+                // `Credit`), the team reward otherwise.
                 let repb = |x: &[bool]| -> Vec<bool> {
                     x.iter().flat_map(|r| std::iter::repeat_n(*r, n)).collect()
                 };
+                let rewards = self.column_rewards(t);
                 let (adv, _ret) = gae(
-                    &rep(&t.rewards),
+                    &rewards,
                     &values,
                     &next,
                     &repb(&t.terminated),
@@ -379,8 +533,81 @@ impl Learner {
         }
     }
 
+    /// `[T·E·N]` rewards of each robot's GAE column, divided by the return scale when reward
+    /// scaling is on.
+    fn column_rewards(&self, t: &Trajectory) -> Vec<f32> {
+        let n = t.agents;
+        let mut r: Vec<f32> = if t.agent_rewards.len() == t.steps * t.envs * n {
+            t.agent_rewards.clone()
+        } else {
+            t.rewards
+                .iter()
+                .flat_map(|r| std::iter::repeat_n(*r, n))
+                .collect()
+        };
+        if let Some(rms) = &self.ret_rms {
+            let scale = (rms.var()[0] + crate::advantage::RMS_EPS).sqrt() as f32;
+            for x in r.iter_mut() {
+                *x /= scale;
+            }
+        }
+        r
+    }
+
+    /// Merges the discounted returns of `batch` into the reward-scale statistics (cleanrl's
+    /// `NormalizeReward`: `G_t = γ G_{t−1} (1 − done_{t−1}) + r_t`, per robot column, from the
+    /// start of each chunk).
+    fn update_return_scale(&mut self, batch: &[Trajectory]) -> Result<()> {
+        let Some(rms) = self.ret_rms.as_mut() else {
+            return Ok(());
+        };
+        let gamma = self.cfg.gamma;
+        let mut all = Vec::new();
+        for t in batch {
+            let (e, n) = (t.envs, t.agents);
+            let own = t.agent_rewards.len() == t.steps * e * n;
+            let mut g = vec![0f32; e * n];
+            for s in 0..t.steps {
+                for env in 0..e {
+                    let i = s * e + env;
+                    if !t.valid[i] {
+                        continue;
+                    }
+                    for a in 0..n {
+                        let r = if own {
+                            t.agent_rewards[i * n + a]
+                        } else {
+                            t.rewards[i]
+                        };
+                        let c = env * n + a;
+                        g[c] = gamma * g[c] + r;
+                        all.push(g[c]);
+                    }
+                    if t.terminated[i] || t.truncated[i] {
+                        g[env * n..(env + 1) * n].fill(0.0);
+                    }
+                }
+            }
+        }
+        rms.update(&all)
+    }
+
     /// Epochs × minibatches of the combined loss.
-    fn optimise(&mut self, d: &Prepared, times: &mut PhaseTimes) -> Result<UpdateStats> {
+    /// Whether `t` alone gives a finite loss and gradient under the current weights (nothing
+    /// is changed: no statistics are updated and no step is taken). Used to find the chunk
+    /// that made an update non-finite.
+    pub fn probe(&mut self, t: &Trajectory) -> Result<bool> {
+        let data = match self.prepare(std::slice::from_ref(t), false) {
+            Ok(d) => d,
+            Err(_) => return Ok(false),
+        };
+        let mut times = PhaseTimes::default();
+        Ok(matches!(self.optimise(&data, &mut times, true), Ok(s) if s.refused.is_none()))
+    }
+
+    /// Epochs × minibatches of the combined loss. With `dry`, one pass over the whole batch
+    /// computes the loss and gradient and checks them, without stepping.
+    fn optimise(&mut self, d: &Prepared, times: &mut PhaseTimes, dry: bool) -> Result<UpdateStats> {
         let cfg = self.cfg.clone();
         let (n, od, sd, ad) = (
             self.spec.agents,
@@ -400,13 +627,25 @@ impl Learner {
             learning_rate: lr,
             samples: d.rows_valid,
             explained_variance: d.ev,
+            policy_lag_mean: d.lag_mean,
+            policy_lag_max: d.lag_max,
+            is_weight_mean: 1.0,
             ..UpdateStats::default()
         };
+        if let Some(w) = &d.weight {
+            let ids = Tensor::from_slice(&d.idx, d.idx.len(), &Device::Cpu)?;
+            stats.is_weight_mean = w.index_select(&ids, 0)?.mean_all()?.to_scalar::<f32>()?;
+            stats.is_clipfrac = d.is_clipfrac;
+        }
         if d.idx.is_empty() {
             stats.refused = Some("empty batch".into());
             return Ok(stats);
         }
-        let mb_size = d.idx.len().div_ceil(cfg.num_minibatches).max(1);
+        let mb_size = if dry {
+            d.idx.len()
+        } else {
+            d.idx.len().div_ceil(cfg.num_minibatches).max(1)
+        };
         let mut order = d.idx.clone();
         // The shuffle stream is a function of (seed, update), so a resumed run shuffles exactly
         // as the original would have, with no RNG state to checkpoint.
@@ -414,7 +653,8 @@ impl Learner {
             ChaCha8Rng::seed_from_u64(crate::nets::derive_seed(cfg.seed ^ 0x1ea4, self.updates));
         let mut count = 0f32;
         let dev = Device::Cpu;
-        'epochs: for epoch in 0..cfg.update_epochs {
+        let epochs = if dry { 1 } else { cfg.update_epochs };
+        'epochs: for epoch in 0..epochs {
             order.shuffle(&mut rng);
             stats.epochs = epoch + 1;
             for mb in order.chunks(mb_size) {
@@ -425,6 +665,10 @@ impl Learner {
                 let state = d.state.index_select(&ids, 0)?.reshape(m * sd)?;
                 let actions = d.actions.index_select(&ids, 0)?.reshape((m * n, ad))?;
                 let old_logp = d.logp.index_select(&ids, 0)?.reshape(m * n)?;
+                let weight = match &d.weight {
+                    Some(w) => Some(w.index_select(&ids, 0)?.reshape(m * n)?),
+                    None => None,
+                };
                 let mut adv = d.adv.index_select(&ids, 0)?.reshape(m * n)?;
                 if cfg.norm_adv && m * n > 1 {
                     // cleanrl normalises advantages per minibatch.
@@ -437,7 +681,8 @@ impl Learner {
                 let dist = self.model.actor.dist(&inputs)?;
                 let new_logp = dist.log_prob(&actions)?;
                 let entropy = dist.entropy()?.mean_all()?;
-                let sur = clipped_surrogate(&new_logp, &old_logp, &adv, cfg.clip_coef)?;
+                let sur =
+                    clipped_surrogate(&new_logp, &old_logp, &adv, cfg.clip_coef, weight.as_ref())?;
                 let mut loss = (&sur.loss - (entropy.clone() * cfg.ent_coef as f64)?)?;
                 let mut vloss = Tensor::new(0f32, &dev)?;
                 if let Some(critic) = &self.model.critic {
@@ -481,6 +726,9 @@ impl Learner {
                     }
                     Err(e) => return Err(e),
                 };
+                if dry {
+                    return Ok(stats);
+                }
                 self.opt.step(&grads)?;
                 times.optimizer_step += ms(t3);
                 stats.policy_loss += scalars[1];
@@ -513,6 +761,37 @@ impl Learner {
     }
 }
 
+/// Value bounds a chunk must respect: what a behaviour policy on this scenario can produce,
+/// with generous margins. A chunk outside them cannot be honest data and would only poison
+/// the update (huge but finite rewards or observations make losses overflow).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ChunkBounds {
+    /// |team and per-robot reward| per step.
+    pub max_abs_reward: f32,
+    /// |observation| and |state| entries.
+    pub max_abs_obs: f32,
+    /// Behaviour log-probs must lie in `[min_logp, max_logp] × action_dim` (a density can
+    /// exceed 1, but not by e^20 per dimension for any policy this learner trains).
+    pub min_logp: f32,
+    /// See `min_logp`.
+    pub max_logp: f32,
+    /// Normal actions are sampled unbounded and clipped by the env: they may leave the action
+    /// box by at most this much. Beta actions must stay inside it (up to 1e-3).
+    pub action_slack: f32,
+}
+
+impl Default for ChunkBounds {
+    fn default() -> Self {
+        Self {
+            max_abs_reward: 1e3,
+            max_abs_obs: 1e3,
+            min_logp: -1e3,
+            max_logp: 20.0,
+            action_slack: 10.0,
+        }
+    }
+}
+
 /// Checks a chunk's shapes against the network spec, its grouping against the config, and its
 /// internal consistency and finiteness ([`Trajectory::validate`]).
 pub fn check_chunk(
@@ -526,7 +805,7 @@ pub fn check_chunk(
         || t.action_dim != s.action_dim
     {
         return Err(format!(
-            "shape mismatch: chunk has agents={} obs_dim={} state_dim={} action_dim={}, scenario expects {} {} {} {}",
+            "shape mismatch: chunk has agents={} obs_dim={} state_dim={} action_dim={}, the run expects {} {} {} {} (scenario `{}`, hierarchy {})",
             t.agents,
             t.obs_dim,
             t.state_dim,
@@ -534,7 +813,9 @@ pub fn check_chunk(
             s.agents,
             s.obs_dim,
             s.state_dim,
-            s.action_dim
+            s.action_dim,
+            cfg.scenario,
+            cfg.hierarchy.kind
         ));
     }
     if cfg.algo.parts().grouped && t.group_size != cfg.group_size {
@@ -546,18 +827,83 @@ pub fn check_chunk(
     t.validate()
 }
 
+/// [`check_chunk`] plus the value bounds of [`ChunkBounds`] (what the learner process applies
+/// to chunks from the wire).
+pub fn check_chunk_bounded(
+    s: &NetSpec,
+    cfg: &TrainConfig,
+    b: &ChunkBounds,
+    t: &Trajectory,
+) -> std::result::Result<(), String> {
+    check_chunk(s, cfg, t)?;
+    let over = |name: &str, v: &[f32], lim: f32| -> std::result::Result<(), String> {
+        match v.iter().position(|x| x.abs() > lim) {
+            Some(i) => Err(format!("{name}[{i}] = {} exceeds ±{lim}", v[i])),
+            None => Ok(()),
+        }
+    };
+    over("rewards", &t.rewards, b.max_abs_reward)?;
+    over("agent_rewards", &t.agent_rewards, b.max_abs_reward)?;
+    over("obs", &t.obs, b.max_abs_obs)?;
+    over("state", &t.state, b.max_abs_obs)?;
+    over("last_obs", &t.last_obs, b.max_abs_obs)?;
+    over("last_state", &t.last_state, b.max_abs_obs)?;
+    for bs in &t.bootstrap {
+        over("bootstrap.obs", &bs.obs, b.max_abs_obs)?;
+        over("bootstrap.state", &bs.state, b.max_abs_obs)?;
+    }
+    let a = t.action_dim as f32;
+    let (lo, hi) = (b.min_logp * a, b.max_logp * a);
+    if let Some(i) = t.logp.iter().position(|x| *x < lo || *x > hi) {
+        return Err(format!(
+            "logp[{i}] = {} is outside [{lo}, {hi}]: no {}-dimensional {} policy gives that log-probability",
+            t.logp[i], t.action_dim, cfg.dist
+        ));
+    }
+    let slack = match cfg.dist {
+        crate::dist::DistKind::Normal => b.action_slack,
+        crate::dist::DistKind::Beta => 1e-3,
+    };
+    for (k, x) in t.actions.iter().enumerate() {
+        let d = k % s.action_dim;
+        if *x < s.low[d] - slack || *x > s.high[d] + slack {
+            return Err(format!(
+                "actions[{k}] = {x} is outside [{}, {}] by more than {slack}",
+                s.low[d], s.high[d]
+            ));
+        }
+    }
+    for e in &t.episodes {
+        if !e.ret.is_finite()
+            || e.ret.abs() > b.max_abs_reward * e.length.max(1) as f32
+            || !(0.0..=1.0).contains(&e.delivered_frac)
+            || e.components.iter().any(|c| !c.is_finite())
+        {
+            return Err("an episode summary holds impossible values".into());
+        }
+    }
+    Ok(())
+}
+
 /// A batch ready for minibatching: rows are env steps, columns robots.
 struct Prepared {
     obs: Tensor,
     state: Tensor,
     actions: Tensor,
+    /// Log-probs the update clips against: the proximal policy's with decoupled PPO, the
+    /// behaviour policy's otherwise.
     logp: Tensor,
+    /// Truncated importance weights π_prox / π_behaviour (decoupled PPO only).
+    weight: Option<Tensor>,
     adv: Tensor,
     targets: Tensor,
     old_v: Tensor,
     idx: Vec<u32>,
     rows_valid: usize,
     ev: f32,
+    lag_mean: f32,
+    lag_max: u64,
+    is_clipfrac: f32,
 }
 
 fn ms(t: Instant) -> f64 {

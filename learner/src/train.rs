@@ -17,7 +17,7 @@ use boxpush_sim::{EpisodeStats, Scenario, Trajectory};
 
 use crate::checkpoint;
 use crate::config::TrainConfig;
-use crate::error::{LearnerError, Result};
+use crate::error::Result;
 use crate::model::NetSpec;
 use crate::ppo::Learner;
 use crate::records::RunDir;
@@ -148,6 +148,10 @@ pub fn metrics_row(
         "losses/explained_variance": stats.explained_variance,
         "losses/kl_ref": stats.kl_ref,
         "losses/grad_norm": stats.grad_norm,
+        "losses/is_weight": stats.is_weight_mean,
+        "losses/is_clipfrac": stats.is_clipfrac,
+        "charts/policy_lag_mean": stats.policy_lag_mean,
+        "charts/policy_lag_max": stats.policy_lag_max,
         "refused": stats.refused,
     })
 }
@@ -201,10 +205,27 @@ impl Progress {
 
 /// Builds the scenario and network spec for a config.
 pub fn scenario_for(cfg: &TrainConfig) -> Result<(Arc<dyn Scenario>, NetSpec)> {
-    let scenario = boxpush_sim::scenarios::build(&cfg.scenario, cfg.env.clone())
-        .map_err(|e| LearnerError::config(e.to_string()))?;
-    let spec = NetSpec::from_env(scenario.spec())?;
-    Ok((scenario, spec))
+    Ok(cfg.rollout().scenario()?)
+}
+
+/// The config a resumed run trains with: the run's own (from its latest checkpoint) with the
+/// safe `overrides` applied; `flags` are the CLI's `(name, value)` choices, which must match.
+/// `None` when `run_dir` has no checkpoint yet (a resume of a run that never checkpointed
+/// starts from scratch).
+pub fn resume_config(
+    run_dir: &std::path::Path,
+    flags: &[(&str, Option<&str>)],
+    overrides: &[String],
+) -> Result<Option<TrainConfig>> {
+    let Ok(path) = checkpoint::resolve(run_dir) else {
+        return Ok(None);
+    };
+    let (meta, _) = checkpoint::load(&path)?;
+    Ok(Some(TrainConfig::resume_from(
+        &meta.config,
+        flags,
+        overrides,
+    )?))
 }
 
 /// Makes a learner, resuming from the run folder's latest checkpoint when asked.
@@ -213,7 +234,7 @@ pub fn make_learner(cfg: &TrainConfig, opts: &RunOptions) -> Result<(Learner, u6
     if let (true, Some(dir)) = (opts.resume, &opts.run_dir)
         && let Ok(path) = checkpoint::resolve(dir)
     {
-        let (learner, meta) = checkpoint::restore(&path, spec)?;
+        let (learner, meta) = checkpoint::restore(&path, spec, Some(cfg.clone()))?;
         tracing::info!(path = %path.display(), updates = meta.updates, "resumed");
         return Ok((learner, meta.episodes));
     }
@@ -275,6 +296,7 @@ impl Trainer {
     }
 
     /// One update on `batch`; `rollout_ms` is how long collecting it took (for timings.jsonl).
+    /// The batch's episodes count toward the statistics only if the update is applied.
     pub fn step(
         &mut self,
         batch: Vec<Trajectory>,
@@ -283,10 +305,7 @@ impl Trainer {
         let mut ok = Vec::with_capacity(batch.len());
         for t in batch {
             match self.learner.check(&t) {
-                Ok(()) => {
-                    self.window.extend(t.episodes.iter().copied());
-                    ok.push(t);
-                }
+                Ok(()) => ok.push(t),
                 Err(reason) => {
                     self.rejected_chunks += 1;
                     tracing::warn!(%reason, actor = %t.actor_id, "chunk rejected");
@@ -298,6 +317,10 @@ impl Trainer {
         let update_ms = t1.elapsed().as_secs_f64() * 1e3;
         if stats.refused.is_some() {
             self.refused += 1;
+        } else {
+            for t in &ok {
+                self.window.extend(t.episodes.iter().copied());
+            }
         }
         let sps = self.sps();
         let (ret, success, ..) = self.window.summary();
@@ -342,6 +365,12 @@ impl Trainer {
 
     /// Final checkpoint and summary.
     pub fn finish(mut self) -> Result<TrainSummary> {
+        self.finish_in_place()
+    }
+
+    /// Final checkpoint and summary, keeping the trainer (the learner process still serves
+    /// its weights afterwards).
+    pub fn finish_in_place(&mut self) -> Result<TrainSummary> {
         self.progress.finish();
         let checkpoint = self.checkpoint()?;
         let (mean_return, success_rate, boxes_delivered_frac, ..) = self.window.summary();

@@ -112,10 +112,10 @@ fn checkpoint_round_trip_gives_identical_actions_and_updates() {
     }
     let dir = tmp("ckpt");
     let path = checkpoint::save(&dir, &learner, 0).unwrap();
-    let (mut restored, meta) = checkpoint::restore(&path, spec).unwrap();
+    let (mut restored, meta) = checkpoint::restore(&path, spec, None).unwrap();
     assert_eq!(meta.updates, 2);
     assert_eq!(restored.updates, learner.updates);
-    let obs = worker.actor().spec().obs_dim * 2 * 3;
+    let obs = worker.agent().actor().spec().obs_dim * 2 * 3;
     let obs: Vec<f32> = (0..obs)
         .map(|i| ((i * 37 % 101) as f32 / 50.0) - 1.0)
         .collect();
@@ -180,7 +180,15 @@ fn non_finite_updates_are_refused_and_the_weights_kept() {
     let c = cfg(
         "push-one",
         "ippo",
-        &["num_envs=4", "num_steps=8", "max_bad_updates=2"],
+        // Reward scaling and value normalisation would divide absurd rewards back to unit
+        // scale; the refusal path is what this test exercises.
+        &[
+            "num_envs=4",
+            "num_steps=8",
+            "max_bad_updates=2",
+            "reward_scale=false",
+            "value_norm=false",
+        ],
     );
     let (scenario, spec) = scenario_for(&c).unwrap();
     let mut learner = Learner::new(c.clone(), spec).unwrap();
@@ -188,7 +196,12 @@ fn non_finite_updates_are_refused_and_the_weights_kept() {
     let mut link = LocalLink::default();
     let mut batch = collect(&c, &learner, &mut worker, &mut link);
     // Finite but absurd rewards overflow the advantages to inf/NaN inside the update.
-    for r in batch[0].rewards.iter_mut() {
+    let chunk = &mut batch[0];
+    for r in chunk
+        .rewards
+        .iter_mut()
+        .chain(chunk.agent_rewards.iter_mut())
+    {
         *r = f32::MAX;
     }
     assert!(learner.check(&batch[0]).is_ok());

@@ -8,7 +8,9 @@ use std::sync::Arc;
 use boxpush_sim::{Scenario, ScenarioConfig};
 use serde::{Deserialize, Serialize};
 
+use crate::agent::low_level_spec;
 use crate::error::Result;
+use crate::hierarchy::HierarchyConfig;
 use crate::model::{Arch, NetSpec};
 
 /// The actor's view of a run.
@@ -31,13 +33,15 @@ pub struct RolloutConfig {
     pub seed: u64,
     /// Env-stepping threads per worker.
     pub threads: usize,
+    /// The box-assignment layer.
+    pub hierarchy: HierarchyConfig,
 }
 
 impl RolloutConfig {
-    /// Builds the scenario and the network spec this config describes.
+    /// Builds the scenario and the low-level actor's network spec this config describes.
     pub fn scenario(&self) -> Result<(Arc<dyn Scenario>, NetSpec)> {
         let scenario = boxpush_sim::scenarios::build(&self.scenario, self.env.clone())?;
-        let spec = NetSpec::from_env(scenario.spec())?;
+        let spec = low_level_spec(scenario.spec(), &self.hierarchy)?;
         Ok((scenario, spec))
     }
 }

@@ -11,15 +11,21 @@
 //! - [`nets`]: grouped (shared or per-robot) linear layers, MLPs and the GPPO/HetGPPO graph
 //!   layer.
 //! - [`model`]: the actor, the trunk the learner's critic reuses, weight export/import.
+//! - [`obs_norm`]: observation statistics that travel with the weights.
+//! - [`hierarchy`]: the box-assignment layer (who pushes which box) and its target block.
+//! - [`agent`]: the whole policy (assignment layer + actor): observations in, actions out.
 //! - [`config`]: [`RolloutConfig`], the actor's view of a run.
 //! - [`rollout`]: the rollout collector shared by inline training and actor processes.
 //! - [`worker`]: a rollout worker and the sink/source traits it talks through.
 
+pub mod agent;
 pub mod config;
 pub mod dist;
 pub mod error;
+pub mod hierarchy;
 pub mod model;
 pub mod nets;
+pub mod obs_norm;
 pub mod rollout;
 pub mod special;
 pub mod worker;

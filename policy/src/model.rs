@@ -1,9 +1,13 @@
 //! The actor, the [`Trunk`] it shares with the learner's critic, and moving weights around.
 //!
-//! A [`Trunk`] is an MLP over per-robot inputs `[B, N, in] → [B, N, out]`, optionally with the
-//! graph layer between an encoder and a linear head (GPPO/HetGPPO), with shared (`G = 1`) or
-//! per-robot (`G = N`) parameters. The actor's head parameterises the action distribution; the
-//! learner builds its critic from the same trunk with a one-value head.
+//! A [`Trunk`] maps per-robot observations `[B, N, obs] → [B, N, out]`: an optional entity
+//! encoder ([`crate::nets::entity`]), then an MLP, optionally with the graph layer between an
+//! encoder and a linear head (GPPO/HetGPPO), with shared (`G = 1`) or per-robot (`G = N`)
+//! parameters. The actor's head parameterises the action distribution; the learner builds its
+//! critic from the same trunk with a one-value head.
+//!
+//! Observations are normalised inside the model with statistics that are part of the actor's
+//! variables ([`crate::obs_norm`]), so whoever has the weights acts exactly as training did.
 //!
 //! Variables live in a `VarMap` under `actor.*` (and, in the learner, `critic.*`); only
 //! `actor.*` travels to rollout workers (as safetensors bytes), which is all they need to act.
@@ -13,19 +17,33 @@ use std::collections::HashMap;
 use candle_core::{D, DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use rand::Rng;
+use serde::{Deserialize, Serialize};
 
 use boxpush_sim::EnvSpec;
+use boxpush_sim::scenario::ObsStructure;
 
 use crate::dist::{ActionDist, DistKind};
 use crate::error::{PolicyError, Result};
+use crate::nets::entity::{EntityEncoder, EntityEncoderConfig};
 use crate::nets::{DTYPE, GraphLayer, GraphLayerConfig, Mlp, MlpConfig};
+
+/// Names of the observation-normalisation tensors, under the actor prefix. They are variables
+/// so they travel with the weights, but are never trained.
+pub const OBS_NORM_MEAN: &str = "obs_norm.mean";
+/// See [`OBS_NORM_MEAN`].
+pub const OBS_NORM_INV_STD: &str = "obs_norm.inv_std";
+
+/// Whether a variable name is an untrained buffer (observation statistics).
+pub fn is_buffer(name: &str) -> bool {
+    name.contains(".obs_norm.")
+}
 
 /// What the networks need to know about the environment.
 #[derive(Clone, Debug, PartialEq)]
 pub struct NetSpec {
     /// Robots per env.
     pub agents: usize,
-    /// Per-robot observation length.
+    /// Per-robot observation length (the network's input, after any hierarchy layer).
     pub obs_dim: usize,
     /// Global state length.
     pub state_dim: usize,
@@ -39,6 +57,8 @@ pub struct NetSpec {
     pub pos_offset: usize,
     /// Offset of the robot's own velocity in its observation.
     pub vel_offset: usize,
+    /// Own block and entity tokens of the observation.
+    pub structure: ObsStructure,
 }
 
 impl NetSpec {
@@ -72,18 +92,45 @@ impl NetSpec {
             high,
             pos_offset: find("self.pos")?,
             vel_offset: find("self.vel")?,
+            structure: spec.obs_structure.clone(),
         })
+    }
+
+    /// This spec with `tail` own features appended to every observation (a hierarchy's
+    /// target block), `flags` of them 0/1 flags.
+    pub fn with_tail(&self, tail: usize, flags: Vec<usize>) -> Self {
+        let mut s = self.clone();
+        s.obs_dim += tail;
+        s.structure.tail = tail;
+        s.structure.tail_flags = flags;
+        s
     }
 }
 
+/// How per-robot observations enter the network.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Encoder {
+    /// The flat observation straight into the MLP.
+    Mlp,
+    /// Attention pooling over box and robot tokens ([`crate::nets::entity`]).
+    Entity,
+}
+
 /// Architecture choices shared by actor and critic.
-#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Arch {
     /// Graph message-passing layer between encoder and head (GPPO/HetGPPO).
     pub graph: bool,
     /// One parameter set per robot instead of one shared set (HetGPPO).
     pub per_robot: bool,
+    /// Observation encoder.
+    pub encoder: Encoder,
+    /// Embedding width of the entity encoder.
+    pub embed_dim: usize,
+    /// Normalise observations with running statistics carried in the weights.
+    pub obs_norm: bool,
     /// Hidden widths.
     pub hidden: Vec<usize>,
     /// Append a one-hot robot id (shared parameters only).
@@ -132,26 +179,47 @@ fn from_groups(y: &Tensor, groups: usize, b: usize, n: usize) -> Result<Tensor> 
     })
 }
 
-/// An MLP (optionally encoder → graph layer → head) over per-robot inputs.
+/// Encoder, MLP (optionally encoder MLP → graph layer → head) over per-robot inputs.
 pub struct Trunk {
     groups: usize,
+    encoder: Option<EntityEncoder>,
     mlp: Mlp,
     graph: Option<(GraphLayer, Mlp)>,
     comm_radius: Option<f32>,
 }
 
 impl Trunk {
-    /// Builds (or fetches) the trunk's variables under `vb`; `out_gain` is the orthogonal gain
-    /// of the last layer (0.01 for a policy head, 1 for a value head, as cleanrl).
+    /// Builds (or fetches) the trunk's variables under `vb`. It reads observations of `spec`
+    /// plus `extra` more per-robot features (a robot id, the global state) that bypass the
+    /// encoder; `out_gain` is the orthogonal gain of the last layer (0.01 for a policy head,
+    /// 1 for a value head, as cleanrl).
     pub fn new(
         vb: VarBuilder,
         arch: &Arch,
-        agents: usize,
-        in_dim: usize,
+        spec: &NetSpec,
+        extra: usize,
         out_dim: usize,
         out_gain: f64,
     ) -> Result<Self> {
-        let groups = arch.groups(agents);
+        let groups = arch.groups(spec.agents);
+        let (encoder, enc_out) = match arch.encoder {
+            Encoder::Mlp => (None, spec.obs_dim),
+            Encoder::Entity => {
+                let e = EntityEncoder::new(
+                    vb.pp("entity"),
+                    &EntityEncoderConfig {
+                        groups,
+                        obs: spec.structure.clone(),
+                        obs_dim: spec.obs_dim,
+                        embed: arch.embed_dim,
+                        seed: arch.seed,
+                    },
+                )?;
+                let w = e.out_dim();
+                (Some(e), w)
+            }
+        };
+        let in_dim = enc_out + extra;
         if arch.graph {
             let g = arch.gnn_dim;
             let enc = Mlp::new(
@@ -177,6 +245,7 @@ impl Trunk {
             )?;
             Ok(Self {
                 groups,
+                encoder,
                 mlp: enc,
                 graph: Some((graph, head)),
                 comm_radius: arch.comm_radius,
@@ -190,6 +259,7 @@ impl Trunk {
             )?;
             Ok(Self {
                 groups,
+                encoder,
                 mlp,
                 graph: None,
                 comm_radius: None,
@@ -197,10 +267,24 @@ impl Trunk {
         }
     }
 
-    /// `x` `[B, N, in]`, `pos`/`vel` `[B, N, 2]` (graph only) → `[B, N, out]`.
-    pub fn forward(&self, x: &Tensor, pos: &Tensor, vel: &Tensor) -> Result<Tensor> {
+    /// `x` `[B, N, obs]` (normalised), `extra` `[B, N, e]`, `pos`/`vel` `[B, N, 2]` (graph
+    /// only) → `[B, N, out]`.
+    pub fn forward(
+        &self,
+        x: &Tensor,
+        extra: Option<&Tensor>,
+        pos: &Tensor,
+        vel: &Tensor,
+    ) -> Result<Tensor> {
         let (b, n, _) = x.dims3()?;
-        let y = self.mlp.forward(&to_groups(x, self.groups)?)?;
+        let mut xg = to_groups(x, self.groups)?;
+        if let Some(e) = &self.encoder {
+            xg = e.forward(&xg)?;
+        }
+        if let Some(extra) = extra {
+            xg = Tensor::cat(&[&xg, &to_groups(extra, self.groups)?], 2)?;
+        }
+        let y = self.mlp.forward(&xg)?;
         let y = from_groups(&y, self.groups, b, n)?;
         match &self.graph {
             None => Ok(y),
@@ -215,11 +299,47 @@ impl Trunk {
     }
 }
 
-/// Per-robot inputs shared by actor and critic: observation (plus robot id) and graph features.
+/// The observation-normalisation affine map, `(x − mean) · inv_std` clipped to ±10, with
+/// tensors shared with the `VarMap` (updated in place by the learner).
+#[derive(Clone, Debug)]
+pub struct ObsNorm {
+    mean: Tensor,
+    inv_std: Tensor,
+}
+
+impl ObsNorm {
+    /// Fetches (or creates as the identity) the statistics under `vb`. The tensors are
+    /// detached views of the variables' storage: updates to the variables show through, but
+    /// autograd never differentiates through them (they are statistics, not parameters, and
+    /// their gradient would be a batch-axis reduction on every step).
+    pub fn new(vb: &VarBuilder, obs_dim: usize) -> Result<Self> {
+        Ok(Self {
+            mean: vb
+                .get_with_hints(obs_dim, OBS_NORM_MEAN, candle_nn::Init::Const(0.0))?
+                .detach(),
+            inv_std: vb
+                .get_with_hints(obs_dim, OBS_NORM_INV_STD, candle_nn::Init::Const(1.0))?
+                .detach(),
+        })
+    }
+
+    /// Normalises `[B, N, obs]`.
+    pub fn apply(&self, x: &Tensor) -> Result<Tensor> {
+        let clip = crate::obs_norm::CLIP;
+        Ok(x.broadcast_sub(&self.mean)?
+            .broadcast_mul(&self.inv_std)?
+            .clamp(-clip, clip)?)
+    }
+}
+
+/// Per-robot inputs shared by actor and critic: the normalised observation, the robot id
+/// (if used) and the raw graph features.
 pub struct Inputs {
-    /// `[B, N, obs_dim (+N)]`.
+    /// `[B, N, obs_dim]`, normalised.
     pub x: Tensor,
-    /// `[B, N, 2]`.
+    /// `[B, N, N]` one-hot robot ids, if the architecture uses them.
+    pub id: Option<Tensor>,
+    /// `[B, N, 2]` (raw: the graph layer's edge features are geometric).
     pub pos: Tensor,
     /// `[B, N, 2]`.
     pub vel: Tensor,
@@ -227,21 +347,32 @@ pub struct Inputs {
 
 impl Inputs {
     /// Builds inputs from flat observations `[B·N·obs_dim]`.
-    pub fn new(obs: &Tensor, spec: &NetSpec, agent_id: bool) -> Result<Self> {
+    pub fn new(
+        obs: &Tensor,
+        spec: &NetSpec,
+        agent_id: bool,
+        norm: Option<&ObsNorm>,
+    ) -> Result<Self> {
         let n = spec.agents;
         let obs = obs.reshape(((), n, spec.obs_dim))?;
         let b = obs.dim(0)?;
         let pos = obs.narrow(2, spec.pos_offset, 2)?;
         let vel = obs.narrow(2, spec.vel_offset, 2)?;
-        let x = if agent_id {
-            let eye = Tensor::eye(n, DTYPE, obs.device())?
-                .unsqueeze(0)?
-                .broadcast_as((b, n, n))?;
-            Tensor::cat(&[&obs, &eye], D::Minus1)?
+        let id = if agent_id {
+            Some(
+                Tensor::eye(n, DTYPE, obs.device())?
+                    .unsqueeze(0)?
+                    .broadcast_as((b, n, n))?
+                    .contiguous()?,
+            )
         } else {
-            obs
+            None
         };
-        Ok(Self { x, pos, vel })
+        let x = match norm {
+            Some(nm) => nm.apply(&obs)?,
+            None => obs,
+        };
+        Ok(Self { x, id, pos, vel })
     }
 }
 
@@ -254,13 +385,14 @@ pub struct Actor {
     high: Tensor,
     spec: NetSpec,
     agent_id: bool,
+    norm: Option<ObsNorm>,
 }
 
 impl Actor {
     /// Builds (or fetches) the actor's variables under `vb` (prefix `actor`).
     pub fn new(vb: VarBuilder, arch: &Arch, spec: &NetSpec) -> Result<Self> {
         let agent_id = arch.uses_agent_id(spec.agents);
-        let in_dim = spec.obs_dim + if agent_id { spec.agents } else { 0 };
+        let extra = if agent_id { spec.agents } else { 0 };
         let head = arch.dist.head_dim(spec.action_dim, false);
         let (head, log_std) = match arch.dist {
             // State-independent log-std parameter (cleanrl), so the head outputs the mean only.
@@ -274,8 +406,13 @@ impl Actor {
             ),
             DistKind::Beta => (head, None),
         };
+        let norm = if arch.obs_norm {
+            Some(ObsNorm::new(&vb, spec.obs_dim)?)
+        } else {
+            None
+        };
         // Gain 0.01 on the policy head keeps the initial policy near its centre (cleanrl).
-        let trunk = Trunk::new(vb, arch, spec.agents, in_dim, head, 0.01)?;
+        let trunk = Trunk::new(vb, arch, spec, extra, head, 0.01)?;
         let dev = Device::Cpu;
         Ok(Self {
             trunk,
@@ -285,17 +422,25 @@ impl Actor {
             high: Tensor::new(spec.high.as_slice(), &dev)?,
             spec: spec.clone(),
             agent_id,
+            norm,
         })
+    }
+
+    /// The observation normaliser (shared with the critic), if the architecture has one.
+    pub fn obs_norm(&self) -> Option<&ObsNorm> {
+        self.norm.as_ref()
     }
 
     /// Inputs for this actor from flat observations.
     pub fn inputs(&self, obs: &Tensor) -> Result<Inputs> {
-        Inputs::new(obs, &self.spec, self.agent_id)
+        Inputs::new(obs, &self.spec, self.agent_id, self.norm.as_ref())
     }
 
     /// The action distribution for `[B·N]` robots, rows in env-major, robot-minor order.
     pub fn dist(&self, inp: &Inputs) -> Result<ActionDist> {
-        let head = self.trunk.forward(&inp.x, &inp.pos, &inp.vel)?;
+        let head = self
+            .trunk
+            .forward(&inp.x, inp.id.as_ref(), &inp.pos, &inp.vel)?;
         let (b, n, f) = head.dims3()?;
         let head = head.reshape((b * n, f))?;
         ActionDist::from_head(

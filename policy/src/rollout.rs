@@ -10,8 +10,9 @@ use rand_chacha::ChaCha8Rng;
 use boxpush_sim::trajectory::Bootstrap;
 use boxpush_sim::{Scenario, Trajectory, VecEnv, VecEnvConfig};
 
+use crate::agent::Agent;
 use crate::error::Result;
-use crate::model::Actor;
+use crate::hierarchy::Plan;
 
 /// Owns the envs and the sampling RNG of one rollout worker.
 pub struct Collector {
@@ -19,6 +20,8 @@ pub struct Collector {
     rng: ChaCha8Rng,
     grouped: bool,
     stop: Option<Arc<AtomicBool>>,
+    /// One box-assignment plan per env (unused without a hierarchy).
+    plans: Vec<Plan>,
 }
 
 impl Collector {
@@ -45,6 +48,7 @@ impl Collector {
             rng: ChaCha8Rng::seed_from_u64(seed ^ 0xac70_0000),
             grouped: group_size > 1,
             stop: None,
+            plans: vec![Plan::default(); num_envs],
         })
     }
 
@@ -59,24 +63,26 @@ impl Collector {
         &self.env
     }
 
-    /// Collects `steps` steps with `actor`. In grouped mode a group is held once its episode
+    /// Collects `steps` steps with `agent`. In grouped mode a group is held once its episode
     /// ends, so the chunk holds exactly one complete episode per env when `steps` is the
-    /// episode limit.
+    /// episode limit. Observations are recorded as the actor saw them (with the hierarchy's
+    /// target block, if any).
     pub fn collect(
         &mut self,
-        actor: &Actor,
+        agent: &Agent,
         steps: usize,
         version: u64,
         actor_id: &str,
     ) -> Result<Trajectory> {
         let spec = self.env.spec().clone();
-        let (e, n, od, sd, ad) = (
+        let (e, n, raw, sd, ad) = (
             self.env.num_envs(),
             spec.agents,
             spec.obs_dim,
             spec.state_dim,
             spec.action_dim,
         );
+        let od = agent.actor().spec().obs_dim;
         let mut t = Trajectory {
             steps,
             envs: e,
@@ -89,6 +95,7 @@ impl Collector {
             actions: Vec::with_capacity(steps * e * n * ad),
             logp: Vec::with_capacity(steps * e * n),
             rewards: Vec::with_capacity(steps * e),
+            agent_rewards: Vec::with_capacity(steps * e * n),
             terminated: Vec::with_capacity(steps * e),
             truncated: Vec::with_capacity(steps * e),
             valid: Vec::with_capacity(steps * e),
@@ -112,24 +119,35 @@ impl Collector {
                 t.steps = step;
                 break;
             }
-            t.obs.extend_from_slice(&self.env.obs);
             t.state.extend_from_slice(&self.env.state);
-            let (actions, logp) = actor.act(&self.env.obs, &mut self.rng, false)?;
+            let (st, targets) = agent.act(&self.env.obs, &mut self.plans, &mut self.rng, false)?;
+            for (i, tg) in targets.iter().enumerate() {
+                if !tg.is_empty() {
+                    self.env.set_targets(i, tg);
+                }
+            }
+            let (obs, actions, logp) = (st.obs, st.actions, st.logp);
+            t.obs.extend_from_slice(&obs);
             self.env.step(&actions)?;
             t.actions.extend_from_slice(&actions);
             t.logp.extend_from_slice(&logp);
             t.rewards.extend_from_slice(&self.env.reward);
+            t.agent_rewards.extend_from_slice(&self.env.agent_reward);
             t.terminated.extend_from_slice(&self.env.terminated);
             t.truncated.extend_from_slice(&self.env.truncated);
             t.valid.extend_from_slice(&self.env.was_active);
             for i in 0..e {
                 if self.env.truncated[i] {
+                    let fin = &self.env.final_obs[i * n * raw..(i + 1) * n * raw];
                     t.bootstrap.push(Bootstrap {
                         t: step as u32,
                         env: i as u32,
-                        obs: self.env.final_obs[i * n * od..(i + 1) * n * od].to_vec(),
+                        obs: agent.peek(fin, &self.plans[i]),
                         state: self.env.final_state[i * sd..(i + 1) * sd].to_vec(),
                     });
+                }
+                if self.env.terminated[i] || self.env.truncated[i] {
+                    self.plans[i] = Plan::default();
                 }
             }
             for ep in self.env.drain_episodes() {
@@ -148,7 +166,14 @@ impl Collector {
                 t.episodes.push(ep);
             }
         }
-        t.last_obs = self.env.obs.clone();
+        t.last_obs = (0..e)
+            .flat_map(|i| {
+                agent.peek(
+                    &self.env.obs[i * n * raw..(i + 1) * n * raw],
+                    &self.plans[i],
+                )
+            })
+            .collect();
         t.last_state = self.env.state.clone();
         Ok(t)
     }

@@ -10,9 +10,10 @@ use candle_nn::VarMap;
 
 use boxpush_sim::{Scenario, Trajectory};
 
+use crate::agent::{Agent, low_level_spec};
 use crate::config::RolloutConfig;
 use crate::error::Result;
-use crate::model::{Actor, NetSpec, actor_only, import};
+use crate::model::{actor_only, import};
 use crate::rollout::Collector;
 
 /// Where rollout workers send chunks.
@@ -31,7 +32,7 @@ pub trait WeightSource {
 pub struct Worker {
     collector: Collector,
     varmap: VarMap,
-    actor: Actor,
+    agent: Agent,
     /// Version of the weights the local policy runs.
     pub version: u64,
     steps: usize,
@@ -46,8 +47,9 @@ impl Worker {
         index: u64,
         id: &str,
     ) -> Result<Self> {
-        let spec = NetSpec::from_env(scenario.spec())?;
+        let spec = low_level_spec(scenario.spec(), &cfg.hierarchy)?;
         let (varmap, actor) = actor_only(&cfg.arch, &spec)?;
+        let agent = Agent::new(actor, scenario.spec(), &cfg.hierarchy)?;
         let seed = cfg
             .seed
             .wrapping_mul(1_000_003)
@@ -56,7 +58,7 @@ impl Worker {
         Ok(Self {
             collector,
             varmap,
-            actor,
+            agent,
             version: 0,
             steps: cfg.steps,
             id: id.to_string(),
@@ -77,7 +79,7 @@ impl Worker {
     pub fn collect_into(&mut self, sink: &mut dyn TrajectorySink) -> Result<()> {
         let t = self
             .collector
-            .collect(&self.actor, self.steps, self.version, &self.id)?;
+            .collect(&self.agent, self.steps, self.version, &self.id)?;
         sink.submit(t)
     }
 
@@ -96,8 +98,8 @@ impl Worker {
     }
 
     /// The local policy.
-    pub fn actor(&self) -> &Actor {
-        &self.actor
+    pub fn agent(&self) -> &Agent {
+        &self.agent
     }
 }
 

@@ -71,6 +71,32 @@ pub struct BoxConfig {
     pub friction: f32,
 }
 
+/// Which reward each robot is trained on (its GAE column); the team reward is always reported.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Credit {
+    /// Every robot gets the summed team reward, including every robot's shaping terms.
+    Team,
+    /// The shared team terms (dist, coop, goal, time) plus the robot's own shaping terms
+    /// (explore, approach): the part of the team's shaping a robot cannot influence is left out.
+    Own,
+    /// The terms of the robot's target box only (dist progress, coop and goal of that box) plus
+    /// its own shaping and the time cost. Needs a box assignment (hierarchy); a robot without a
+    /// target falls back to `own`.
+    Target,
+}
+
+/// What a robot's approach shaping measures its distance to.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ApproachTo {
+    /// The surface of its box.
+    Box,
+    /// The point behind its box from which a push moves the box straight toward its goal
+    /// (for a large box shared by two robots, one of two points side by side).
+    PushPoint,
+}
+
 /// Weights of the reward components of seed 001. Each component is also reported on its own.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -87,8 +113,12 @@ pub struct RewardConfig {
     /// its nearest undelivered box, per metre of progress. Not in seed 001; without it a robot
     /// that never touches a box sees no signal but the time cost.
     pub approach: f32,
+    /// What R_approach measures the distance to.
+    pub approach_to: ApproachTo,
     /// Cost per step (the objective is total delivery time); subtracted each step.
     pub time: f32,
+    /// Which reward each robot's learning signal is (see [`Credit`]).
+    pub credit: Credit,
 }
 
 impl Default for RewardConfig {
@@ -99,7 +129,9 @@ impl Default for RewardConfig {
             goal: 5.0,
             explore: 0.005,
             approach: 1.0,
+            approach_to: ApproachTo::PushPoint,
             time: 0.01,
+            credit: Credit::Own,
         }
     }
 }
@@ -148,10 +180,9 @@ pub struct ScenarioConfig {
     pub substeps: u32,
     /// Gravity used for the floor's normal force in μ·m·g (the world itself has zero gravity).
     pub gravity: f32,
-    /// Observation: nearest k boxes within the sensing radius (padded and masked).
-    pub obs_boxes: usize,
-    /// Observation: nearest k other robots within the sensing radius (padded and masked).
-    pub obs_robots: usize,
+    /// Delivered boxes leave the world (no collisions, no further reward): a delivered box is
+    /// done, and leaving it in place would make it an obstacle that costs reward to bump.
+    pub remove_delivered: bool,
     /// Reward weights.
     pub reward: RewardConfig,
 }
@@ -185,8 +216,7 @@ impl Default for ScenarioConfig {
             dt: 0.1,
             substeps: 1,
             gravity: 9.81,
-            obs_boxes: 3,
-            obs_robots: 3,
+            remove_delivered: true,
             reward: RewardConfig::default(),
         }
     }
@@ -218,6 +248,9 @@ impl ScenarioConfig {
         }
         if self.boxes() == 0 {
             return bad("the scenario needs at least one box".into());
+        }
+        if self.boxes() > 64 {
+            return bad(format!("{} boxes exceed the limit of 64", self.boxes()));
         }
         let pos = |name: &str, v: f32| -> Result<()> {
             if v.is_finite() && v > 0.0 {

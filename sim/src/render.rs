@@ -221,7 +221,7 @@ fn svg(rec: &Recording) -> String {
 }
 
 fn gif(rec: &Recording, path: &Path) -> Result<()> {
-    const W: u16 = 240;
+    const W: u16 = 360;
     let (hw, hh) = (rec.half[0], rec.half[1]);
     let h = ((W as f32) * hh / hw) as u16;
     let px = W as f32 / (2.0 * hw);
@@ -264,6 +264,26 @@ fn gif(rec: &Recording, path: &Path) -> Result<()> {
                 &|x, y| (x - cx).powi(2) + (y - cy).powi(2) <= r * r,
                 2,
                 (cx, cy, r),
+            );
+        }
+        // A thin line from every undelivered box to its goal, so each box's goal is clear.
+        for (b, p) in f.1.iter().enumerate() {
+            if p.delivered {
+                continue;
+            }
+            let (ax, ay) = to_px(p.pos);
+            let (gx, gy) = to_px(rec.goals[b]);
+            let (dx, dy) = (gx - ax, gy - ay);
+            let len2 = (dx * dx + dy * dy).max(1e-6);
+            let r = len2.sqrt();
+            paint(
+                &|x, y| {
+                    let t = (((x - ax) * dx + (y - ay) * dy) / len2).clamp(0.0, 1.0);
+                    let (px_, py_) = (ax + t * dx - x, ay + t * dy - y);
+                    px_ * px_ + py_ * py_ <= 0.36
+                },
+                2,
+                ((ax + gx) / 2.0, (ay + gy) / 2.0, r / 2.0 + 1.0),
             );
         }
         for (b, p) in f.1.iter().enumerate() {

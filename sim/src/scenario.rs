@@ -7,8 +7,7 @@
 use rand_chacha::ChaCha8Rng;
 
 use crate::config::{Drive, ScenarioConfig};
-use crate::error::Result;
-use crate::world::World;
+use crate::world::{Layout, World};
 
 /// Names of the reward components, in the order of [`RewardBreakdown::components`].
 pub const REWARD_COMPONENTS: [&str; NUM_COMPONENTS] =
@@ -26,6 +25,67 @@ pub struct Segment {
     pub offset: usize,
     /// Number of floats.
     pub len: usize,
+}
+
+/// A block of `count` tokens of `width` floats each, one per entity of one kind (boxes, other
+/// robots), in a fixed entity order so that token k always describes the same entity.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct EntityBlock {
+    /// Entity kind, e.g. `box` or `robot`.
+    pub kind: String,
+    /// Offset of the first token in the observation.
+    pub offset: usize,
+    /// Number of tokens.
+    pub count: usize,
+    /// Floats per token.
+    pub width: usize,
+    /// Index, within a token, of the visibility mask (1 = the entity is seen and present).
+    pub mask: usize,
+    /// Indices, within a token, of 0/1 flags (not normalised by running statistics).
+    pub flags: Vec<usize>,
+    /// Names of the token's features, in order.
+    pub features: Vec<String>,
+}
+
+/// The structure of a per-agent observation: a robot's own features followed by entity
+/// tokens. Entity encoders (deep sets, attention), observation normalisation and the box
+/// assignment layer all read the observation through this, not through hard-coded offsets.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct ObsStructure {
+    /// Length of the robot's own block, which starts at offset 0.
+    pub own: usize,
+    /// Indices of 0/1 flags within the own block.
+    pub own_flags: Vec<usize>,
+    /// Entity token blocks, after the own block.
+    pub entities: Vec<EntityBlock>,
+    /// Own features appended after the entity tokens by a policy layer (a box assignment's
+    /// target block); 0 for a scenario's own observation.
+    pub tail: usize,
+    /// Indices of 0/1 flags within the tail.
+    pub tail_flags: Vec<usize>,
+}
+
+impl ObsStructure {
+    /// Observation length this structure describes.
+    pub fn len(&self) -> usize {
+        let tokens = self
+            .entities
+            .iter()
+            .map(|e| e.offset + e.count * e.width)
+            .max()
+            .unwrap_or(self.own);
+        tokens.max(self.own) + self.tail
+    }
+
+    /// Whether the structure describes an empty observation.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The entity block of `kind`, if the observation has one.
+    pub fn block(&self, kind: &str) -> Option<&EntityBlock> {
+        self.entities.iter().find(|e| e.kind == kind)
+    }
 }
 
 /// Shapes and bounds an environment declares; learners size their networks from it.
@@ -55,6 +115,12 @@ pub struct EnvSpec {
     pub obs_layout: Vec<Segment>,
     /// Global state layout.
     pub state_layout: Vec<Segment>,
+    /// Own block and entity tokens of the observation.
+    pub obs_structure: ObsStructure,
+    /// Half extents of the arena (m): `self.pos` in the observation is position / half.
+    pub arena_half: [f32; 2],
+    /// Side length of every box (m), in box order.
+    pub box_sizes: Vec<f32>,
 }
 
 /// One step's team reward and its components (already weighted).
@@ -85,8 +151,16 @@ pub trait Scenario: Send + Sync {
     fn spec(&self) -> &EnvSpec;
     /// The typed config it was built from.
     fn config(&self) -> &ScenarioConfig;
+    /// Draws a start state from `rng`. Never fails for a scenario that was built: a config
+    /// whose start states cannot be drawn is rejected when the scenario is built.
+    fn sample_layout(&self, rng: &mut ChaCha8Rng) -> Layout;
+    /// Builds the world of a start state.
+    fn build_world(&self, layout: &Layout) -> World;
     /// Builds a fresh world for a start state drawn from `rng`.
-    fn reset(&self, rng: &mut ChaCha8Rng) -> Result<World>;
+    fn reset(&self, rng: &mut ChaCha8Rng) -> World {
+        let layout = self.sample_layout(rng);
+        self.build_world(&layout)
+    }
     /// Writes agent `agent`'s local observation into `out` (`obs_dim` floats).
     fn observe(&self, world: &World, agent: usize, out: &mut [f32]);
     /// Writes the global state into `out` (`state_dim` floats).

@@ -46,6 +46,9 @@ pub struct Trajectory {
     pub logp: Vec<f32>,
     /// `[T, E]`: team reward.
     pub rewards: Vec<f32>,
+    /// `[T, E, N]`: each robot's own reward (see `Credit`); empty means every robot learns
+    /// from the team reward.
+    pub agent_rewards: Vec<f32>,
     /// `[T, E]`: the episode ended because the task was done.
     pub terminated: Vec<bool>,
     /// `[T, E]`: the episode ended at the step limit.
@@ -85,6 +88,13 @@ impl Trajectory {
             ("last_obs", self.last_obs.len(), e * n * self.obs_dim),
             ("last_state", self.last_state.len(), e * self.state_dim),
         ];
+        if !self.agent_rewards.is_empty() && self.agent_rewards.len() != t * e * n {
+            return Err(format!(
+                "agent_rewards has {} values, expected {} (or none)",
+                self.agent_rewards.len(),
+                t * e * n
+            ));
+        }
         for (name, got, want) in checks {
             if got != want {
                 return Err(format!("{name} has {got} values, expected {want}"));
@@ -99,12 +109,13 @@ impl Trajectory {
                 self.group_size
             ));
         }
-        let floats: [(&str, &[f32]); 7] = [
+        let floats: [(&str, &[f32]); 8] = [
             ("obs", &self.obs),
             ("state", &self.state),
             ("actions", &self.actions),
             ("logp", &self.logp),
             ("rewards", &self.rewards),
+            ("agent_rewards", &self.agent_rewards),
             ("last_obs", &self.last_obs),
             ("last_state", &self.last_state),
         ];

@@ -19,7 +19,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::error::{Result, SimError};
 use crate::scenario::{EnvSpec, Info, NUM_COMPONENTS, Scenario};
-use crate::world::{FNV_OFFSET, Layout, World, fnv};
+use crate::world::{FNV_OFFSET, World, fnv};
 
 /// How a `VecEnv` is laid out.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -138,7 +138,7 @@ impl VecEnv {
         let mut slots = Vec::with_capacity(b);
         for i in 0..b {
             let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_add(i as u64));
-            let world = scenario.reset(&mut rng)?;
+            let world = scenario.reset(&mut rng);
             slots.push(Slot {
                 world,
                 rng,
@@ -169,7 +169,7 @@ impl VecEnv {
         };
         if v.cfg.group_size > 1 {
             for g in 0..v.num_groups() {
-                v.reset_group(g)?;
+                v.reset_group(g);
             }
         }
         for i in 0..b {
@@ -239,16 +239,24 @@ impl VecEnv {
         h
     }
 
-    fn reset_group(&mut self, g: usize) -> Result<()> {
+    fn reset_group(&mut self, g: usize) {
         let gs = self.cfg.group_size;
         let leader = g * gs;
-        let cfg = self.scenario.config().clone();
-        let layout = Layout::sample(&cfg, &mut self.slots[leader].rng)?;
+        let layout = self.scenario.sample_layout(&mut self.slots[leader].rng);
         for i in leader..leader + gs {
-            self.slots[i].world = World::new(&cfg, &layout);
+            self.slots[i].world = self.scenario.build_world(&layout);
             self.slots[i].active = true;
         }
-        Ok(())
+    }
+
+    /// Sets the box each robot of env `i` is assigned to (a high-level layer's decision). It
+    /// shapes the robots' rewards (approach, explore, `target` credit), never the physics.
+    /// Cleared at every reset.
+    pub fn set_targets(&mut self, i: usize, targets: &[Option<usize>]) {
+        let w = &mut self.slots[i].world;
+        for (t, v) in w.targets.iter_mut().zip(targets) {
+            *t = *v;
+        }
     }
 
     /// Refreshes bookkeeping and observations of env `i` after its world was rebuilt.
@@ -369,7 +377,7 @@ impl VecEnv {
                 self.finished.push(ep);
                 if self.cfg.group_size == 1 {
                     let s = &mut self.slots[i];
-                    s.world = self.scenario.reset(&mut s.rng)?;
+                    s.world = self.scenario.reset(&mut s.rng);
                     self.after_reset(i);
                 }
             }
@@ -378,7 +386,7 @@ impl VecEnv {
             let gs = self.cfg.group_size;
             for g in 0..self.num_groups() {
                 if self.slots[g * gs..(g + 1) * gs].iter().all(|s| !s.active) {
-                    self.reset_group(g)?;
+                    self.reset_group(g);
                     for i in g * gs..(g + 1) * gs {
                         self.after_reset(i);
                     }

@@ -13,7 +13,6 @@ use rapier2d::math::Vector;
 use rapier2d::prelude::*;
 
 use crate::config::{Drive, RobotConfig, ScenarioConfig};
-use crate::error::{Result, SimError};
 
 /// Collider user-data tags, so a contact pair can be traced back to a robot or a box.
 const TAG_WALL: u128 = 0;
@@ -34,14 +33,23 @@ pub struct Layout {
 }
 
 impl Layout {
-    /// Draws a non-overlapping start state by rejection sampling.
-    pub fn sample(cfg: &ScenarioConfig, rng: &mut impl Rng) -> Result<Self> {
+    /// Draws a non-overlapping start state by rejection sampling: each object gets a bounded
+    /// number of tries, and a layout that gets stuck is thrown away and drawn again from the
+    /// same stream (so the result is still a function of the seed). `None` only if
+    /// [`MAX_RESTARTS`] layouts in a row got stuck, which a config that passed validation
+    /// makes vanishingly unlikely; callers then fall back to [`Layout::mirrored`] of a layout
+    /// found at validation time, so a valid config always yields a start state.
+    pub fn sample(cfg: &ScenarioConfig, rng: &mut impl Rng) -> Option<Self> {
+        (0..MAX_RESTARTS).find_map(|_| Self::try_sample(cfg, rng))
+    }
+
+    fn try_sample(cfg: &ScenarioConfig, rng: &mut impl Rng) -> Option<Self> {
         let (hw, hh) = (cfg.arena.width / 2.0, cfg.arena.height / 2.0);
         // Each placed object is a (centre, clearance radius).
         let mut placed: Vec<([f32; 2], f32)> = Vec::new();
         let draw =
             |r: f32, placed: &mut Vec<([f32; 2], f32)>, rng: &mut dyn FnMut() -> [f32; 2]| {
-                for _ in 0..2000 {
+                for _ in 0..TRIES_PER_OBJECT {
                     let p = rng();
                     if p[0].abs() > hw - r || p[1].abs() > hh - r {
                         continue;
@@ -54,27 +62,18 @@ impl Layout {
                 None
             };
         let mut uniform = || [rng.random_range(-hw..hw), rng.random_range(-hh..hh)];
-        let too_full = || SimError::InvalidConfig {
-            msg: format!(
-                "could not place {} boxes and {} robots without overlap in a {}x{} arena",
-                cfg.boxes(),
-                cfg.agents,
-                cfg.arena.width,
-                cfg.arena.height
-            ),
-        };
         let mut boxes = Vec::new();
         for b in 0..cfg.boxes() {
             let size = box_size(cfg, b);
             // Keep boxes off the walls by a robot diameter so they can be pushed from every side.
             let clear = size * std::f32::consts::FRAC_1_SQRT_2 + 2.0 * cfg.robot.radius;
-            let p = draw(clear, &mut placed, &mut uniform).ok_or_else(too_full)?;
+            let p = draw(clear, &mut placed, &mut uniform)?;
             boxes.push((p, 0.0));
         }
         let mut robots = Vec::new();
         for i in 0..cfg.agents {
             let r = cfg.robot_params(i).radius;
-            let p = draw(r, &mut placed, &mut uniform).ok_or_else(too_full)?;
+            let p = draw(r, &mut placed, &mut uniform)?;
             robots.push((p, 0.0));
         }
         let mut goals = Vec::new();
@@ -83,7 +82,7 @@ impl Layout {
                 let size = box_size(cfg, b);
                 let m = size * std::f32::consts::FRAC_1_SQRT_2 + 0.05;
                 let mut goal = None;
-                for _ in 0..2000 {
+                for _ in 0..TRIES_PER_OBJECT {
                     let g = [
                         rng.random_range(-hw + m..hw - m),
                         rng.random_range(-hh + m..hh - m),
@@ -97,12 +96,7 @@ impl Layout {
                         break;
                     }
                 }
-                goals.push(goal.ok_or_else(|| SimError::InvalidConfig {
-                    msg: format!(
-                        "could not draw a goal at least min_goal_distance={} from box {b}",
-                        cfg.min_goal_distance
-                    ),
-                })?);
+                goals.push(goal?);
             }
         } else {
             goals = cfg.goals.clone();
@@ -112,13 +106,43 @@ impl Layout {
         for r in robots.iter_mut() {
             r.1 = rng.random_range(-std::f32::consts::PI..std::f32::consts::PI);
         }
-        Ok(Self {
+        Some(Self {
             robots,
             boxes,
             goals,
         })
     }
+
+    /// This layout mirrored across the x and/or y axis (chosen by `rng`): a rectangle centred
+    /// on the origin maps onto itself, so the result is as valid as the original.
+    pub fn mirrored(&self, rng: &mut impl Rng) -> Self {
+        let (fx, fy) = (
+            if rng.random_bool(0.5) { -1.0 } else { 1.0 },
+            if rng.random_bool(0.5) { -1.0 } else { 1.0 },
+        );
+        let flip = |p: [f32; 2]| [p[0] * fx, p[1] * fy];
+        // A mirror reverses orientation; a single flip negates angles.
+        let turn = |a: f32| if fx * fy < 0.0 { -a } else { a };
+        Self {
+            robots: self
+                .robots
+                .iter()
+                .map(|(p, a)| (flip(*p), turn(*a)))
+                .collect(),
+            boxes: self
+                .boxes
+                .iter()
+                .map(|(p, a)| (flip(*p), turn(*a)))
+                .collect(),
+            goals: self.goals.iter().map(|g| flip(*g)).collect(),
+        }
+    }
 }
+
+/// Whole-layout restarts before [`Layout::sample`] gives up.
+pub const MAX_RESTARTS: usize = 64;
+/// Placement tries per object within one layout attempt.
+const TRIES_PER_OBJECT: usize = 500;
 
 /// Side length of box `b` (small boxes come first).
 pub fn box_size(cfg: &ScenarioConfig, b: usize) -> f32 {
@@ -159,6 +183,8 @@ pub struct BoxObj {
     pub goal: [f32; 2],
     /// Latched once the box has reached its goal (R_goal is paid once).
     pub delivered: bool,
+    /// Taken out of the physics after delivery (`remove_delivered`).
+    pub removed: bool,
 }
 
 /// Kinematic snapshot of one body, in plain arrays so observation code need not touch rapier.
@@ -191,6 +217,8 @@ pub struct World {
     pub half: [f32; 2],
     /// Env steps taken since reset.
     pub t: u32,
+    /// Box each robot is assigned to by a high-level layer (hierarchy), if any; shapes rewards.
+    pub targets: Vec<Option<usize>>,
     substeps: u32,
 }
 
@@ -263,6 +291,7 @@ impl World {
                 size: bc.size,
                 goal: *goal,
                 delivered: false,
+                removed: false,
             });
         }
 
@@ -300,6 +329,7 @@ impl World {
             boxes,
             half: [hw, hh],
             t: 0,
+            targets: vec![None; layout.robots.len()],
             substeps: cfg.substeps,
         };
         w.refresh();
@@ -362,10 +392,15 @@ impl World {
             *s = body_state(&self.physics, r.body);
         }
         for (s, b) in self.box_states.iter_mut().zip(&self.boxes) {
-            *s = body_state(&self.physics, b.body);
+            if !b.removed {
+                *s = body_state(&self.physics, b.body);
+            }
         }
         for (mask, b) in self.touching.iter_mut().zip(&self.boxes) {
             *mask = 0;
+            if b.removed {
+                continue;
+            }
             for pair in self.physics.contact_pairs_with(b.collider) {
                 if !pair.has_any_active_contact() {
                     continue;
@@ -383,6 +418,20 @@ impl World {
                 }
             }
         }
+    }
+
+    /// Takes box `b` out of the physics: it no longer collides, moves or is touched. Its last
+    /// pose stays in `box_states` (for rendering and the frozen box-to-goal distance).
+    pub fn remove_box(&mut self, b: usize) {
+        let (body, collider) = (self.boxes[b].body, self.boxes[b].collider);
+        if let Some(c) = self.physics.colliders.get_mut(collider) {
+            c.set_enabled(false);
+        }
+        if let Some(rb) = self.physics.bodies.get_mut(body) {
+            rb.set_enabled(false);
+        }
+        self.touching[b] = 0;
+        self.boxes[b].removed = true;
     }
 
     /// Number of robots touching box `b`.

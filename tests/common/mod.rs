@@ -54,7 +54,7 @@ pub fn spawn(args: &[&str], log: &Path) -> Proc {
     let child = Command::new(env!("CARGO_BIN_EXE_boxpush"))
         .args(args)
         .env("NO_COLOR", "1")
-        .env("RUST_LOG", "info")
+        .env("RUST_LOG", "info,boxpush_actor=debug")
         .env("RAYON_NUM_THREADS", "1")
         .stdout(Stdio::null())
         .stderr(f)

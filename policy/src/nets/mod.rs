@@ -9,6 +9,7 @@
 //! - [`linear`]: [`GroupedLinear`], orthogonal init (cleanrl's `layer_init`).
 //! - [`mlp`]: [`Mlp`], tanh hidden activations.
 //! - [`gnn`]: [`GraphLayer`], the GPPO/HetGPPO message-passing layer.
+//! - [`entity`]: [`entity::EntityEncoder`], attention pooling over box and robot tokens.
 //! - [`activation`]: a fast differentiable `tanh` (glibc's `tanhf` dominated training time).
 //!
 //! Parameter initialisation is seeded from `(seed, full parameter name)`, so a model's initial
@@ -16,6 +17,7 @@
 //! safetensors save/load.
 
 pub mod activation;
+pub mod entity;
 pub mod gnn;
 pub mod linear;
 pub mod mlp;

@@ -1,16 +1,21 @@
 //! The box-pushing task of seed 001, used by every registered scenario.
 //!
-//! # Observation (per robot, all positions relative to the robot unless noted)
+//! # Observation (per robot; relative vectors are world-frame, in metres)
 //! | block | floats | meaning |
 //! |---|---|---|
 //! | `self.pos` | 2 | own position / arena half-size (absolute: walls matter) |
 //! | `self.vel` | 2 | own velocity (m/s) |
 //! | `self.heading` | 2 | cos, sin of heading (holonomic robots: 1, 0) |
 //! | `self.caps` | 4 | diff-drive flag, max_force / 10, max_speed, sensing_radius / 5 |
-//! | `box[k]` × obs_boxes | 11 | nearest boxes within sensing radius: rel pos (2), velocity (2), goal rel. to robot (2), goal rel. to box (2), large flag, delivered flag, visible mask |
-//! | `robot[k]` × obs_robots | 5 | nearest other robots within sensing radius: rel pos (2), rel velocity (2), visible mask |
+//! | `self.time` | 1 | fraction of the episode left, 1 − t / max_steps |
+//! | `box[k]` × boxes | 14 | rel pos (2), velocity (2), goal rel. to box (2), goal rel. to robot (2), cos 4θ, sin 4θ (2), large, touching me, delivered, visible |
+//! | `robot[k]` × (agents − 1) | 5 | rel pos (2), rel velocity (2), visible |
 //!
-//! Invisible or missing slots are all zeros (mask 0). Boxes are sorted nearest first.
+//! Tokens are in a fixed entity order (box k is always token k; other robots in index order,
+//! skipping the observer), so a token never changes identity as robots move. A box is visible
+//! when it is within the sensing radius and still in the world; an invisible token is all
+//! zeros except `delivered` (deliveries are broadcast). `4θ` because a square looks the same
+//! every quarter turn. [`crate::scenario::ObsStructure`] describes this layout to policies.
 //!
 //! # Action (per robot, in [-1, 1]²)
 //! holonomic: world-frame force (fx, fy) × max_force, norm capped at 1; differential drive:
@@ -18,7 +23,8 @@
 //!
 //! # Global state
 //! per robot: pos (2), vel (2), cos/sin heading (2); per box: pos (2), vel (2), goal (2),
-//! large flag, delivered flag, robots touching / agents; then elapsed-time fraction (1).
+//! cos/sin 4θ (2), large flag, delivered flag, robots touching / agents; then elapsed-time
+//! fraction (1).
 //!
 //! # Reward (team, seed 001)
 //! `R = w_dist·R_dist + β·R_coop + γ·R_goal + α·R_explore + w_approach·R_approach − time`, where R_dist is the decrease
@@ -29,36 +35,83 @@
 //! goal and 0 when it pushes from the side or the front. Summed over robots, it rewards distinct
 //! robots spreading over the useful face of boxes, without rewarding pushing the wrong way.
 //! R_approach (not in seed 001) is potential-based shaping on each robot's distance to its
-//! nearest undelivered box: it only adds γΦ(s′) − Φ(s)-style progress, so it cannot change which
-//! policy is optimal (Ng et al. 1999), but it gives a robot that has not yet touched a box a
-//! signal other than the time cost.
-//! Per-agent rewards share every team component except R_explore and R_approach, which are each
-//! robot's own terms.
+//! target box (or, without a box assignment, its nearest undelivered box): it only adds
+//! Φ(s′) − Φ(s)-style progress, so it cannot change which policy is optimal (Ng et al. 1999),
+//! but it gives a robot that has not yet touched a box a signal other than the time cost.
+//! With a box assignment (hierarchy), R_explore counts only the robot's target box.
+//!
+//! # Per-robot reward (what each robot learns from; see [`crate::config::Credit`])
+//! `team`: the team reward. `own`: the shared terms (dist, coop, goal, time) plus the robot's
+//! own explore and approach terms. `target`: the dist, coop and goal terms of the robot's
+//! target box, its own explore and approach terms, and the time cost.
 
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use crate::config::{Drive, ScenarioConfig};
-use crate::error::Result;
-use crate::scenario::{EnvSpec, Info, RewardBreakdown, Scenario, Segment};
+use crate::config::{ApproachTo, Credit, Drive, ScenarioConfig};
+use crate::error::{Result, SimError};
+use crate::scenario::{
+    EntityBlock, EnvSpec, Info, ObsStructure, RewardBreakdown, Scenario, Segment,
+};
 use crate::world::{Layout, World};
 
-/// Floats per own-state block.
-pub const OWN: usize = 10;
-/// Floats per observed box.
-pub const PER_BOX: usize = 11;
-/// Floats per observed robot.
+/// Floats in the own block.
+pub const OWN: usize = 11;
+/// Floats per box token.
+pub const PER_BOX: usize = 14;
+/// Floats per robot token.
 pub const PER_ROBOT: usize = 5;
+/// Floats per box in the global state.
+pub const STATE_PER_BOX: usize = 11;
+/// Floats per robot in the global state.
+pub const STATE_PER_ROBOT: usize = 6;
+
+/// Names of a box token's features.
+pub const BOX_FEATURES: [&str; PER_BOX] = [
+    "rel_x",
+    "rel_y",
+    "vel_x",
+    "vel_y",
+    "goal_box_x",
+    "goal_box_y",
+    "goal_me_x",
+    "goal_me_y",
+    "cos4",
+    "sin4",
+    "large",
+    "touching_me",
+    "delivered",
+    "visible",
+];
+/// Names of a robot token's features.
+pub const ROBOT_FEATURES: [&str; PER_ROBOT] =
+    ["rel_x", "rel_y", "rel_vel_x", "rel_vel_y", "visible"];
 
 /// The box-pushing scenario on a given config.
 pub struct BoxPush {
     cfg: ScenarioConfig,
     spec: EnvSpec,
+    /// A start state found when the scenario was built: the fallback that makes resets
+    /// infallible (see [`Layout::sample`]).
+    fallback: Layout,
 }
 
 impl BoxPush {
-    /// Validates `cfg` and derives the spec.
+    /// Validates `cfg`, checks that start states can be drawn, and derives the spec.
     pub fn new(name: &str, cfg: ScenarioConfig) -> Result<Self> {
         cfg.validate()?;
+        let fallback = Layout::sample(&cfg, &mut ChaCha8Rng::seed_from_u64(0)).ok_or_else(|| {
+            SimError::InvalidConfig {
+                msg: format!(
+                    "could not place {} boxes and {} robots (with goals at least min_goal_distance={} from their boxes) in a {}x{} arena; use fewer or smaller objects or a larger arena",
+                    cfg.boxes(),
+                    cfg.agents,
+                    cfg.min_goal_distance,
+                    cfg.arena.width,
+                    cfg.arena.height
+                ),
+            }
+        })?;
         let n = cfg.agents;
         let m = cfg.boxes();
         let mut obs_layout = Vec::new();
@@ -75,13 +128,34 @@ impl BoxPush {
         seg(&mut obs_layout, "self.vel".into(), 2);
         seg(&mut obs_layout, "self.heading".into(), 2);
         seg(&mut obs_layout, "self.caps".into(), 4);
-        for k in 0..cfg.obs_boxes {
+        seg(&mut obs_layout, "self.time".into(), 1);
+        for k in 0..m {
             seg(&mut obs_layout, format!("box[{k}]"), PER_BOX);
         }
-        for k in 0..cfg.obs_robots {
+        for k in 0..n - 1 {
             seg(&mut obs_layout, format!("robot[{k}]"), PER_ROBOT);
         }
         let obs_dim = off;
+        let mut entities = vec![EntityBlock {
+            kind: "box".into(),
+            offset: OWN,
+            count: m,
+            width: PER_BOX,
+            mask: 13,
+            flags: vec![10, 11, 12, 13],
+            features: BOX_FEATURES.iter().map(|f| f.to_string()).collect(),
+        }];
+        if n > 1 {
+            entities.push(EntityBlock {
+                kind: "robot".into(),
+                offset: OWN + m * PER_BOX,
+                count: n - 1,
+                width: PER_ROBOT,
+                mask: 4,
+                flags: vec![4],
+                features: ROBOT_FEATURES.iter().map(|f| f.to_string()).collect(),
+            });
+        }
         let mut state_layout = Vec::new();
         off = 0;
         let mut seg = |layout: &mut Vec<Segment>, name: String, len: usize| {
@@ -93,10 +167,10 @@ impl BoxPush {
             off += len;
         };
         for i in 0..n {
-            seg(&mut state_layout, format!("robot[{i}]"), 6);
+            seg(&mut state_layout, format!("robot[{i}]"), STATE_PER_ROBOT);
         }
         for b in 0..m {
-            seg(&mut state_layout, format!("box[{b}]"), 9);
+            seg(&mut state_layout, format!("box[{b}]"), STATE_PER_BOX);
         }
         seg(&mut state_layout, "time".into(), 1);
         let state_dim = off;
@@ -113,8 +187,21 @@ impl BoxPush {
             max_steps: cfg.max_steps,
             obs_layout,
             state_layout,
+            obs_structure: ObsStructure {
+                own: OWN,
+                own_flags: vec![6],
+                entities,
+                tail: 0,
+                tail_flags: vec![],
+            },
+            arena_half: [cfg.arena.width / 2.0, cfg.arena.height / 2.0],
+            box_sizes: (0..m).map(|b| crate::world::box_size(&cfg, b)).collect(),
         };
-        Ok(Self { cfg, spec })
+        Ok(Self {
+            cfg,
+            spec,
+            fallback,
+        })
     }
 }
 
@@ -126,16 +213,88 @@ fn norm(a: [f32; 2]) -> f32 {
     (a[0] * a[0] + a[1] * a[1]).sqrt()
 }
 
-/// Distance from robot `i` to the surface region of its nearest undelivered box (0 if none).
-fn nearest_box(w: &World, i: usize) -> f32 {
+/// Distance from robot `i` to the surface region of box `b`.
+fn gap(w: &World, i: usize, b: usize) -> f32 {
     let p = w.robot_states[i].pos;
-    w.boxes
-        .iter()
-        .zip(&w.box_states)
-        .filter(|(b, _)| !b.delivered)
-        .map(|(b, s)| (norm(sub(s.pos, p)) - b.size / 2.0 - w.robots[i].params.radius).max(0.0))
-        .fold(None, |m: Option<f32>, d| Some(m.map_or(d, |m| m.min(d))))
-        .unwrap_or(0.0)
+    (norm(sub(w.box_states[b].pos, p)) - w.boxes[b].size / 2.0 - w.robots[i].params.radius).max(0.0)
+}
+
+/// Distance from robot `i` to its push point behind box `b`: the spot from which pushing
+/// moves the box straight at its goal. On a large box shared by several robots (same focus),
+/// the `slot`-th of `of` robots (in robot order) takes a point shifted sideways along the
+/// face, so a pair stands side by side instead of on top of each other.
+fn push_gap(w: &World, i: usize, b: usize, slot: usize, of: usize) -> f32 {
+    let bs = w.box_states[b].pos;
+    let to_goal = sub(w.boxes[b].goal, bs);
+    let len = norm(to_goal);
+    let u = if len > 1e-6 {
+        [to_goal[0] / len, to_goal[1] / len]
+    } else {
+        [1.0, 0.0]
+    };
+    let perp = [-u[1], u[0]];
+    let size = w.boxes[b].size;
+    let side = if w.boxes[b].large && of >= 2 {
+        (slot as f32 / (of - 1) as f32 - 0.5) * 0.5 * size
+    } else {
+        0.0
+    };
+    let back = size / 2.0 + w.robots[i].params.radius + 0.02;
+    let p = [
+        bs[0] - back * u[0] + side * perp[0],
+        bs[1] - back * u[1] + side * perp[1],
+    ];
+    norm(sub(w.robot_states[i].pos, p))
+}
+
+/// Every robot's approach distance (to its focus box, per `approach_to`) and focus box.
+fn approach_gaps(w: &World, to: ApproachTo, out: &mut [(f32, Option<usize>)]) {
+    let n = w.robots.len().min(out.len());
+    for (i, o) in out.iter_mut().enumerate().take(n) {
+        *o = (0.0, focus(w, i));
+    }
+    for i in 0..n {
+        let Some(b) = out[i].1 else { continue };
+        out[i].0 = match to {
+            ApproachTo::Box => gap(w, i, b),
+            ApproachTo::PushPoint => {
+                let sharing = (0..n).filter(|&j| out[j].1 == Some(b));
+                let of = sharing.clone().count();
+                let slot = sharing.take_while(|&j| j < i).count();
+                push_gap(w, i, b, slot, of)
+            }
+        };
+    }
+}
+
+/// The box robot `i`'s approach shaping refers to: its target if it has an undelivered one,
+/// else its nearest undelivered box (None once every box is delivered).
+fn focus(w: &World, i: usize) -> Option<usize> {
+    if let Some(b) = w.targets.get(i).copied().flatten()
+        && b < w.boxes.len()
+        && !w.boxes[b].delivered
+    {
+        return Some(b);
+    }
+    (0..w.boxes.len())
+        .filter(|&b| !w.boxes[b].delivered)
+        .min_by(|&a, &b| gap(w, i, a).total_cmp(&gap(w, i, b)))
+}
+
+/// `max(0, cos∠(box − robot, goal − box))` for robot `i` touching box `b` (0 if not touching).
+fn occlusion(w: &World, i: usize, b: usize) -> f32 {
+    let bx = &w.boxes[b];
+    if bx.delivered || w.touching[b] & (1 << i) == 0 {
+        return 0.0;
+    }
+    let push = sub(w.box_states[b].pos, w.robot_states[i].pos);
+    let to_goal = sub(bx.goal, w.box_states[b].pos);
+    let denom = norm(push) * norm(to_goal);
+    if denom > 1e-6 {
+        ((push[0] * to_goal[0] + push[1] * to_goal[1]) / denom).max(0.0)
+    } else {
+        0.0
+    }
 }
 
 impl Scenario for BoxPush {
@@ -147,9 +306,12 @@ impl Scenario for BoxPush {
         &self.cfg
     }
 
-    fn reset(&self, rng: &mut ChaCha8Rng) -> Result<World> {
-        let layout = Layout::sample(&self.cfg, rng)?;
-        Ok(World::new(&self.cfg, &layout))
+    fn sample_layout(&self, rng: &mut ChaCha8Rng) -> Layout {
+        Layout::sample(&self.cfg, rng).unwrap_or_else(|| self.fallback.mirrored(rng))
+    }
+
+    fn build_world(&self, layout: &Layout) -> World {
+        World::new(&self.cfg, layout)
     }
 
     fn observe(&self, w: &World, agent: usize, out: &mut [f32]) {
@@ -174,56 +336,45 @@ impl Scenario for BoxPush {
         out[7] = p.max_force / 10.0;
         out[8] = p.max_speed;
         out[9] = p.sensing_radius / 5.0;
+        out[10] = 1.0 - w.t as f32 / self.cfg.max_steps as f32;
         let r2 = p.sensing_radius * p.sensing_radius;
-
-        // Nearest-k selection over at most a handful of objects: a small sort on the stack.
-        let mut order: [(f32, usize); 32] = [(f32::INFINITY, 0); 32];
-        let m = w.boxes.len().min(32);
-        for (b, slot) in order.iter_mut().enumerate().take(m) {
-            let d = sub(w.box_states[b].pos, me.pos);
-            *slot = (d[0] * d[0] + d[1] * d[1], b);
-        }
-        order[..m].sort_by(|a, b| a.0.total_cmp(&b.0));
-        let mut o = OWN;
-        for &(d2, b) in order[..m].iter().take(self.cfg.obs_boxes) {
-            if d2 <= r2 {
-                let bs = w.box_states[b];
-                let bx = &w.boxes[b];
-                let rel = sub(bs.pos, me.pos);
-                let g = sub(bx.goal, me.pos);
-                let bg = sub(bx.goal, bs.pos);
-                out[o..o + PER_BOX].copy_from_slice(&[
-                    rel[0],
-                    rel[1],
-                    bs.vel[0],
-                    bs.vel[1],
-                    g[0],
-                    g[1],
-                    bg[0],
-                    bg[1],
-                    if bx.large { 1.0 } else { 0.0 },
-                    if bx.delivered { 1.0 } else { 0.0 },
-                    1.0,
-                ]);
-            }
-            o += PER_BOX;
-        }
-        let o = OWN + self.cfg.obs_boxes * PER_BOX;
-        let n = w.robots.len().min(32);
-        let mut k = 0;
-        for j in 0..n {
-            if j == agent {
+        for (b, (bs, bx)) in w.box_states.iter().zip(&w.boxes).enumerate() {
+            let o = OWN + b * PER_BOX;
+            let tok = &mut out[o..o + PER_BOX];
+            let rel = sub(bs.pos, me.pos);
+            if bx.removed || rel[0] * rel[0] + rel[1] * rel[1] > r2 {
+                tok[12] = if bx.delivered { 1.0 } else { 0.0 };
                 continue;
             }
-            let d = sub(w.robot_states[j].pos, me.pos);
-            order[k] = (d[0] * d[0] + d[1] * d[1], j);
-            k += 1;
+            let g = sub(bx.goal, me.pos);
+            let bg = sub(bx.goal, bs.pos);
+            let a4 = 4.0 * bs.angle;
+            tok.copy_from_slice(&[
+                rel[0],
+                rel[1],
+                bs.vel[0],
+                bs.vel[1],
+                bg[0],
+                bg[1],
+                g[0],
+                g[1],
+                a4.cos(),
+                a4.sin(),
+                if bx.large { 1.0 } else { 0.0 },
+                if w.touching[b] & (1 << agent) != 0 {
+                    1.0
+                } else {
+                    0.0
+                },
+                if bx.delivered { 1.0 } else { 0.0 },
+                1.0,
+            ]);
         }
-        order[..k].sort_by(|a, b| a.0.total_cmp(&b.0));
-        for (slot, &(d2, j)) in order[..k].iter().take(self.cfg.obs_robots).enumerate() {
-            if d2 <= r2 {
-                let other = w.robot_states[j];
-                let rel = sub(other.pos, me.pos);
+        let o = OWN + w.boxes.len() * PER_BOX;
+        for (slot, j) in (0..w.robots.len()).filter(|&j| j != agent).enumerate() {
+            let other = w.robot_states[j];
+            let rel = sub(other.pos, me.pos);
+            if rel[0] * rel[0] + rel[1] * rel[1] <= r2 {
                 let rv = sub(other.vel, me.vel);
                 let at = o + slot * PER_ROBOT;
                 out[at..at + PER_ROBOT].copy_from_slice(&[rel[0], rel[1], rv[0], rv[1], 1.0]);
@@ -238,7 +389,7 @@ impl Scenario for BoxPush {
                 Drive::Holonomic => (1.0, 0.0),
                 Drive::DiffDrive => (s.angle.cos(), s.angle.sin()),
             };
-            out[o..o + 6].copy_from_slice(&[
+            out[o..o + STATE_PER_ROBOT].copy_from_slice(&[
                 s.pos[0] / w.half[0],
                 s.pos[1] / w.half[1],
                 s.vel[0],
@@ -246,83 +397,113 @@ impl Scenario for BoxPush {
                 c,
                 si,
             ]);
-            o += 6;
+            o += STATE_PER_ROBOT;
         }
         let n = w.robots.len() as f32;
         for (b, (s, bx)) in w.box_states.iter().zip(&w.boxes).enumerate() {
-            out[o..o + 9].copy_from_slice(&[
+            let a4 = 4.0 * s.angle;
+            out[o..o + STATE_PER_BOX].copy_from_slice(&[
                 s.pos[0] / w.half[0],
                 s.pos[1] / w.half[1],
                 s.vel[0],
                 s.vel[1],
                 bx.goal[0] / w.half[0],
                 bx.goal[1] / w.half[1],
+                a4.cos(),
+                a4.sin(),
                 if bx.large { 1.0 } else { 0.0 },
                 if bx.delivered { 1.0 } else { 0.0 },
                 w.contacts(b) as f32 / n,
             ]);
-            o += 9;
+            o += STATE_PER_BOX;
         }
         out[o] = w.t as f32 / self.cfg.max_steps as f32;
     }
 
     fn memory_len(&self) -> usize {
-        self.spec.boxes + self.spec.agents
+        // Per box: last distance to goal; per robot: last focus gap and which box it was.
+        self.spec.boxes + 2 * self.spec.agents
     }
 
     fn init_memory(&self, w: &World, memory: &mut [f32]) {
         let (boxes, robots) = memory.split_at_mut(self.spec.boxes);
+        let (gaps, which) = robots.split_at_mut(self.spec.agents);
         for (b, d) in boxes.iter_mut().enumerate() {
             *d = norm(sub(w.box_states[b].pos, w.boxes[b].goal));
         }
-        for (i, d) in robots.iter_mut().enumerate() {
-            *d = nearest_box(w, i);
+        let mut ap = [(0.0f32, None); 32];
+        approach_gaps(w, self.cfg.reward.approach_to, &mut ap);
+        for i in 0..self.spec.agents {
+            gaps[i] = ap[i].0;
+            which[i] = ap[i].1.map_or(-1.0, |b| b as f32);
         }
     }
 
     fn reward(&self, w: &mut World, memory: &mut [f32], per_agent: &mut [f32]) -> RewardBreakdown {
         let rw = &self.cfg.reward;
-        let mut dist = 0.0;
-        let mut coop = 0.0;
-        let mut goal = 0.0;
-        let (prev_dist, prev_near) = memory.split_at_mut(self.spec.boxes);
+        let m = self.spec.boxes;
+        let (prev_dist, robots) = memory.split_at_mut(m);
+        let (prev_gap, prev_focus) = robots.split_at_mut(self.spec.agents);
+        // Per box: weighted dist progress, coop and goal terms of this step.
+        let mut box_terms = [0.0f32; 64];
+        let (mut dist, mut coop, mut goal) = (0.0, 0.0, 0.0);
+        let mut delivered_now = Vec::new();
         for (b, prev) in prev_dist.iter_mut().enumerate() {
             let d = norm(sub(w.box_states[b].pos, w.boxes[b].goal));
-            dist += *prev - d;
+            let progress = *prev - d;
             *prev = d;
-            if w.boxes[b].large && w.contacts(b) >= 2 {
-                coop += 1.0;
-            }
-            if !w.boxes[b].delivered && d <= self.cfg.goal_tolerance {
+            let c = if w.boxes[b].large && w.contacts(b) >= 2 {
+                1.0
+            } else {
+                0.0
+            };
+            let g = if !w.boxes[b].delivered && d <= self.cfg.goal_tolerance {
                 w.boxes[b].delivered = true;
-                goal += 1.0;
+                delivered_now.push(b);
+                1.0
+            } else {
+                0.0
+            };
+            dist += progress;
+            coop += c;
+            goal += g;
+            if b < box_terms.len() {
+                box_terms[b] = rw.dist * progress + rw.coop * c + rw.goal * g;
             }
         }
         let mut explore_total = 0.0;
         let mut approach_total = 0.0;
         let shared = rw.dist * dist + rw.coop * coop + rw.goal * goal - rw.time;
+        let mut ap = [(0.0f32, None); 32];
+        approach_gaps(w, rw.approach_to, &mut ap);
         for (i, slot) in per_agent.iter_mut().enumerate() {
-            // Deliveries this step change which box is nearest; the potential is re-based then
-            // (no reward for a box disappearing from the candidate set).
-            let near = nearest_box(w, i);
-            let approach = if goal > 0.0 { 0.0 } else { prev_near[i] - near };
-            prev_near[i] = near;
+            let (now, f) = ap[i];
+            // Potential-based: progress toward the same box as last step; when the focus box
+            // changes (a delivery, a new assignment) the potential is re-based, with no reward
+            // for the jump.
+            let same = f.map_or(-1.0, |b| b as f32) == prev_focus[i];
+            let approach = if same && f.is_some() {
+                prev_gap[i] - now
+            } else {
+                0.0
+            };
+            prev_gap[i] = now;
+            prev_focus[i] = f.map_or(-1.0, |b| b as f32);
             approach_total += approach;
-            let mut best = 0.0f32;
-            for (b, bx) in w.boxes.iter().enumerate() {
-                if bx.delivered || w.touching[b] & (1 << i) == 0 {
-                    continue;
+            let target = w.targets.get(i).copied().flatten().filter(|&b| b < m);
+            let explore = match target {
+                Some(b) => occlusion(w, i, b),
+                None => (0..m).map(|b| occlusion(w, i, b)).fold(0.0, f32::max),
+            };
+            explore_total += explore;
+            let own_shaping = rw.explore * explore + rw.approach * approach;
+            *slot = match (rw.credit, target) {
+                (Credit::Team, _) => 0.0, // filled below, once the team total is known
+                (Credit::Target, Some(b)) if b < box_terms.len() => {
+                    box_terms[b] + own_shaping - rw.time
                 }
-                let push = sub(w.box_states[b].pos, w.robot_states[i].pos);
-                let to_goal = sub(bx.goal, w.box_states[b].pos);
-                let denom = norm(push) * norm(to_goal);
-                if denom > 1e-6 {
-                    let c = (push[0] * to_goal[0] + push[1] * to_goal[1]) / denom;
-                    best = best.max(c);
-                }
-            }
-            explore_total += best;
-            *slot = shared + rw.explore * best + rw.approach * approach;
+                _ => shared + own_shaping,
+            };
         }
         let components = [
             rw.dist * dist,
@@ -332,10 +513,16 @@ impl Scenario for BoxPush {
             rw.approach * approach_total,
             -rw.time,
         ];
-        RewardBreakdown {
-            team: components.iter().sum(),
-            components,
+        let team = components.iter().sum();
+        if rw.credit == Credit::Team {
+            per_agent.fill(team);
         }
+        if self.cfg.remove_delivered {
+            for b in delivered_now {
+                w.remove_box(b);
+            }
+        }
+        RewardBreakdown { team, components }
     }
 
     fn terminated(&self, w: &World) -> bool {

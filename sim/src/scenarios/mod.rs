@@ -105,8 +105,6 @@ fn push_one() -> ScenarioConfig {
             height: 4.0,
         },
         max_steps: 200,
-        obs_boxes: 1,
-        obs_robots: 0,
         ..ScenarioConfig::default()
     }
 }
@@ -125,8 +123,6 @@ fn pair_large() -> ScenarioConfig {
             height: 4.0,
         },
         max_steps: 300,
-        obs_boxes: 1,
-        obs_robots: 1,
         ..ScenarioConfig::default()
     }
 }
@@ -162,15 +158,15 @@ fn transport() -> ScenarioConfig {
         goal_tolerance: 0.15,
         min_goal_distance: 0.6,
         max_steps: 100,
-        obs_boxes: 1,
-        obs_robots: 3,
         reward: RewardConfig {
             dist: 100.0,
             coop: 0.0,
             goal: 0.0,
             explore: 0.0,
             approach: 0.0,
+            approach_to: crate::config::ApproachTo::PushPoint,
             time: 0.0,
+            credit: crate::config::Credit::Own,
         },
         ..ScenarioConfig::default()
     }

@@ -1,0 +1,408 @@
+//! The learner process from start to end: the training core, publishing weights, the end of
+//! the run, and shutdown.
+//!
+//! - **Start**: `--resume` restores the run's checkpoint; weight versions continue from the
+//!   run folder's high-water mark (`version_hwm`), so a version number never names two sets of
+//!   weights, even after a crash between checkpoints.
+//! - **Updates**: the core takes chunks from the ingest queue until it has a batch, updates,
+//!   and publishes the new weights. If an update still goes non-finite, the chunks that cause
+//!   it on their own are found (one probe each), their sessions get a strike, and the update is
+//!   redone without them; nothing a peer sends stops the learner.
+//! - **End of budget**: the final checkpoint is written, every actor is told the run is
+//!   complete (last `Weights`, acks, `Register`), and the process exits after a short grace
+//!   period, or keeps serving `Policy` and health with `serve_after_done`.
+//! - **Shutdown** (SIGTERM/Ctrl-C): ingest stops taking chunks, the queue and the partial batch
+//!   are drained into one final update, then the learner checkpoints. An acked chunk is never
+//!   lost: steps accepted equal steps trained.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
+
+use boxpush_sim::Trajectory;
+use serde::Serialize;
+use tokio::sync::{mpsc, watch};
+use tokio_util::sync::CancellationToken;
+
+use super::ingest::{Admitted, LearnerState, LearnerSvc, Limits};
+use super::policy::{DEFAULT_MAX_BATCH, PolicyState, PolicySvc};
+use super::transport::{ServeOptions, serve};
+use super::{Published, WeightsMsg};
+use crate::config::TrainConfig;
+use crate::error::{LearnerError, Result};
+use crate::train::{RunOptions, TrainSummary, Trainer};
+
+/// Learner-process settings that are not hyperparameters.
+#[derive(Clone, Debug)]
+pub struct LearnerOptions {
+    /// What peers may send and make the learner hold.
+    pub limits: Limits,
+    /// Keep serving `Policy` and health after the budget is spent (until a signal).
+    pub serve_after_done: bool,
+    /// How long actors get to hear that the run is complete before the learner exits.
+    pub done_grace: Duration,
+    /// Seconds between INFO summary lines.
+    pub summary_every: Duration,
+}
+
+impl Default for LearnerOptions {
+    fn default() -> Self {
+        Self {
+            limits: Limits::default(),
+            serve_after_done: false,
+            done_grace: Duration::from_secs(2),
+            summary_every: Duration::from_secs(10),
+        }
+    }
+}
+
+/// What the learner process prints when it ends.
+#[derive(Clone, Debug, Serialize)]
+pub struct LearnerSummary {
+    /// The training summary.
+    #[serde(flatten)]
+    pub train: TrainSummary,
+    /// Env steps of chunks the learner acknowledged.
+    pub steps_accepted: u64,
+    /// Env steps of acknowledged chunks left out of training because they made an update
+    /// non-finite (their sessions got strikes).
+    pub steps_discarded: u64,
+    /// Chunks rejected at the door.
+    pub chunks_rejected: u64,
+    /// Whether the run reached its budget (false: stopped by a signal).
+    pub complete: bool,
+}
+
+const HWM_FILE: &str = "version_hwm";
+
+fn read_hwm(dir: &Path) -> u64 {
+    std::fs::read_to_string(dir.join(HWM_FILE))
+        .ok()
+        .and_then(|s| s.trim().parse().ok())
+        .unwrap_or(0)
+}
+
+fn write_hwm(dir: &Path, version: u64) {
+    let tmp = dir.join(format!("{HWM_FILE}.tmp"));
+    let r = std::fs::write(&tmp, version.to_string())
+        .and_then(|_| std::fs::rename(&tmp, dir.join(HWM_FILE)));
+    if let Err(e) = r {
+        tracing::warn!(error = %e, dir = %dir.display(), "could not record the weight version high-water mark");
+    }
+}
+
+/// Runs the learner process until the step budget is spent or `shutdown` is cancelled;
+/// checkpoints on the way out.
+pub async fn run_learner(
+    cfg: TrainConfig,
+    run: RunOptions,
+    net: ServeOptions,
+    opts: LearnerOptions,
+    shutdown: CancellationToken,
+) -> Result<LearnerSummary> {
+    let mut trainer = tokio::task::block_in_place(|| Trainer::new(&cfg, &run))?;
+    // A resumed learner continues the version sequence past anything it ever published.
+    if let Some(dir) = &run.run_dir {
+        let hwm = read_hwm(dir);
+        if hwm >= trainer.learner.version {
+            trainer.learner.version = hwm + 1;
+        }
+    }
+    trainer.learner.stop_on_bad_updates = false;
+    let cfg = trainer.learner.cfg.clone();
+    let env = boxpush_sim::scenarios::build(&cfg.scenario, cfg.env.clone())
+        .map_err(|e| LearnerError::config(e.to_string()))?
+        .spec()
+        .clone();
+    let first = Arc::new(Published {
+        version: trainer.learner.version,
+        bytes: trainer.learner.actor_weights()?,
+        complete: trainer.done(),
+    });
+    if let Some(dir) = &run.run_dir {
+        std::fs::create_dir_all(dir).map_err(|source| LearnerError::Io {
+            path: dir.display().to_string(),
+            source,
+        })?;
+        write_hwm(dir, first.version);
+    }
+    let (wtx, wrx) = watch::channel(first);
+    // Room for two chunks: enough to keep actors busy during an update, small enough that
+    // data never gets much staler than one version.
+    let (ctx, crx) = mpsc::channel::<Admitted>(2);
+    let stop = CancellationToken::new();
+    let state = LearnerState::new(
+        cfg.clone(),
+        trainer.learner.spec.clone(),
+        opts.limits.clone(),
+        wrx.clone(),
+        ctx,
+        stop.clone(),
+    );
+    let policy = PolicySvc::new(PolicyState::new(
+        &cfg,
+        env,
+        wrx.clone(),
+        run.run_dir
+            .as_ref()
+            .map(|p| p.display().to_string())
+            .unwrap_or_default(),
+        DEFAULT_MAX_BATCH,
+    )?);
+    // The core stops taking chunks on a signal (and drains), or by itself at the end.
+    let drain = CancellationToken::new();
+    {
+        let drain = drain.clone();
+        let shutdown = shutdown.clone();
+        tokio::spawn(async move {
+            shutdown.cancelled().await;
+            tracing::info!("stop requested: draining the queue, training it, checkpointing");
+            drain.cancel();
+        });
+    }
+    let core_state = state.clone();
+    let core_drain = drain.clone();
+    let run_dir = run.run_dir.clone();
+    let core = tokio::task::spawn_blocking(move || {
+        let handle = tokio::runtime::Handle::current();
+        core_loop(
+            trainer,
+            crx,
+            wtx,
+            &core_state,
+            &core_drain,
+            run_dir,
+            &handle,
+        )
+    });
+    {
+        let state = state.clone();
+        let stop = stop.clone();
+        let every = opts.summary_every;
+        tokio::spawn(async move {
+            let mut tick = tokio::time::interval(every);
+            tick.tick().await;
+            loop {
+                tokio::select! {
+                    _ = tick.tick() => state.sweep(),
+                    _ = stop.cancelled() => return,
+                }
+            }
+        });
+    }
+    let svc = LearnerSvc::new(state.clone());
+    let server_stop = stop.clone();
+    let server = tokio::spawn(async move { serve(&net, Some(svc), policy, server_stop).await });
+    let outcome = core
+        .await
+        .map_err(|e| LearnerError::config(format!("training core panicked: {e}")))?;
+    let (train, complete, discarded) = outcome?;
+    if complete && opts.serve_after_done {
+        tracing::info!(
+            "run complete; serving Policy and health until stopped (--serve-after-done)"
+        );
+        shutdown.cancelled().await;
+    } else if complete {
+        // Let actors hear it on their streams before the server goes away.
+        tokio::select! {
+            _ = tokio::time::sleep(opts.done_grace) => {},
+            _ = shutdown.cancelled() => {},
+        }
+    }
+    stop.cancel();
+    // Graceful shutdown, bounded: clients that keep connections open cannot hold the exit.
+    match tokio::time::timeout(Duration::from_secs(3), server).await {
+        Ok(Ok(r)) => r?,
+        Ok(Err(e)) => return Err(LearnerError::config(format!("server task: {e}"))),
+        Err(_) => tracing::warn!("server did not shut down within 3 s; exiting anyway"),
+    }
+    Ok(LearnerSummary {
+        train,
+        steps_accepted: state.counters.steps_accepted.load(Ordering::Relaxed),
+        steps_discarded: discarded,
+        chunks_rejected: state.counters.rejected.load(Ordering::Relaxed),
+        complete,
+    })
+}
+
+/// Trains until the budget is spent (→ complete) or `drain` is cancelled (→ drained).
+/// Returns the summary, whether the run completed, and the env steps discarded.
+fn core_loop(
+    mut trainer: Trainer,
+    mut rx: mpsc::Receiver<Admitted>,
+    weights: watch::Sender<WeightsMsg>,
+    state: &LearnerState,
+    drain: &CancellationToken,
+    run_dir: Option<PathBuf>,
+    handle: &tokio::runtime::Handle,
+) -> Result<(TrainSummary, bool, u64)> {
+    let target = trainer.learner.cfg.batch_env_steps();
+    let mut batch: Vec<Admitted> = Vec::new();
+    let mut steps = 0usize;
+    let mut discarded = 0u64;
+    let mut wait_started = Instant::now();
+    let mut last_info = Instant::now();
+    let publish = |trainer: &Trainer, complete: bool| -> Result<()> {
+        let version = trainer.learner.version;
+        let bytes = trainer.learner.actor_weights()?;
+        if let Some(dir) = &run_dir {
+            write_hwm(dir, version);
+        }
+        weights.send_replace(Arc::new(Published {
+            version,
+            bytes,
+            complete,
+        }));
+        Ok(())
+    };
+    while !trainer.done() {
+        let next = handle.block_on(async {
+            tokio::select! {
+                c = rx.recv() => c,
+                _ = drain.cancelled() => None,
+            }
+        });
+        let Some(a) = next else { break };
+        if batch.is_empty() {
+            wait_started = Instant::now();
+        }
+        steps += a.traj.env_steps();
+        batch.push(a);
+        if steps < target {
+            continue;
+        }
+        let wait_ms = wait_started.elapsed().as_secs_f64() * 1e3;
+        discarded += train_robust(&mut trainer, std::mem::take(&mut batch), wait_ms, state)?;
+        steps = 0;
+        publish(&trainer, false)?;
+        if last_info.elapsed() >= Duration::from_secs(10) {
+            last_info = Instant::now();
+            let (ret, success, boxes, ..) = trainer.window.summary();
+            tracing::info!(
+                update = trainer.learner.updates,
+                steps = trainer.learner.env_steps,
+                sps = trainer.sps() as u64,
+                success,
+                boxes,
+                ret,
+                version = trainer.learner.version,
+                sessions = state.live_sessions(),
+                rejected = state.counters.rejected.load(Ordering::Relaxed),
+                "training"
+            );
+        }
+    }
+    let complete = trainer.done();
+    // Nothing acked may be lost: stop the queue (senders now fail, so later chunks are not
+    // acked), take what is in it, and train it with the partial batch.
+    rx.close();
+    while let Ok(a) = rx.try_recv() {
+        batch.push(a);
+    }
+    if !batch.is_empty() {
+        let n = batch.len();
+        let wait_ms = wait_started.elapsed().as_secs_f64() * 1e3;
+        discarded += train_robust(&mut trainer, batch, wait_ms, state)?;
+        tracing::info!(chunks = n, "trained the drained queue in a final update");
+    }
+    tracing::info!(
+        updates = trainer.learner.updates,
+        steps = trainer.learner.env_steps,
+        complete,
+        "training core stopping; writing the final checkpoint"
+    );
+    let summary = trainer.finish_in_place()?;
+    publish_final(&weights, complete);
+    Ok((summary, complete, discarded))
+}
+
+/// Marks the published weights as the run's last (when it completed), so every stream tells
+/// its actor.
+fn publish_final(weights: &watch::Sender<WeightsMsg>, complete: bool) {
+    if complete {
+        weights.send_modify(|w| {
+            *w = Arc::new(Published {
+                version: w.version,
+                bytes: w.bytes.clone(),
+                complete: true,
+            })
+        });
+    }
+}
+
+/// One update that no chunk can make fail: if the update is refused as non-finite, every
+/// chunk is probed on its own, the ones that are non-finite alone are dropped (their
+/// sessions get a strike), and the update is redone with the rest once. Returns the env steps
+/// dropped.
+fn train_robust(
+    trainer: &mut Trainer,
+    batch: Vec<Admitted>,
+    wait_ms: f64,
+    state: &LearnerState,
+) -> Result<u64> {
+    let trajs: Vec<Trajectory> = batch.iter().map(|a| a.traj.clone()).collect();
+    let stats = trainer.step(trajs, wait_ms)?;
+    if stats.refused.is_none() {
+        return Ok(0);
+    }
+    let mut keep = Vec::new();
+    let mut dropped = 0u64;
+    for a in batch {
+        if trainer.learner.probe(&a.traj)? {
+            keep.push(a.traj);
+        } else {
+            dropped += a.traj.env_steps() as u64;
+            if let Some((actor, strikes)) = state.strike(&a.session) {
+                tracing::warn!(
+                    actor = %actor,
+                    strikes,
+                    "a chunk from this actor made the update non-finite; dropped it"
+                );
+            }
+        }
+    }
+    if dropped == 0 {
+        tracing::warn!("update was non-finite but no chunk is on its own; batch skipped");
+        return Ok(keep.iter().map(|t| t.env_steps() as u64).sum());
+    }
+    if !keep.is_empty() {
+        let stats = trainer.step(keep.clone(), wait_ms)?;
+        if stats.refused.is_some() {
+            tracing::warn!("update without the bad chunks still non-finite; batch skipped");
+            dropped += keep.iter().map(|t| t.env_steps() as u64).sum::<u64>();
+        }
+    }
+    Ok(dropped)
+}
+
+/// Runs the `Policy` service alone from a checkpoint (`boxpush serve`) until `shutdown`;
+/// `max_batch = 1` disables server-side batching (for benchmarks).
+pub async fn serve_checkpoint(
+    path: &Path,
+    net: ServeOptions,
+    max_batch: usize,
+    shutdown: CancellationToken,
+) -> Result<()> {
+    let path = crate::checkpoint::resolve(path)?;
+    let (meta, _) = crate::checkpoint::load(&path)?;
+    let scenario = boxpush_sim::scenarios::build(&meta.config.scenario, meta.config.env.clone())
+        .map_err(|e| LearnerError::config(e.to_string()))?;
+    let bytes = std::fs::read(&path).map_err(|source| LearnerError::Io {
+        path: path.display().to_string(),
+        source,
+    })?;
+    let (_wtx, wrx) = watch::channel(Arc::new(Published {
+        version: meta.version,
+        bytes,
+        complete: false,
+    }));
+    let policy = PolicySvc::new(PolicyState::new(
+        &meta.config,
+        scenario.spec().clone(),
+        wrx,
+        path.display().to_string(),
+        max_batch,
+    )?);
+    serve(&net, None, policy, shutdown).await
+}

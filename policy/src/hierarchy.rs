@@ -1,0 +1,649 @@
+//! The high-level layer of seed 001's step 2: who pushes which box.
+//!
+//! A [`Hierarchy`] sits between the environment's observations and the low-level pushing
+//! policy. From the *joint* observation of an env's robots (a team-level planner may see what
+//! any of its robots sees) it reconstructs where the visible boxes and their goals are, decides
+//! which robot works on which box, and appends a **target block** to every robot's
+//! observation: its box's features (position, velocity, goal, orientation, size, contact), its
+//! partner's relative position (large boxes need two robots) and a has-target flag. The
+//! low-level policy is conditioned on that block; the decision is also handed to the
+//! simulator (`VecEnv::set_targets`) so each robot's approach shaping and `target` credit refer
+//! to its own box.
+//!
+//! Decisions are made at the start of an episode, whenever a box is delivered, when a robot's
+//! box drops out of view, and every `decide_every` steps; in between the assignment is held
+//! (a [`Plan`] carries it from step to step, and `Policy.Act` clients can pass it back).
+//!
+//! Two deciders share this machinery:
+//! - **scripted** ([`Hierarchy::scripted_assign`]): an optimal assignment (Kuhn–Munkres) of
+//!   robots to box slots — one slot per small box, two per large box that is taken on, with
+//!   every subset of large boxes tried — minimising robot-to-box distance plus a share of each
+//!   box's distance to its goal, with a bonus for keeping the current box. Robots left over
+//!   join a large box being pushed.
+//! - **learned**: a categorical policy over the visible boxes, trained by the same PPO core
+//!   (see `boxpush_learner`).
+
+use boxpush_sim::EnvSpec;
+use pathfinding::kuhn_munkres::kuhn_munkres_min;
+use pathfinding::matrix::Matrix;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{PolicyError, Result};
+
+/// Which high-level layer runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HierarchyKind {
+    /// No box assignment: the policy sees the environment's observation as it is.
+    None,
+    /// Kuhn–Munkres assignment of robots to boxes.
+    Scripted,
+    /// A learned categorical policy chooses each robot's box.
+    Learned,
+}
+
+impl HierarchyKind {
+    /// Every kind, for error messages.
+    pub const ALL: [HierarchyKind; 3] = [Self::None, Self::Scripted, Self::Learned];
+
+    /// Command-line name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::None => "none",
+            Self::Scripted => "scripted",
+            Self::Learned => "learned",
+        }
+    }
+}
+
+impl std::fmt::Display for HierarchyKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for HierarchyKind {
+    type Err = PolicyError;
+    fn from_str(s: &str) -> Result<Self> {
+        Self::ALL
+            .into_iter()
+            .find(|k| k.name() == s)
+            .ok_or_else(|| {
+                PolicyError::config(format!(
+                    "unknown hierarchy `{s}`; valid: none, scripted, learned"
+                ))
+            })
+    }
+}
+
+/// Settings of the high-level layer.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HierarchyConfig {
+    /// Which layer.
+    pub kind: HierarchyKind,
+    /// Re-decide at least every this many steps (deliveries and lost boxes also trigger).
+    pub decide_every: u32,
+    /// Scripted: metres of cost saved by keeping a robot on its current box (hysteresis).
+    pub keep_bonus: f32,
+    /// Scripted: weight of a box's distance to its goal in the cost of working on it, so that
+    /// boxes close to delivery are preferred.
+    pub goal_weight: f32,
+    /// Scripted: metres of cost added to a box whose straight path to its goal runs into
+    /// another box, so that clear boxes go first and blocked ones wait until deliveries (which
+    /// leave the world) clear the way.
+    pub blocked_penalty: f32,
+}
+
+impl Default for HierarchyConfig {
+    fn default() -> Self {
+        Self {
+            kind: HierarchyKind::None,
+            decide_every: 25,
+            keep_bonus: 0.5,
+            goal_weight: 0.5,
+            blocked_penalty: 2.0,
+        }
+    }
+}
+
+/// Floats in the target block appended to each robot's observation.
+pub const TARGET_DIM: usize = 18;
+/// The target block's 0/1 flags: large, touching me, delivered, visible (the box part mirrors
+/// a box token), partner present, has target.
+pub const TARGET_FLAGS: [usize; 6] = [10, 11, 12, 13, 16, 17];
+
+/// The assignment of one env, carried between steps.
+#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Plan {
+    /// Box index per robot, −1 for none; empty before the first decision.
+    pub assignment: Vec<i32>,
+    /// Steps since the last decision.
+    pub age: u32,
+    /// Boxes delivered at the last decision (bit b = box b).
+    pub delivered: u64,
+}
+
+impl Plan {
+    /// The assignment as box indices.
+    pub fn targets(&self) -> Vec<Option<usize>> {
+        self.assignment
+            .iter()
+            .map(|&b| usize::try_from(b).ok())
+            .collect()
+    }
+}
+
+/// What the team sees of one box.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct BoxView {
+    /// Absolute position (m).
+    pub pos: [f32; 2],
+    /// Velocity.
+    pub vel: [f32; 2],
+    /// Goal (absolute).
+    pub goal: [f32; 2],
+    /// cos 4θ, sin 4θ.
+    pub orient: [f32; 2],
+    /// Needs two robots.
+    pub large: bool,
+}
+
+/// The team's reconstruction of one env from its robots' observations.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TeamView {
+    /// Robot positions (absolute, m).
+    pub robots: Vec<[f32; 2]>,
+    /// Boxes some robot sees and that are not delivered.
+    pub boxes: Vec<Option<BoxView>>,
+    /// Delivered boxes (bit b).
+    pub delivered: u64,
+    /// The first step of an episode (time left = 1).
+    pub episode_start: bool,
+}
+
+/// The box-assignment layer for one scenario.
+#[derive(Clone, Debug)]
+pub struct Hierarchy {
+    cfg: HierarchyConfig,
+    agents: usize,
+    boxes: usize,
+    obs_dim: usize,
+    box_offset: usize,
+    box_width: usize,
+    pos_offset: usize,
+    time_offset: usize,
+    half: [f32; 2],
+    sizes: Vec<f32>,
+}
+
+fn dist(a: [f32; 2], b: [f32; 2]) -> f32 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
+}
+
+impl Hierarchy {
+    /// The layer for `env`, or `None` when `cfg.kind` is `none`.
+    pub fn new(cfg: &HierarchyConfig, env: &EnvSpec) -> Result<Option<Self>> {
+        if cfg.kind == HierarchyKind::None {
+            return Ok(None);
+        }
+        if cfg.decide_every == 0 {
+            return Err(PolicyError::config(
+                "hierarchy.decide_every must be at least 1",
+            ));
+        }
+        let block = env
+            .obs_structure
+            .block("box")
+            .ok_or_else(|| PolicyError::config("a box assignment needs box tokens"))?;
+        if block.width != 14 {
+            return Err(PolicyError::config(format!(
+                "box tokens have {} features; the assignment layer reads the 14 of boxpush",
+                block.width
+            )));
+        }
+        let find = |name: &str| {
+            env.obs_layout
+                .iter()
+                .find(|s| s.name == name)
+                .map(|s| s.offset)
+                .ok_or_else(|| PolicyError::config(format!("observation has no `{name}` block")))
+        };
+        Ok(Some(Self {
+            cfg: cfg.clone(),
+            agents: env.agents,
+            boxes: block.count,
+            obs_dim: env.obs_dim,
+            box_offset: block.offset,
+            box_width: block.width,
+            pos_offset: find("self.pos")?,
+            time_offset: find("self.time")?,
+            half: env.arena_half,
+            sizes: env.box_sizes.clone(),
+        }))
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &HierarchyConfig {
+        &self.cfg
+    }
+
+    /// Raw observation length.
+    pub fn obs_dim(&self) -> usize {
+        self.obs_dim
+    }
+
+    /// Observation length after the target block is appended.
+    pub fn aug_dim(&self) -> usize {
+        self.obs_dim + TARGET_DIM
+    }
+
+    /// Robots per env.
+    pub fn agents(&self) -> usize {
+        self.agents
+    }
+
+    /// Boxes per env.
+    pub fn boxes(&self) -> usize {
+        self.boxes
+    }
+
+    fn token<'a>(&self, robot_obs: &'a [f32], b: usize) -> &'a [f32] {
+        let o = self.box_offset + b * self.box_width;
+        &robot_obs[o..o + self.box_width]
+    }
+
+    /// Reconstructs the team's view from the joint raw observation `[N, obs_dim]` of one env.
+    pub fn view(&self, raw: &[f32]) -> TeamView {
+        let od = self.obs_dim;
+        let robots: Vec<[f32; 2]> = (0..self.agents)
+            .map(|i| {
+                let o = &raw[i * od..(i + 1) * od];
+                [
+                    o[self.pos_offset] * self.half[0],
+                    o[self.pos_offset + 1] * self.half[1],
+                ]
+            })
+            .collect();
+        let mut boxes = vec![None; self.boxes];
+        let mut delivered = 0u64;
+        for (b, slot) in boxes.iter_mut().enumerate() {
+            for (i, p) in robots.iter().enumerate() {
+                let t = self.token(&raw[i * od..(i + 1) * od], b);
+                if t[12] > 0.5 {
+                    delivered |= 1 << b;
+                }
+                if t[13] > 0.5 && slot.is_none() {
+                    let pos = [p[0] + t[0], p[1] + t[1]];
+                    *slot = Some(BoxView {
+                        pos,
+                        vel: [t[2], t[3]],
+                        goal: [pos[0] + t[4], pos[1] + t[5]],
+                        orient: [t[8], t[9]],
+                        large: t[10] > 0.5,
+                    });
+                }
+            }
+            if delivered & (1 << b) != 0 {
+                *slot = None;
+            }
+        }
+        let episode_start = raw[self.time_offset] >= 0.9999;
+        TeamView {
+            robots,
+            boxes,
+            delivered,
+            episode_start,
+        }
+    }
+
+    /// Whether `plan` must be re-decided for `view`.
+    pub fn needs_decision(&self, view: &TeamView, plan: &Plan) -> bool {
+        plan.assignment.len() != self.agents
+            || view.episode_start
+            || view.delivered != plan.delivered
+            || plan.age >= self.cfg.decide_every
+            || plan
+                .targets()
+                .iter()
+                .any(|t| t.is_some_and(|b| b >= self.boxes || view.boxes[b].is_none()))
+    }
+
+    /// Records a new decision in `plan`.
+    pub fn commit(&self, view: &TeamView, plan: &mut Plan, assignment: Vec<i32>) {
+        plan.assignment = assignment;
+        plan.age = 0;
+        plan.delivered = view.delivered;
+    }
+
+    /// Advances `plan` by one step: decides with the scripted assigner when a decision is due
+    /// (returns true then), else ages it.
+    pub fn step_scripted(&self, view: &TeamView, plan: &mut Plan) -> bool {
+        if self.needs_decision(view, plan) {
+            let keep = if view.episode_start {
+                Vec::new()
+            } else {
+                plan.assignment.clone()
+            };
+            let a = self.scripted_assign(view, &keep);
+            self.commit(view, plan, a);
+            true
+        } else {
+            plan.age += 1;
+            false
+        }
+    }
+
+    /// Whether box `b`'s straight path to its goal passes through another visible box (their
+    /// footprints, inflated by a robot's width, overlap along the way).
+    pub fn blocked(&self, view: &TeamView, b: usize) -> bool {
+        let Some(v) = view.boxes[b] else { return false };
+        let (p, g) = (v.pos, v.goal);
+        let d = [g[0] - p[0], g[1] - p[1]];
+        let len2 = d[0] * d[0] + d[1] * d[1];
+        if len2 < 1e-6 {
+            return false;
+        }
+        let size = |k: usize| self.sizes.get(k).copied().unwrap_or(0.5);
+        (0..self.boxes).any(|k| {
+            let Some(o) = view.boxes[k].filter(|_| k != b) else {
+                return false;
+            };
+            let t = (((o.pos[0] - p[0]) * d[0] + (o.pos[1] - p[1]) * d[1]) / len2).clamp(0.0, 1.0);
+            let closest = [p[0] + t * d[0], p[1] + t * d[1]];
+            let clear = std::f32::consts::FRAC_1_SQRT_2 * (size(b) + size(k)) + 0.15;
+            t > 0.0 && dist(closest, o.pos) < clear
+        })
+    }
+
+    /// The scripted assignment for `view`; `current` (possibly empty) earns the keep bonus.
+    pub fn scripted_assign(&self, view: &TeamView, current: &[i32]) -> Vec<i32> {
+        let n = self.agents;
+        let visible: Vec<usize> = (0..self.boxes)
+            .filter(|&b| view.boxes[b].is_some())
+            .collect();
+        let large: Vec<usize> = visible
+            .iter()
+            .copied()
+            .filter(|&b| view.boxes[b].is_some_and(|v| v.large))
+            .collect();
+        let small: Vec<usize> = visible
+            .iter()
+            .copied()
+            .filter(|&b| view.boxes[b].is_some_and(|v| !v.large))
+            .collect();
+        if visible.is_empty() {
+            return vec![-1; n];
+        }
+        // Large boxes beyond the 10 nearest to the team are not considered for pairing
+        // (2^10 subsets is the most we try).
+        let large: Vec<usize> = large.into_iter().take(10).collect();
+        let cost_of = |i: usize, b: usize, share: f32| -> f32 {
+            let v = view.boxes[b].map_or(
+                BoxView {
+                    pos: [0.0; 2],
+                    vel: [0.0; 2],
+                    goal: [0.0; 2],
+                    orient: [1.0, 0.0],
+                    large: false,
+                },
+                |v| v,
+            );
+            let keep = if current.get(i).copied() == Some(b as i32) {
+                self.cfg.keep_bonus
+            } else {
+                0.0
+            };
+            dist(view.robots[i], v.pos) + self.cfg.goal_weight * dist(v.pos, v.goal) * share - keep
+        };
+        const IDLE: f32 = 100.0;
+        let mut best: Option<(f32, Vec<i32>)> = None;
+        for subset in 0u32..(1 << large.len()) {
+            let pairs: Vec<usize> = (0..large.len())
+                .filter(|k| subset & (1 << k) != 0)
+                .map(|k| large[k])
+                .collect();
+            if 2 * pairs.len() > n {
+                continue;
+            }
+            // Slots: two per paired large box, one per small box, idle slots to fill up.
+            let mut slots: Vec<Option<(usize, f32)>> = Vec::new();
+            for &b in &pairs {
+                slots.push(Some((b, 0.5)));
+                slots.push(Some((b, 0.5)));
+            }
+            for &b in &small {
+                slots.push(Some((b, 1.0)));
+            }
+            while slots.len() < n {
+                slots.push(None);
+            }
+            let rows: Vec<Vec<i64>> = (0..n)
+                .map(|i| {
+                    slots
+                        .iter()
+                        .map(|s| {
+                            let c = match s {
+                                Some((b, share)) => cost_of(i, *b, *share),
+                                None => IDLE,
+                            };
+                            (c * 1000.0) as i64
+                        })
+                        .collect()
+                })
+                .collect();
+            let Ok(m) = Matrix::from_rows(rows) else {
+                continue;
+            };
+            let (total, cols) = kuhn_munkres_min(&m);
+            // A paired box with only one robot (its twin slot went unused) cannot move: make
+            // that a bad plan rather than a cheap one.
+            let mut per_box = vec![0usize; self.boxes];
+            for &c in &cols {
+                if let Some((b, _)) = slots[c] {
+                    per_box[b] += 1;
+                }
+            }
+            let broken = pairs.iter().filter(|&&b| per_box[b] < 2).count() as f32;
+            let total = total as f32 / 1000.0 + broken * IDLE;
+            let assign: Vec<i32> = cols
+                .iter()
+                .map(|&c| slots[c].map_or(-1, |(b, _)| b as i32))
+                .collect();
+            if best.as_ref().is_none_or(|(t, _)| total < *t) {
+                best = Some((total, assign));
+            }
+        }
+        let mut assign = best.map_or_else(|| vec![-1; n], |(_, a)| a);
+        // Robots left idle help push the nearest large box that is being worked on (or, with
+        // none, the nearest box at all): more force never hurts.
+        let worked: Vec<usize> = assign
+            .iter()
+            .filter_map(|&b| usize::try_from(b).ok())
+            .filter(|&b| view.boxes[b].is_some_and(|v| v.large))
+            .collect();
+        for (i, slot) in assign.iter_mut().enumerate() {
+            if *slot >= 0 {
+                continue;
+            }
+            let pool: &[usize] = if worked.is_empty() { &visible } else { &worked };
+            if let Some(&b) = pool.iter().min_by(|&&a, &&b| {
+                let da = view.boxes[a].map_or(f32::INFINITY, |v| dist(view.robots[i], v.pos));
+                let db = view.boxes[b].map_or(f32::INFINITY, |v| dist(view.robots[i], v.pos));
+                da.total_cmp(&db)
+            }) {
+                *slot = b as i32;
+            }
+        }
+        assign
+    }
+
+    /// Writes every robot's observation with its target block appended: `raw` `[N, obs_dim]`
+    /// → `out` `[N, obs_dim + TARGET_DIM]`.
+    pub fn augment(&self, raw: &[f32], view: &TeamView, plan: &Plan, out: &mut [f32]) {
+        let (od, ad) = (self.obs_dim, self.aug_dim());
+        let targets = plan.targets();
+        for i in 0..self.agents {
+            let src = &raw[i * od..(i + 1) * od];
+            let dst = &mut out[i * ad..(i + 1) * ad];
+            dst[..od].copy_from_slice(src);
+            let tb = &mut dst[od..];
+            tb.fill(0.0);
+            let Some(b) = targets.get(i).copied().flatten() else {
+                continue;
+            };
+            let Some(v) = view.boxes.get(b).copied().flatten() else {
+                continue;
+            };
+            let me = view.robots[i];
+            let own_token = self.token(src, b);
+            tb[..14].copy_from_slice(&[
+                v.pos[0] - me[0],
+                v.pos[1] - me[1],
+                v.vel[0],
+                v.vel[1],
+                v.goal[0] - v.pos[0],
+                v.goal[1] - v.pos[1],
+                v.goal[0] - me[0],
+                v.goal[1] - me[1],
+                v.orient[0],
+                v.orient[1],
+                if v.large { 1.0 } else { 0.0 },
+                own_token[11],
+                0.0,
+                1.0,
+            ]);
+            let partner = (0..self.agents)
+                .filter(|&j| j != i && targets.get(j).copied().flatten() == Some(b))
+                .min_by(|&a, &c| dist(view.robots[a], me).total_cmp(&dist(view.robots[c], me)));
+            if let Some(j) = partner {
+                tb[14] = view.robots[j][0] - me[0];
+                tb[15] = view.robots[j][1] - me[1];
+                tb[16] = 1.0;
+            }
+            tb[17] = 1.0;
+        }
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+    use boxpush_sim::scenarios;
+    use boxpush_sim::{VecEnv, VecEnvConfig};
+
+    fn layer(name: &str) -> (Hierarchy, VecEnv) {
+        let s = scenarios::make::<&str>(name, &[]).unwrap();
+        let h = Hierarchy::new(
+            &HierarchyConfig {
+                kind: HierarchyKind::Scripted,
+                ..HierarchyConfig::default()
+            },
+            s.spec(),
+        )
+        .unwrap()
+        .unwrap();
+        let env = VecEnv::new(
+            s,
+            VecEnvConfig {
+                num_envs: 1,
+                seed: 5,
+                group_size: 1,
+                threads: 1,
+            },
+        )
+        .unwrap();
+        (h, env)
+    }
+
+    #[test]
+    fn the_view_matches_the_world() {
+        let (h, env) = layer("warehouse");
+        let v = h.view(&env.obs);
+        let w = env.world(0);
+        for (i, p) in v.robots.iter().enumerate() {
+            assert!(dist(*p, w.robot_states[i].pos) < 1e-5);
+        }
+        for (b, bv) in v.boxes.iter().enumerate() {
+            if let Some(bv) = bv {
+                assert!(dist(bv.pos, w.box_states[b].pos) < 1e-4);
+                assert!(dist(bv.goal, w.boxes[b].goal) < 1e-4);
+                assert_eq!(bv.large, w.boxes[b].large);
+            }
+        }
+        assert!(v.episode_start);
+        assert_eq!(v.delivered, 0);
+    }
+
+    #[test]
+    fn large_boxes_get_two_robots_and_nobody_is_idle() {
+        let (h, env) = layer("pair-large");
+        let v = h.view(&env.obs);
+        let a = h.scripted_assign(&v, &[]);
+        assert_eq!(a, vec![0, 0], "both robots on the one large box");
+        // Hand-built: two robots, one small box near robot 0 and one large box near robot 1.
+        let view = TeamView {
+            robots: vec![[0.0, 0.0], [2.0, 0.0], [2.2, 0.5]],
+            boxes: vec![
+                Some(BoxView {
+                    pos: [0.5, 0.0],
+                    vel: [0.0; 2],
+                    goal: [0.5, 1.0],
+                    orient: [1.0, 0.0],
+                    large: false,
+                }),
+                Some(BoxView {
+                    pos: [2.0, 1.0],
+                    vel: [0.0; 2],
+                    goal: [2.0, 2.0],
+                    orient: [1.0, 0.0],
+                    large: true,
+                }),
+            ],
+            delivered: 0,
+            episode_start: false,
+        };
+        let h3 = Hierarchy {
+            agents: 3,
+            boxes: 2,
+            ..h
+        };
+        assert_eq!(h3.scripted_assign(&view, &[]), vec![0, 1, 1]);
+    }
+
+    #[test]
+    fn augment_appends_the_target_block_and_plans_hold() {
+        let (h, env) = layer("warehouse");
+        let v = h.view(&env.obs);
+        let mut plan = Plan::default();
+        assert!(h.step_scripted(&v, &mut plan));
+        let mut out = vec![9.0; 4 * h.aug_dim()];
+        h.augment(&env.obs, &v, &plan, &mut out);
+        let ad = h.aug_dim();
+        for i in 0..4 {
+            assert_eq!(
+                &out[i * ad..i * ad + h.obs_dim()],
+                &env.obs[i * h.obs_dim()..(i + 1) * h.obs_dim()]
+            );
+            let tb = &out[i * ad + h.obs_dim()..(i + 1) * ad];
+            let b = plan.assignment[i];
+            assert!(b >= 0);
+            let w = env.world(0);
+            let rel = [
+                w.box_states[b as usize].pos[0] - w.robot_states[i].pos[0],
+                w.box_states[b as usize].pos[1] - w.robot_states[i].pos[1],
+            ];
+            assert!((tb[0] - rel[0]).abs() < 1e-4 && (tb[1] - rel[1]).abs() < 1e-4);
+            assert_eq!(tb[17], 1.0);
+        }
+        // Not the episode start any more and nothing changed: the plan is held and ages.
+        let mut later = v.clone();
+        later.episode_start = false;
+        assert!(!h.step_scripted(&later, &mut plan));
+        assert_eq!(plan.age, 1);
+        later.delivered = 1;
+        assert!(h.step_scripted(&later, &mut plan));
+        assert_eq!(plan.age, 0);
+    }
+}
