@@ -277,19 +277,25 @@ pub struct ActArgs {
     pub policy: String,
     /// JSON file: `{"obs": [[...per agent...], ...]}` for one env, or a list of such envs, or a
     /// flat list of floats.
-    #[arg(long)]
-    pub obs_json: PathBuf,
+    #[arg(long, required_unless_present = "describe")]
+    pub obs_json: Option<PathBuf>,
     /// Use the mode instead of sampling.
     #[arg(long)]
     pub deterministic: bool,
+    /// Print the policy's description (GetPolicyInfo) instead of acting.
+    #[arg(long)]
+    pub describe: bool,
+    /// Seconds to keep retrying a server that is not reachable yet (errors retrying cannot
+    /// fix, such as a refused certificate or token, end at once).
+    #[arg(long, default_value_t = 10.0)]
+    pub wait: f64,
     #[command(flatten)]
     pub sec: ClientSecurity,
 }
 
-/// Queries the policy once and prints the answer as JSON.
-pub fn act(a: ActArgs) -> Result<()> {
-    let text = std::fs::read_to_string(&a.obs_json)
-        .with_context(|| format!("reading {}", a.obs_json.display()))?;
+fn read_obs(path: &std::path::Path) -> Result<Vec<f32>> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let v: serde_json::Value = serde_json::from_str(&text).context("obs file is not JSON")?;
     let v = v.get("obs").cloned().unwrap_or(v);
     let mut flat = Vec::new();
@@ -304,13 +310,60 @@ pub fn act(a: ActArgs) -> Result<()> {
         }
     }
     walk(&v, &mut flat)?;
+    Ok(flat)
+}
+
+/// Queries the policy once and prints the answer as JSON. Like the actor, it retries a
+/// server that is not reachable yet (capped, jittered backoff, for `--wait` seconds) and
+/// stops at once on errors retrying cannot fix.
+pub fn act(a: ActArgs) -> Result<()> {
+    let flat = match &a.obs_json {
+        Some(p) => read_obs(p)?,
+        None => Vec::new(),
+    };
     let connect = a.sec.connect(&a.policy)?;
     runtime()?.block_on(async move {
-        let mut client = connect.policy().await?;
-        let info = client
-            .get_policy_info(boxpush_proto::pb::PolicyInfoRequest {})
-            .await?
-            .into_inner();
+        let deadline = std::time::Instant::now() + Duration::from_secs_f64(a.wait.max(0.0));
+        let mut backoff = boxpush_actor::client::Backoff::new(
+            Duration::from_millis(100),
+            Duration::from_secs(2),
+        );
+        let (mut client, info) = loop {
+            let attempt = async {
+                let mut client = connect.policy().await?;
+                let info = client
+                    .get_policy_info(boxpush_proto::pb::PolicyInfoRequest {})
+                    .await
+                    .map_err(boxpush_actor::ActorError::from)?
+                    .into_inner();
+                Ok::<_, boxpush_actor::ActorError>((client, info))
+            };
+            match attempt.await {
+                Ok(ok) => break ok,
+                Err(e) if e.is_transient() && std::time::Instant::now() < deadline => {
+                    tokio::time::sleep(backoff.next_delay()).await;
+                }
+                Err(e) => return Err(anyhow::Error::from(e)),
+            }
+        };
+        if a.describe {
+            println!(
+                "{}",
+                serde_json::json!({
+                    "scenario": info.scenario,
+                    "algo": info.algo,
+                    "dist": info.dist,
+                    "hierarchy": info.hierarchy,
+                    "agents": info.agents,
+                    "obs_dim": info.obs_dim,
+                    "action_dim": info.action_dim,
+                    "policy_version": info.policy_version,
+                    "checkpoint": info.checkpoint,
+                    "obs_layout": info.obs_layout.iter().map(|s| serde_json::json!({"name": s.name, "offset": s.offset, "len": s.len})).collect::<Vec<_>>(),
+                })
+            );
+            return Ok(());
+        }
         let per_env = (info.agents * info.obs_dim) as usize;
         let num_envs = if per_env > 0 {
             flat.len().div_ceil(per_env)
@@ -374,6 +427,9 @@ pub fn train_cluster(
     }
     if let Some(h) = &cfg.hierarchy {
         largs.extend(["--hierarchy".into(), h.clone()]);
+    }
+    if let Some(p) = &cfg.init_from {
+        largs.extend(["--init-from".into(), p.display().to_string()]);
     }
     if let Some(c) = &cfg.config {
         largs.extend(["--config".into(), c.display().to_string()]);

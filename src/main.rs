@@ -1,6 +1,7 @@
 //! The `boxpush` command line: thin parsing over the workspace crates.
 
 mod bench_grpc;
+mod certs_cmd;
 mod dist_cmd;
 mod sim_cmd;
 mod train_cmd;
@@ -38,6 +39,8 @@ enum Cmd {
     Serve(dist_cmd::ServeArgs),
     /// Query a policy server once.
     Act(dist_cmd::ActArgs),
+    /// Make a private CA and TLS certificates signed by it (server, optional clients).
+    Certs(certs_cmd::CertsArgs),
 }
 
 #[derive(Subcommand)]
@@ -78,6 +81,7 @@ fn main() {
         Cmd::Actor(a) => dist_cmd::actor(a),
         Cmd::Serve(a) => dist_cmd::serve(a),
         Cmd::Act(a) => dist_cmd::act(a),
+        Cmd::Certs(a) => certs_cmd::certs(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

@@ -111,6 +111,40 @@ pub enum BenchCmd {
         #[arg(long)]
         json: bool,
     },
+    /// The PPO update alone on synthetic data of the given shapes (`ms_per_update`), to set
+    /// against PyTorch's time for the same update (bench/peers/torch_update.py).
+    Update {
+        /// Algorithm (its critic and advantage parts are what matter).
+        #[arg(long, default_value = "ippo")]
+        algo: String,
+        /// Observation length.
+        #[arg(long, default_value_t = 30)]
+        obs_dim: usize,
+        /// Action length.
+        #[arg(long, default_value_t = 2)]
+        act_dim: usize,
+        /// Samples per update.
+        #[arg(long, default_value_t = 2048)]
+        batch: usize,
+        /// Samples per minibatch.
+        #[arg(long, default_value_t = 64)]
+        minibatch: usize,
+        /// Epochs per update.
+        #[arg(long, default_value_t = 10)]
+        epochs: usize,
+        /// Hidden width of the two hidden layers.
+        #[arg(long, default_value_t = 64)]
+        hidden: usize,
+        /// normal or beta.
+        #[arg(long, default_value = "normal")]
+        dist: String,
+        /// Timed updates (after one warm-up).
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
     /// Raw simulator throughput with zero actions.
     Sim {
         #[command(flatten)]
@@ -296,6 +330,35 @@ pub fn run_bench(cmd: BenchCmd) -> Result<()> {
                 println!("{out}");
             } else {
                 println!("{}", serde_json::to_string_pretty(&out)?);
+            }
+        }
+        BenchCmd::Update {
+            algo,
+            obs_dim,
+            act_dim,
+            batch,
+            minibatch,
+            epochs,
+            hidden,
+            dist,
+            repeats,
+            json,
+        } => {
+            let r = boxpush_learner::bench::bench_update(&boxpush_learner::bench::UpdateBench {
+                algo,
+                obs_dim,
+                act_dim,
+                batch,
+                minibatch,
+                epochs,
+                hidden,
+                dist: dist.parse()?,
+                repeats,
+            })?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!("{}", serde_json::to_string_pretty(&r)?);
             }
         }
         BenchCmd::Sim {

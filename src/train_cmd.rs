@@ -23,6 +23,10 @@ pub struct ConfigArgs {
     /// Box assignment layer (seed 001's hierarchy): none, scripted or learned.
     #[arg(long)]
     pub hierarchy: Option<String>,
+    /// Warm-start from another run's checkpoint (file, checkpoints/ or run folder): tensors
+    /// with the same name and shape are copied; recorded in config.json as `init_from`.
+    #[arg(long)]
+    pub init_from: Option<PathBuf>,
     /// TOML config file (keys as printed by `boxpush config show`).
     #[arg(long)]
     pub config: Option<PathBuf>,
@@ -48,6 +52,15 @@ impl ConfigArgs {
         if let Some(h) = &self.hierarchy {
             h.parse::<boxpush_policy::hierarchy::HierarchyKind>()?;
             set.push(format!("hierarchy.kind={h}"));
+        }
+        if let Some(p) = &self.init_from {
+            if !p.exists() {
+                bail!("--init-from {}: no such checkpoint or run folder", p.display());
+            }
+            set.push(format!(
+                "init_from={}",
+                serde_json::to_string(&p.display().to_string())?
+            ));
         }
         Ok(TrainConfig::resolve(
             self.scenario.as_deref(),

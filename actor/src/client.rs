@@ -94,11 +94,15 @@ impl Connect {
             ),
             None => None,
         };
-        let channel = ep.connect().await.map_err(|e| match ActorError::from(e) {
-            ActorError::Fatal { msg } if crate::is_certificate_problem(&msg) => ActorError::Fatal {
-                msg: crate::certificate_advice(&msg, self.tls_ca_path.as_deref()),
-            },
-            other => other,
+        let channel = ep.connect().await.map_err(|e| {
+            let chain = crate::error_chain(&e);
+            if crate::is_certificate_problem(&chain) {
+                ActorError::Fatal {
+                    msg: crate::certificate_advice(&chain, self.tls_ca_path.as_deref()),
+                }
+            } else {
+                ActorError::from(e)
+            }
         })?;
         Ok((channel, Bearer(bearer)))
     }

@@ -35,7 +35,10 @@ impl ActorError {
 impl From<tonic::Status> for ActorError {
     fn from(s: tonic::Status) -> Self {
         use tonic::Code;
-        let msg = s.message();
+        // A transport failure inside an RPC (a TLS alert from the server, say) is a bare
+        // "transport error" Status whose cause is in its source chain.
+        let chain = error_chain(&s);
+        let msg = chain.as_str();
         match s.code() {
             Code::Unauthenticated => Self::Fatal {
                 msg: format!(
@@ -122,32 +125,50 @@ pub fn is_certificate_problem(msg: &str) -> bool {
     .any(|p| msg.contains(p))
 }
 
+/// The innermost quoted reason of an error chain (rustls' own words), or the whole text.
+fn reason(msg: &str) -> &str {
+    if let Some(i) = msg.rfind("error: \"") {
+        let rest = &msg[i + 8..];
+        if let Some(j) = rest.find('"') {
+            return &rest[..j];
+        }
+    }
+    msg
+}
+
 /// One plain sentence (or two) on what went wrong with a certificate and what to do.
 pub fn certificate_advice(msg: &str, ca: Option<&str>) -> String {
+    let why = reason(msg);
+    let make = "Make a CA and certificates with `boxpush certs --out DIR --hosts learner,localhost,127.0.0.1";
+    if msg.contains("CertificateRequired")
+        || msg.contains("certificate required")
+        || msg.contains("peer sent no certificates")
+    {
+        return format!(
+            "TLS failed: the learner requires a client certificate (mutual TLS) and this client sent none ({why}). {make} --client NAME` and pass --tls-cert DIR/NAME.pem --tls-key DIR/NAME-key.pem"
+        );
+    }
+    if msg.contains("BadCertificate") || msg.contains("bad certificate") || msg.contains("unknown ca") || msg.contains("UnknownCA") {
+        return format!(
+            "TLS failed: the learner refused this client's certificate ({why}): it must be signed by the CA the learner was given with --tls-client-ca. {make} --client NAME` and use DIR/NAME.pem with the learner's --tls-client-ca DIR/ca.pem"
+        );
+    }
     let which = ca.map_or_else(
         || "the learner's certificate".to_string(),
         |p| format!("the learner's certificate (checked against --tls-ca {p})"),
     );
-    let why = if msg.contains("CaUsedAsEndEntity") {
-        "the learner presents a CA certificate as its own server certificate (a self-signed certificate made with `openssl req -x509` is one); TLS needs a server certificate signed by a CA"
-    } else if msg.contains("UnknownIssuer")
-        || msg.contains("unknown ca")
-        || msg.contains("UnknownCA")
-    {
+    let cause = if msg.contains("CaUsedAsEndEntity") {
+        "the learner presents a CA certificate as its own server certificate (a self-signed certificate from `openssl req -x509` is one); TLS needs a server certificate signed by a CA"
+    } else if msg.contains("UnknownIssuer") {
         "it is not signed by the CA given to this client"
     } else if msg.contains("NotValidForName") {
         "it does not name the host this client connected to (its subject alternative names must include it)"
     } else if msg.contains("xpired") {
         "it has expired"
-    } else if msg.contains("CertificateRequired")
-        || msg.contains("certificate required")
-        || msg.contains("peer sent no certificates")
-    {
-        "the learner requires a client certificate (mutual TLS) and this client sent none"
     } else {
         "it failed verification"
     };
     format!(
-        "TLS failed: {which} was refused because {why} ({msg}). Make a CA and certificates with `boxpush certs --out DIR --hosts learner,localhost,127.0.0.1` (add `--client NAME` for mutual TLS), start the learner with --tls-cert DIR/server.pem --tls-key DIR/server-key.pem, and give clients --tls-ca DIR/ca.pem"
+        "TLS failed: {which} was refused because {cause} ({why}). {make}`, start the learner with --tls-cert DIR/server.pem --tls-key DIR/server-key.pem, and give clients --tls-ca DIR/ca.pem"
     )
 }

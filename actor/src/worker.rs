@@ -193,6 +193,7 @@ async fn session(
     let watch_slot = slot.clone();
     let complete = Arc::new(AtomicBool::new(false));
     let watch_complete = complete.clone();
+    let my_stage = w.stage;
     let watcher = tokio::spawn(async move {
         while let Some(msg) = weights.next().await {
             match msg {
@@ -200,6 +201,15 @@ async fn session(
                     if wm.run_complete {
                         watch_complete.store(true, Ordering::Relaxed);
                         return Ok(());
+                    }
+                    if wm.stage != my_stage {
+                        // A new curriculum stage: register again for its scenario config.
+                        return Err(ActorError::Transient {
+                            msg: format!(
+                                "curriculum moved to stage {}; registering again",
+                                wm.stage
+                            ),
+                        });
                     }
                     *watch_slot.0.lock().unwrap_or_else(|p| p.into_inner()) =
                         Some((wm.version, wm.safetensors))

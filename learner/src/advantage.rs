@@ -170,16 +170,57 @@ pub fn fuse(step: f32, traj: f32, alpha1: f32, alpha2: f32) -> f32 {
     alpha1 * step + alpha2 * traj
 }
 
-/// TGRPO advantages for one group: step-level [`step_relative`] fused with the
-/// trajectory-level [`group_relative`] of each episode's undiscounted return `Σ_t r_{i,t}`.
-/// Output has the same ragged shape as `rewards`.
-pub fn tgrpo(rewards: &[Vec<f32>], alpha1: f32, alpha2: f32) -> Vec<Vec<f32>> {
+/// TGRPO's step-level term with credit over time, `S_{i,t}`, computed the way
+/// process-supervised GRPO scores steps (Shao et al. 2024, §4.1.3): every step reward of the
+/// group is normalised with the mean and (population) std of *all* the group's step rewards,
+/// `r̃_{i,j} = (r_{i,j} − mean) / std`, and a step's score is the discounted reward-to-go of
+/// the normalised rewards, `Σ_{j ≥ t} γ^{j−t} r̃_{i,j}`. The to-go values are finally divided
+/// by their pooled std, so `S` has unit scale like `T_i` whatever the episode length and α₁,
+/// α₂ keep their meaning. A constant-reward group gives all zeros.
+///
+/// Unlike [`step_relative`] (the z-score of the reward of step `t` across episodes, which is
+/// noise once the episodes' states have drifted apart, and credits an action only with the
+/// reward of its own step), an action here is credited with everything that followed it.
+pub fn step_to_go(rewards: &[Vec<f32>], gamma: f32) -> Vec<Vec<f32>> {
+    let all = rewards.iter().flatten().map(|&r| f64::from(r));
+    if all.clone().count() == 0 {
+        return rewards.iter().map(|e| vec![0.0; e.len()]).collect();
+    }
+    let (mean, std) = mean_pop_std(all);
+    if std < ZERO_STD {
+        return rewards.iter().map(|e| vec![0.0; e.len()]).collect();
+    }
+    let g = f64::from(gamma);
+    let to_go: Vec<Vec<f64>> = rewards
+        .iter()
+        .map(|ep| {
+            let mut acc = 0.0;
+            let mut out = vec![0.0; ep.len()];
+            for (t, &r) in ep.iter().enumerate().rev() {
+                acc = (f64::from(r) - mean) / std + g * acc;
+                out[t] = acc;
+            }
+            out
+        })
+        .collect();
+    let (_, scale) = mean_pop_std(to_go.iter().flatten().copied());
+    let scale = if scale < ZERO_STD { 1.0 } else { scale };
+    to_go
+        .into_iter()
+        .map(|ep| ep.into_iter().map(|x| (x / scale) as f32).collect())
+        .collect()
+}
+
+/// TGRPO advantages for one group (seed 002): `A_{i,t} = α₁·S_{i,t} + α₂·T_i`, the step-level
+/// [`step_to_go`] fused with the trajectory-level [`group_relative`] of each episode's
+/// undiscounted return `Σ_t r_{i,t}`. Output has the same ragged shape as `rewards`.
+pub fn tgrpo(rewards: &[Vec<f32>], alpha1: f32, alpha2: f32, gamma: f32) -> Vec<Vec<f32>> {
     let returns: Vec<f32> = rewards
         .iter()
         .map(|ep| ep.iter().map(|&r| f64::from(r)).sum::<f64>() as f32)
         .collect();
     let traj = group_relative(&returns);
-    step_relative(rewards)
+    step_to_go(rewards, gamma)
         .into_iter()
         .zip(traj)
         .map(|(steps, ti)| {
@@ -189,6 +230,73 @@ pub fn tgrpo(rewards: &[Vec<f32>], alpha1: f32, alpha2: f32) -> Vec<Vec<f32>> {
                 .collect()
         })
         .collect()
+}
+
+/// Generalized advantage estimation over the *options* of a semi-MDP: a high-level decision
+/// at step `d_k` holds until the next decision `d_{k+1}` (Sutton, Precup & Singh 1999).
+///
+/// For one env (one robot column): `rewards[t]` and `done[t]` (terminated or truncated at
+/// step `t`) over the chunk's `T` steps, the decision steps `decisions` (increasing), the
+/// value `values[k]` at each decision and `last_value` at the chunk's end. Option `k` earns
+/// `G_k = Σ_{t=d_k}^{e_k−1} γ^{t−d_k} r_t` up to `e_k`, the next decision, the step after an
+/// episode end, or `T`; then
+/// `δ_k = G_k + γ^{τ_k} V_{next} (1 − done) − V_k` with `τ_k = e_k − d_k`, where `V_next` is
+/// `values[k+1]` (or `last_value` for the last option) and `done` says the option ended with
+/// its episode (truncation too: the high level's episodes are treated as ending there), and
+/// `A_k = δ_k + (γλ)^{τ_k} (1 − done) A_{k+1}`. Returns `(advantages, returns)` per decision.
+/// Rewards before the first decision belong to an option of the previous chunk and are not
+/// counted.
+pub fn semi_mdp_gae(
+    rewards: &[f32],
+    done: &[bool],
+    decisions: &[usize],
+    values: &[f32],
+    last_value: f32,
+    gamma: f32,
+    gae_lambda: f32,
+) -> Result<(Vec<f32>, Vec<f32>)> {
+    check_len("semi-MDP dones", done.len(), rewards.len())?;
+    check_len("semi-MDP values", values.len(), decisions.len())?;
+    let t_len = rewards.len();
+    if decisions.windows(2).any(|w| w[0] >= w[1]) || decisions.last().is_some_and(|&d| d >= t_len)
+    {
+        return Err(LearnerError::config(
+            "semi-MDP decisions must increase and lie within the chunk",
+        ));
+    }
+    let (g, gl) = (f64::from(gamma), f64::from(gamma) * f64::from(gae_lambda));
+    let k = decisions.len();
+    let mut adv = vec![0f32; k];
+    let mut ret = vec![0f32; k];
+    let mut next_adv = 0f64;
+    for j in (0..k).rev() {
+        let start = decisions[j];
+        let limit = if j + 1 < k { decisions[j + 1] } else { t_len };
+        let (mut acc, mut disc, mut ended) = (0f64, 1f64, false);
+        let mut tau = 0usize;
+        for t in start..limit {
+            acc += disc * f64::from(rewards[t]);
+            disc *= g;
+            tau += 1;
+            if done[t] {
+                ended = true;
+                break;
+            }
+        }
+        let next_v = if j + 1 < k {
+            f64::from(values[j + 1])
+        } else {
+            f64::from(last_value)
+        };
+        // A decision right after an episode end starts the next episode: not chained either.
+        let chained = !ended;
+        let delta = acc + if chained { disc * next_v } else { 0.0 } - f64::from(values[j]);
+        let a = delta + if chained { gl.powi(tau as i32) * next_adv } else { 0.0 };
+        adv[j] = a as f32;
+        ret[j] = (a + f64::from(values[j])) as f32;
+        next_adv = a;
+    }
+    Ok((adv, ret))
 }
 
 /// Running per-feature mean and variance, merged batch by batch with the parallel
@@ -463,7 +571,10 @@ mod tests {
     /// t2: {3, 0} (episode 1 ended) mean 1.5, std 1.5 → 1, −1
     /// t3: {5} alone → 0
     /// Returns 6, 5, 9: mean 20/3, std 1.699673 → T = −0.392232, −0.980581, 1.372813.
-    /// Fused with α₁ = 0.5, α₂ = 1: A = 0.5·S + T (python reproduces all numbers below).
+    ///
+    /// Step-to-go (γ = 1): all nine rewards have mean 20/9 and std 1.314684; normalised, they
+    /// are summed from the end of each episode and divided by the pooled std of those sums.
+    /// Fused with α₁ = 0.5, α₂ = 1: A = 0.5·S + T (numpy reproduces all numbers below).
     #[test]
     fn tgrpo_step_and_trajectory_advantages() {
         let eps = vec![
@@ -475,29 +586,81 @@ mod tests {
         close(&s[0], &[-1.224744871391589, 0.0, 1.0], 1e-6);
         close(&s[1], &[1.224744871391589, 0.0], 1e-6);
         close(&s[2], &[0.0, 0.0, -1.0, 0.0], 1e-6);
-        let a = tgrpo(&eps, 0.5, 1.0);
+        let s = step_to_go(&eps, 1.0);
         close(
-            &a[0],
+            &s[0],
+            &[-0.7388254006660927, 0.6156878338884103, 0.8619629674437745],
+            1e-6,
+        );
+        close(&s[1], &[0.6156878338884103, -0.2462751335553643], 1e-6);
+        close(
+            &s[2],
             &[
-                -1.0046047059721628,
-                -0.39223227027636826,
-                0.10776772972363174,
+                0.12313756677768184,
+                0.36941270033304613,
+                0.6156878338884103,
+                3.0784391694420523,
             ],
             1e-6,
         );
-        close(&a[1], &[-0.36820823999512586, -0.9805806756909203], 1e-6);
+        let d = step_to_go(&eps, 0.9);
+        close(
+            &d[2],
+            &[
+                -0.20723032327583776,
+                0.029187369475469953,
+                0.29187369475470076,
+                2.9187369475470084,
+            ],
+            1e-6,
+        );
+        assert!(step_to_go(&[vec![1.0, 1.0], vec![1.0]], 0.9)
+            .iter()
+            .flatten()
+            .all(|x| *x == 0.0));
+        let a = tgrpo(&eps, 0.5, 1.0, 1.0);
+        close(
+            &a[0],
+            &[-0.7616449706094146, -0.0843883533321631, 0.038749213445519015],
+            1e-6,
+        );
+        close(&a[1], &[-0.6727367587467152, -1.1037182424686025], 1e-6);
         close(
             &a[2],
             &[
-                1.372812945967288,
-                1.372812945967288,
-                0.872812945967288,
-                1.372812945967288,
+                1.434381729356129,
+                1.5575192961338111,
+                1.680656862911493,
+                2.912032530688314,
             ],
             1e-6,
         );
         assert_eq!(fuse(2.0, 3.0, 0.5, 2.0), 7.0);
         assert!(step_relative(&[]).is_empty());
+    }
+
+    /// T = 6, decisions at 0, 2 and 5, an episode ending at step 3, γ = 0.9, λ = 0.5:
+    /// rewards [1, 2, 3, 4, 5, 6], values at the decisions [0.5, 1.0, 2.0], last value 10.
+    /// Option 2 (step 5, to T): G = 6, δ = 6 + 0.9·10 − 2 = 13, A = 13.
+    /// Option 1 (steps 2–3, ends with its episode at 3): G = 3 + 0.9·4 = 6.6, δ = 6.6 − 1 =
+    /// 5.6, not chained: A = 5.6.
+    /// Option 0 (steps 0–1, then decision 1): G = 1 + 0.9·2 = 2.8, τ = 2,
+    /// δ = 2.8 + 0.81·1 − 0.5 = 3.11, A = 3.11 + 0.45²·5.6 = 4.244.
+    #[test]
+    fn semi_mdp_gae_hand_computed() {
+        let r = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0];
+        let done = [false, false, false, true, false, false];
+        let (a, ret) = semi_mdp_gae(&r, &done, &[0, 2, 5], &[0.5, 1.0, 2.0], 10.0, 0.9, 0.5)
+            .unwrap();
+        close(&a, &[4.244, 5.6, 13.0], 1e-5);
+        close(&ret, &[4.744, 6.6, 15.0], 1e-5);
+        // With λ = 1 and one decision per step and no episode end this is GAE(γ, 1).
+        let (a1, _) =
+            semi_mdp_gae(&[1.0, 1.0], &[false, false], &[0, 1], &[0.0, 0.0], 0.0, 0.5, 1.0)
+                .unwrap();
+        close(&a1, &[1.5, 1.0], 1e-6);
+        assert!(semi_mdp_gae(&r, &done, &[2, 1], &[0.0, 0.0], 0.0, 0.9, 0.5).is_err());
+        assert!(semi_mdp_gae(&r, &done, &[6], &[0.0], 0.0, 0.9, 0.5).is_err());
     }
 
     #[test]

@@ -42,6 +42,12 @@ pub struct CheckpointMeta {
     /// Observation statistics (the actor's `obs_norm` tensors are derived from these).
     #[serde(default)]
     pub obs_stats: Option<boxpush_policy::obs_norm::ObsStats>,
+    /// Curriculum stage.
+    #[serde(default)]
+    pub stage: usize,
+    /// The learned high level's value-normalisation statistics.
+    #[serde(default)]
+    pub high_value_rms: Option<RunningMeanStd>,
     /// Commit of the code that wrote it.
     pub git_commit: String,
 }
@@ -62,6 +68,16 @@ pub fn save(dir: &Path, learner: &Learner, episodes: u64) -> Result<PathBuf> {
         .map(|(k, v)| (k, v.as_tensor().clone()))
         .collect();
     tensors.extend(learner.opt.state()?);
+    if let Some(h) = &learner.high {
+        tensors.extend(
+            h.named_vars()
+                .into_iter()
+                .map(|(k, v)| (k, v.as_tensor().clone())),
+        );
+        // The high level's Adam state, under `hl.` so its names (and `adam.step`) do not
+        // collide with the low level's.
+        tensors.extend(h.opt.state()?.into_iter().map(|(k, v)| (format!("hl.{k}"), v)));
+    }
     let bytes = safetensors::tensor::serialize(tensors, None)?;
     let st = dir.join(format!("{stem}.safetensors"));
     let meta = CheckpointMeta {
@@ -76,6 +92,8 @@ pub fn save(dir: &Path, learner: &Learner, episodes: u64) -> Result<PathBuf> {
         value_rms: learner.value_rms.clone(),
         ret_rms: learner.ret_rms.clone(),
         obs_stats: learner.obs_stats.clone(),
+        stage: learner.stage,
+        high_value_rms: learner.high.as_ref().map(|h| h.value_rms.clone()),
         git_commit: crate::records::git_commit(),
     };
     let js = dir.join(format!("{stem}.json"));
@@ -214,6 +232,23 @@ pub fn restore(
     learner.updates = meta.updates;
     learner.version = meta.version;
     learner.env_steps = meta.env_steps;
+    learner.stage = meta.stage;
+    if let Some(h) = learner.high.as_mut() {
+        for (name, var) in h.named_vars() {
+            let t = tensors
+                .get(&name)
+                .ok_or_else(|| LearnerError::config(format!("checkpoint is missing `{name}`")))?;
+            var.set(t)?;
+        }
+        let hl: Vec<(String, Tensor)> = tensors
+            .iter()
+            .filter_map(|(k, v)| k.strip_prefix("hl.").map(|s| (s.to_string(), v.clone())))
+            .collect();
+        h.opt.load_state(hl.iter().map(|(k, v)| (k, v)))?;
+        if let Some(r) = &meta.high_value_rms {
+            h.value_rms = r.clone();
+        }
+    }
     if let (Some(rms), Some(saved)) = (learner.value_rms.as_mut(), meta.value_rms.as_ref()) {
         *rms = saved.clone();
     }

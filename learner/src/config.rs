@@ -14,6 +14,23 @@ use crate::algo::Algo;
 use crate::dist::DistKind;
 use crate::error::{LearnerError, Result};
 
+/// One stage of a curriculum: the run's scenario config with `set` applied (keys as under
+/// `env`, e.g. `large_box.friction=0.2`), trained until the training window's fraction of boxes
+/// delivered reaches `advance_at`. After the last stage the run trains on its own scenario
+/// config. Stages may change physics, goals, arena and episode length, but not what the
+/// network sees (the number of robots and boxes): warm-start with `--init-from` and the entity
+/// encoder for that.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Stage {
+    /// Name in logs and metrics.
+    pub name: String,
+    /// Scenario-config overrides of this stage.
+    pub set: Vec<String>,
+    /// Advance once the window's boxes-delivered fraction reaches this.
+    pub advance_at: f32,
+}
+
 /// Everything `boxpush train` needs.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -106,8 +123,12 @@ pub struct TrainConfig {
     /// The box-assignment layer (seed 001's hierarchy): `hierarchy.kind` = none, scripted or
     /// learned.
     pub hierarchy: boxpush_policy::hierarchy::HierarchyConfig,
+    /// Entropy bonus of the learned high level's choices (`hierarchy.kind = learned`).
+    pub hierarchy_ent_coef: f32,
     /// Checkpoint the run was warm-started from (`train --init-from`); empty for none.
     pub init_from: String,
+    /// Curriculum stages before the run's own scenario config (empty: none).
+    pub curriculum: Vec<Stage>,
     /// Write a checkpoint every N updates (0 = only at the end).
     pub checkpoint_interval: u64,
     /// Stop after this many consecutive refused (non-finite) updates.
@@ -166,7 +187,9 @@ impl TrainConfig {
             tgrpo_alpha2: 1.0,
             threads: 1,
             hierarchy: boxpush_policy::hierarchy::HierarchyConfig::default(),
+            hierarchy_ent_coef: 0.01,
             init_from: String::new(),
+            curriculum: Vec::new(),
             checkpoint_interval: 20,
             max_bad_updates: 5,
             stats_window: 100,
@@ -266,13 +289,57 @@ impl TrainConfig {
         if !(0.0..=1.0).contains(&self.gamma) || !(0.0..=1.0).contains(&self.gae_lambda) {
             return bad("gamma and gae_lambda must be in [0, 1]".into());
         }
+        if self.hierarchy.kind == boxpush_policy::hierarchy::HierarchyKind::Learned
+            && self.algo.parts().grouped
+        {
+            return bad(format!(
+                "hierarchy = learned trains its high level with a critic; {} has none (use ippo, mappo, gppo or hetgppo)",
+                self.algo
+            ));
+        }
         if self.hidden.is_empty() || self.hidden.contains(&0) {
             return bad("hidden must list at least one positive width".into());
         }
         self.env
             .validate()
             .map_err(|e| LearnerError::config(e.to_string()))?;
+        let base = self.rollout_at(self.curriculum.len())?.scenario()?.1;
+        for (i, st) in self.curriculum.iter().enumerate() {
+            let spec = self.rollout_at(i)?.scenario()?.1;
+            if (spec.agents, spec.obs_dim, spec.state_dim)
+                != (base.agents, base.obs_dim, base.state_dim)
+            {
+                return bad(format!(
+                    "curriculum stage `{}` changes what the network sees (agents/obs/state {}/{}/{} instead of {}/{}/{}); stages may change physics, goals and episode length, not the number of robots or boxes (warm-start with --init-from for that)",
+                    st.name,
+                    spec.agents,
+                    spec.obs_dim,
+                    spec.state_dim,
+                    base.agents,
+                    base.obs_dim,
+                    base.state_dim
+                ));
+            }
+            if !(0.0..=1.0).contains(&st.advance_at) {
+                return bad(format!(
+                    "curriculum stage `{}`: advance_at must be in [0, 1]",
+                    st.name
+                ));
+            }
+        }
         Ok(())
+    }
+
+    /// The scenario config of curriculum stage `stage` (`curriculum.len()` or more: the run's
+    /// own).
+    pub fn env_at(&self, stage: usize) -> Result<ScenarioConfig> {
+        let mut env = self.env.clone();
+        if let Some(st) = self.curriculum.get(stage) {
+            env.apply_overrides(&st.set).map_err(|e| {
+                LearnerError::config(format!("curriculum stage `{}`: {e}", st.name))
+            })?;
+        }
+        Ok(env)
     }
 
     /// Steps per update across the rollout (env steps).
@@ -308,10 +375,26 @@ impl TrainConfig {
         }
     }
 
-    /// What rollout workers need of this config (sent to actors when they register).
+    /// What rollout workers need of this config (sent to actors when they register), for the
+    /// run's own scenario config.
     pub fn rollout(&self) -> boxpush_policy::RolloutConfig {
+        let mut r = self.rollout_base();
+        r.stage = self.curriculum.len() as u32;
+        r
+    }
+
+    /// [`TrainConfig::rollout`] at curriculum stage `stage`.
+    pub fn rollout_at(&self, stage: usize) -> Result<boxpush_policy::RolloutConfig> {
+        let mut r = self.rollout_base();
+        r.env = self.env_at(stage)?;
+        r.stage = stage.min(self.curriculum.len()) as u32;
+        Ok(r)
+    }
+
+    fn rollout_base(&self) -> boxpush_policy::RolloutConfig {
         boxpush_policy::RolloutConfig {
             scenario: self.scenario.clone(),
+            stage: 0,
             env: self.env.clone(),
             arch: self.arch(),
             num_envs: self.num_envs,

@@ -11,8 +11,8 @@ use boxpush_sim::{VecEnv, VecEnvConfig};
 
 use crate::checkpoint;
 use crate::error::{LearnerError, Result};
-use crate::model::{actor_only, import};
-use boxpush_policy::agent::{Agent, low_level_spec};
+use crate::model::import;
+use boxpush_policy::agent::{Agent, build_agent, low_level_spec};
 use boxpush_policy::hierarchy::Plan;
 
 /// Evaluation result (`--json`).
@@ -30,6 +30,10 @@ pub struct EvalReport {
     pub mean_return: f32,
     /// Mean fraction of boxes delivered.
     pub boxes_delivered_frac: f32,
+    /// Mean fraction of large boxes delivered.
+    pub large_delivered_frac: f32,
+    /// Mean fraction of small boxes delivered.
+    pub small_delivered_frac: f32,
     /// Mean episode length.
     pub mean_episode_steps: f32,
     /// Policy version of the checkpoint.
@@ -84,16 +88,15 @@ pub fn load_policy(
         .map_err(|e| LearnerError::config(e.to_string()))?;
     let spec = low_level_spec(scenario.spec(), &meta.config.hierarchy)?;
     checkpoint::check_compatible(&meta, &spec)?;
-    let (varmap, actor) = actor_only(&meta.config.arch(), &spec)?;
+    let (varmap, agent) = build_agent(&meta.config.arch(), scenario.spec(), &meta.config.hierarchy)?;
     import(
         &varmap,
-        "actor.",
+        "",
         &std::fs::read(&path).map_err(|source| LearnerError::Io {
             path: path.display().to_string(),
             source,
         })?,
     )?;
-    let agent = Agent::new(actor, scenario.spec(), &meta.config.hierarchy)?;
     Ok((
         scenario,
         LearnedPolicy {
@@ -149,16 +152,17 @@ pub fn evaluate(
         done.extend(env.drain_episodes());
     }
     done.truncate(episodes);
-    let (mean_return, success_rate, boxes_delivered_frac, mean_episode_steps, _) =
-        boxpush_sim::rollout::summarize(&done);
+    let sm = boxpush_sim::rollout::summarize(&done);
     Ok(EvalReport {
         checkpoint: path.display().to_string(),
         scenario: meta.config.scenario.clone(),
         episodes,
-        success_rate,
-        mean_return,
-        boxes_delivered_frac,
-        mean_episode_steps,
+        success_rate: sm.success_rate,
+        mean_return: sm.mean_return,
+        boxes_delivered_frac: sm.boxes_delivered_frac,
+        large_delivered_frac: sm.large_delivered_frac,
+        small_delivered_frac: sm.small_delivered_frac,
+        mean_episode_steps: sm.mean_episode_steps,
         policy_version: meta.version,
     })
 }

@@ -14,18 +14,22 @@
 //! - [`algo`]: the six algorithms as presets of the core's parts.
 //! - [`config`]: the training config (cleanrl names), TOML and `--set` resolution.
 //! - [`ppo`]: the one update loop.
+//! - [`high`]: the learned high level of the hierarchy (semi-MDP PPO on box choices).
 //! - [`checkpoint`]: safetensors checkpoints with optimiser state and counters.
 //! - [`records`]: run folders (config.json, metrics.jsonl, timings.jsonl).
 //! - [`train`]: the training driver over a trajectory sink and a weight source.
 //! - [`eval`]: evaluation of a checkpoint.
+//! - [`bench`]: the PPO update alone on synthetic data (`boxpush bench update`).
 //! - [`server`]: the learner process's gRPC server (Policy, Learner ingest, transport, lifecycle).
 
 pub mod advantage;
 pub mod algo;
+pub mod bench;
 pub mod checkpoint;
 pub mod config;
 pub mod error;
 pub mod eval;
+pub mod high;
 pub mod loss;
 pub mod model;
 pub mod optim;

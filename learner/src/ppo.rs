@@ -23,7 +23,7 @@ use crate::algo::{AdvantageKind, CriticKind};
 use crate::config::TrainConfig;
 use crate::error::{LearnerError, Result};
 use crate::loss::{clip_grad_norm, clipped_surrogate, explained_variance, value_loss};
-use crate::model::{Actor, Arch, Model, NetSpec, export, restore, snapshot};
+use crate::model::{Actor, Arch, Model, NetSpec, restore, snapshot};
 use crate::optim::{Adam, AdamConfig};
 use boxpush_policy::model::{OBS_NORM_INV_STD, OBS_NORM_MEAN};
 use boxpush_policy::obs_norm::{NormLayout, ObsStats};
@@ -66,6 +66,8 @@ pub struct UpdateStats {
     pub samples: usize,
     /// Set when the update was refused (non-finite loss or gradient); weights were kept.
     pub refused: Option<String>,
+    /// The learned high level's update, if it has one.
+    pub high: Option<crate::high::HighStats>,
 }
 
 /// Seed 003's update sub-phases, milliseconds.
@@ -112,6 +114,10 @@ pub struct Learner {
     pub env_steps: u64,
     /// Consecutive refused updates.
     pub bad_updates: u32,
+    /// Curriculum stage being trained (`cfg.curriculum.len()`: the run's own scenario).
+    pub stage: usize,
+    /// The learned high level (`hierarchy = learned`).
+    pub high: Option<crate::high::HighLearner>,
     /// Whether more than `max_bad_updates` refused updates in a row end the run (an error).
     /// Inline training stops a diverging run; the learner process never stops because of
     /// data a peer sent (it drops the culprits instead).
@@ -141,6 +147,10 @@ impl Learner {
             None
         };
         let obs_stats = norm_layout.as_ref().map(|l| ObsStats::new(l.slots));
+        let high = {
+            let (scenario, _) = cfg.rollout().scenario()?;
+            crate::high::HighLearner::new(&cfg, scenario.spec())?
+        };
         let mut l = Self {
             cfg,
             spec,
@@ -158,14 +168,29 @@ impl Learner {
             env_steps: 0,
             bad_updates: 0,
             stop_on_bad_updates: true,
+            stage: 0,
+            high,
         };
         l.refresh_reference()?;
         Ok(l)
     }
 
-    /// Safetensors bytes of the actor (what rollout workers load).
+    /// Safetensors bytes of what rollout workers load: the actor's tensors (observation
+    /// statistics included) and, with a learned hierarchy, the high level's policy.
     pub fn actor_weights(&self) -> Result<Vec<u8>> {
-        Ok(export(&self.model.varmap, "actor.")?)
+        let mut tensors: Vec<(String, Tensor)> =
+            crate::model::named_vars(&self.model.varmap, "actor.")
+                .into_iter()
+                .map(|(k, v)| (k, v.as_tensor().clone()))
+                .collect();
+        if let Some(h) = &self.high {
+            tensors.extend(
+                crate::model::named_vars(&h.varmap, "hl.actor.")
+                    .into_iter()
+                    .map(|(k, v)| (k, v.as_tensor().clone())),
+            );
+        }
+        Ok(safetensors::tensor::serialize(tensors, None)?)
     }
 
     /// Rebuilds the frozen reference policy from the current actor (KL term of GRPO/TGRPO).
@@ -203,7 +228,7 @@ impl Learner {
         let step_before = self.opt.step_count();
         let result = self.optimise(&data, &mut times, false);
         let stats = match result {
-            Ok(s) if s.refused.is_none() => {
+            Ok(mut s) if s.refused.is_none() => {
                 self.bad_updates = 0;
                 self.updates += 1;
                 self.version += 1;
@@ -211,6 +236,10 @@ impl Learner {
                 // The statistics move after the update, so the update itself saw observations
                 // normalised exactly as the behaviour policy did.
                 self.update_obs_stats(batch)?;
+                if let Some(h) = self.high.as_mut() {
+                    let seed = crate::nets::derive_seed(self.cfg.seed ^ 0x4819, self.updates);
+                    s.high = Some(h.update(batch, &self.cfg, seed)?);
+                }
                 if self.reference.is_some()
                     && self
                         .updates
@@ -499,31 +528,50 @@ impl Learner {
             }
             AdvantageKind::GroupRelative | AdvantageKind::TrajectoryStep => {
                 let g = t.group_size.max(1);
-                // Per env: its episode's rewards over its valid steps (contiguous from t = 0).
-                let episode = |env: usize| -> Vec<f32> {
+                let own = t.agent_rewards.len() == steps * e * n;
+                // Per (env, robot): the episode's rewards over its valid steps (contiguous from
+                // t = 0). Each robot is compared with the same robot in the other episodes of
+                // its group, on its own reward when the chunk carries one (see `Credit`).
+                let episode = |env: usize, robot: usize| -> Vec<f32> {
                     (0..steps)
                         .filter(|&s| t.valid[s * e + env])
-                        .map(|s| t.rewards[s * e + env])
+                        .map(|s| {
+                            if own {
+                                t.agent_rewards[(s * e + env) * n + robot]
+                            } else {
+                                t.rewards[s * e + env]
+                            }
+                        })
                         .collect()
                 };
                 let mut adv = vec![0.0; steps * e * n];
                 for group in 0..e / g {
-                    let eps: Vec<Vec<f32>> = (group * g..(group + 1) * g).map(episode).collect();
-                    let per_step: Vec<Vec<f32>> = if parts.advantage == AdvantageKind::GroupRelative
-                    {
-                        let returns: Vec<f32> = eps.iter().map(|r| r.iter().sum()).collect();
-                        let a = group_relative(&returns);
-                        eps.iter().zip(a).map(|(r, a)| vec![a; r.len()]).collect()
-                    } else {
-                        tgrpo(&eps, self.cfg.tgrpo_alpha1, self.cfg.tgrpo_alpha2)
-                    };
-                    for (k, env) in (group * g..(group + 1) * g).enumerate() {
-                        let mut j = 0;
-                        for s in 0..steps {
-                            if t.valid[s * e + env] {
-                                let a = per_step[k].get(j).copied().unwrap_or(0.0);
-                                adv[(s * e + env) * n..(s * e + env + 1) * n].fill(a);
-                                j += 1;
+                    for robot in 0..n {
+                        let eps: Vec<Vec<f32>> = (group * g..(group + 1) * g)
+                            .map(|env| episode(env, robot))
+                            .collect();
+                        let per_step: Vec<Vec<f32>> =
+                            if parts.advantage == AdvantageKind::GroupRelative {
+                                let returns: Vec<f32> =
+                                    eps.iter().map(|r| r.iter().sum()).collect();
+                                let a = group_relative(&returns);
+                                eps.iter().zip(a).map(|(r, a)| vec![a; r.len()]).collect()
+                            } else {
+                                tgrpo(
+                                    &eps,
+                                    self.cfg.tgrpo_alpha1,
+                                    self.cfg.tgrpo_alpha2,
+                                    self.cfg.gamma,
+                                )
+                            };
+                        for (k, env) in (group * g..(group + 1) * g).enumerate() {
+                            let mut j = 0;
+                            for s in 0..steps {
+                                if t.valid[s * e + env] {
+                                    adv[(s * e + env) * n + robot] =
+                                        per_step[k].get(j).copied().unwrap_or(0.0);
+                                    j += 1;
+                                }
                             }
                         }
                     }

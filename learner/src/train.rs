@@ -17,7 +17,7 @@ use boxpush_sim::{EpisodeStats, Scenario, Trajectory};
 
 use crate::checkpoint;
 use crate::config::TrainConfig;
-use crate::error::Result;
+use crate::error::{LearnerError, Result};
 use crate::model::NetSpec;
 use crate::ppo::Learner;
 use crate::records::RunDir;
@@ -66,16 +66,8 @@ impl EpisodeWindow {
         }
     }
 
-    /// (mean return, success rate, boxes delivered, mean length, components).
-    pub fn summary(
-        &self,
-    ) -> (
-        f32,
-        f32,
-        f32,
-        f32,
-        [f32; boxpush_sim::scenario::NUM_COMPONENTS],
-    ) {
+    /// Means over the window.
+    pub fn summary(&self) -> boxpush_sim::rollout::Summary {
         let v: Vec<EpisodeStats> = self.eps.iter().copied().collect();
         boxpush_sim::rollout::summarize(&v)
     }
@@ -121,8 +113,24 @@ pub fn metrics_row(
     stats: &crate::ppo::UpdateStats,
     sps: f64,
 ) -> serde_json::Value {
-    let (ret, success, boxes, len, comps) = window.summary();
+    let w = window.summary();
+    let (ret, success, boxes, len, comps) = (
+        w.mean_return,
+        w.success_rate,
+        w.boxes_delivered_frac,
+        w.mean_episode_steps,
+        w.components,
+    );
+    let high = stats.high.clone().unwrap_or_default();
     json!({
+        "high/decisions": high.decisions,
+        "high/entropy": high.entropy,
+        "high/policy_loss": high.policy_loss,
+        "high/value_loss": high.value_loss,
+        "high/approx_kl": high.approx_kl,
+        "high/clipfrac": high.clipfrac,
+        "high/option_len": high.option_len,
+        "high/none_frac": high.none_frac,
         "update": learner.updates,
         "global_step": learner.env_steps,
         "episodes": window.total,
@@ -131,8 +139,11 @@ pub fn metrics_row(
         "charts/episodic_return": ret,
         "charts/success_rate": success,
         "charts/boxes_delivered": boxes,
+        "charts/large_delivered": w.large_delivered_frac,
+        "charts/small_delivered": w.small_delivered_frac,
         "charts/episodic_length": len,
         "charts/learning_rate": stats.learning_rate,
+        "curriculum/stage": learner.stage,
         "reward/dist": comps[0],
         "reward/coop": comps[1],
         "reward/goal": comps[2],
@@ -238,7 +249,63 @@ pub fn make_learner(cfg: &TrainConfig, opts: &RunOptions) -> Result<(Learner, u6
         tracing::info!(path = %path.display(), updates = meta.updates, "resumed");
         return Ok((learner, meta.episodes));
     }
-    Ok((Learner::new(cfg.clone(), spec)?, 0))
+    let mut learner = Learner::new(cfg.clone(), spec)?;
+    if !cfg.init_from.is_empty() {
+        warm_start(&mut learner, std::path::Path::new(&cfg.init_from))?;
+    }
+    Ok((learner, 0))
+}
+
+/// Warm-starts `learner` from another run's checkpoint (`train --init-from`): every tensor
+/// with the same name and shape is copied (actor, critic, observation statistics); the rest
+/// keeps its fresh initialisation, and the optimiser and counters start afresh. With the
+/// entity encoder every network tensor matches across scenarios with different numbers of
+/// boxes and robots; a flat MLP's input layer does not.
+pub fn warm_start(learner: &mut Learner, path: &std::path::Path) -> Result<()> {
+    let path = checkpoint::resolve(path)?;
+    let (meta, tensors) = checkpoint::load(&path)?;
+    let (mut copied, mut skipped) = (0usize, Vec::new());
+    for (name, var) in crate::model::named_vars(&learner.model.varmap, "") {
+        if crate::model::is_buffer(&name) {
+            continue;
+        }
+        match tensors.get(&name) {
+            Some(t) if t.dims() == var.dims() => {
+                var.set(t)?;
+                copied += 1;
+            }
+            _ => skipped.push(name),
+        }
+    }
+    if copied == 0 {
+        return Err(LearnerError::config(format!(
+            "--init-from {}: no tensor matches this run's network (different algorithm, sizes or encoder?)",
+            path.display()
+        )));
+    }
+    if let (Some(st), Some(saved)) = (learner.obs_stats.as_mut(), meta.obs_stats.as_ref())
+        && st.mean.len() == saved.mean.len()
+    {
+        *st = saved.clone();
+    }
+    if let (Some(v), Some(saved)) = (learner.value_rms.as_mut(), meta.value_rms.as_ref()) {
+        *v = saved.clone();
+    }
+    if let (Some(r), Some(saved)) = (learner.ret_rms.as_mut(), meta.ret_rms.as_ref()) {
+        *r = saved.clone();
+    }
+    learner.write_obs_norm()?;
+    learner.refresh_reference()?;
+    tracing::info!(
+        from = %path.display(),
+        copied,
+        fresh = skipped.len(),
+        "warm start: copied matching tensors"
+    );
+    if !skipped.is_empty() {
+        tracing::debug!(?skipped, "warm start: tensors left at their initialisation");
+    }
+    Ok(())
 }
 
 /// The learner side of a run, shared by inline training and the learner process: checks
@@ -321,9 +388,11 @@ impl Trainer {
             for t in &ok {
                 self.window.extend(t.episodes.iter().copied());
             }
+            self.maybe_advance_stage();
         }
         let sps = self.sps();
-        let (ret, success, ..) = self.window.summary();
+        let w = self.window.summary();
+        let (ret, success) = (w.mean_return, w.success_rate);
         let l = &self.learner;
         self.progress
             .update(l.env_steps, sps, ret, success, l.updates);
@@ -351,6 +420,33 @@ impl Trainer {
         Ok(stats)
     }
 
+    /// Moves to the next curriculum stage once the current one's window (a full one, of this
+    /// stage's episodes only) reaches its `advance_at`.
+    fn maybe_advance_stage(&mut self) {
+        let cfg = &self.learner.cfg;
+        let Some(st) = cfg.curriculum.get(self.learner.stage) else {
+            return;
+        };
+        let w = self.window.summary();
+        if self.window.len() >= cfg.stats_window && w.boxes_delivered_frac >= st.advance_at {
+            let next = cfg
+                .curriculum
+                .get(self.learner.stage + 1)
+                .map_or("the run's own scenario config", |n| n.name.as_str());
+            tracing::info!(
+                stage = %st.name,
+                boxes = w.boxes_delivered_frac,
+                steps = self.learner.env_steps,
+                next,
+                "curriculum stage passed"
+            );
+            self.learner.stage += 1;
+            let total = self.window.total;
+            self.window = EpisodeWindow::new(cfg.stats_window);
+            self.window.total = total;
+        }
+    }
+
     /// Writes a final checkpoint (if there is a run folder).
     pub fn checkpoint(&mut self) -> Result<Option<PathBuf>> {
         if let Some(r) = self.records.as_ref() {
@@ -373,7 +469,9 @@ impl Trainer {
     pub fn finish_in_place(&mut self) -> Result<TrainSummary> {
         self.progress.finish();
         let checkpoint = self.checkpoint()?;
-        let (mean_return, success_rate, boxes_delivered_frac, ..) = self.window.summary();
+        let w = self.window.summary();
+        let (mean_return, success_rate, boxes_delivered_frac) =
+            (w.mean_return, w.success_rate, w.boxes_delivered_frac);
         Ok(TrainSummary {
             updates: self.learner.updates,
             env_steps: self.learner.env_steps,
@@ -392,12 +490,20 @@ impl Trainer {
 pub fn train_inline(cfg: TrainConfig, opts: &RunOptions) -> Result<TrainSummary> {
     let mut trainer = Trainer::new(&cfg, opts)?;
     let cfg = trainer.learner.cfg.clone();
-    let (scenario, _) = scenario_for(&cfg)?;
-    let mut worker = Worker::new(&cfg.rollout(), scenario, trainer.learner.updates, "inline")?;
+    let worker_at = |stage: usize, index: u64| -> Result<Worker> {
+        let rc = cfg.rollout_at(stage)?;
+        let (scenario, _) = rc.scenario()?;
+        Ok(Worker::new(&rc, scenario, index, "inline")?)
+    };
+    let mut worker = worker_at(trainer.learner.stage, trainer.learner.updates)?;
     let mut link = LocalLink::default();
     link.publish(trainer.learner.version, trainer.learner.actor_weights()?);
     let mut done_here = 0u64;
     while !trainer.done() && opts.max_updates.is_none_or(|m| done_here < m) {
+        if worker.stage as usize != trainer.learner.stage.min(cfg.curriculum.len()) {
+            worker = worker_at(trainer.learner.stage, trainer.learner.updates)?;
+            link.publish(trainer.learner.version, trainer.learner.actor_weights()?);
+        }
         let t0 = Instant::now();
         worker.sync(&mut link)?;
         worker.collect_into(&mut link)?;

@@ -1,7 +1,8 @@
 //! The whole policy as one thing: observations in, actions out.
 //!
 //! An [`Agent`] is the low-level actor plus, when the run has one, the box-assignment layer
-//! ([`crate::hierarchy`]). Rollout workers, `eval` and `Policy.Act` all act through it, so a
+//! ([`crate::hierarchy`]) and, for `hierarchy = learned`, the high-level policy that makes
+//! its decisions. Rollout workers, `eval` and `Policy.Act` all act through it, so a
 //! hierarchical policy behaves the same wherever it runs. The assignment of each env is a
 //! [`Plan`] the caller keeps between steps (rollouts keep one per env; `Policy.Act` clients may
 //! send the one they were given back).
@@ -10,50 +11,109 @@ use boxpush_sim::EnvSpec;
 use rand::Rng;
 
 use crate::error::{PolicyError, Result};
-use crate::hierarchy::{Hierarchy, HierarchyConfig, HierarchyKind, Plan, TARGET_DIM, TARGET_FLAGS};
-use crate::model::{Actor, NetSpec};
+use crate::hierarchy::{Hierarchy, HierarchyConfig, HierarchyKind, Plan};
+use crate::model::{Actor, HighLevelActor, NetSpec};
 
-/// The network spec the low-level actor is built for: the scenario's observation, plus the
-/// target block when a hierarchy is on.
+/// The network spec the low-level actor is built for: the scenario's observation, or the
+/// hierarchy's egocentric low-level observation when one is on.
 pub fn low_level_spec(env: &EnvSpec, hierarchy: &HierarchyConfig) -> Result<NetSpec> {
-    let base = NetSpec::from_env(env)?;
-    Ok(match hierarchy.kind {
-        HierarchyKind::None => base,
-        _ => base.with_tail(TARGET_DIM, TARGET_FLAGS.to_vec()),
-    })
+    let mut spec = NetSpec::from_env(env)?;
+    if let Some(h) = Hierarchy::new(hierarchy, env)? {
+        spec.obs_dim = h.ll_dim();
+        spec.structure = h.ll_structure(&env.obs_structure.own_flags);
+    }
+    Ok(spec)
+}
+
+/// A freshly initialised agent for `env` in its own `VarMap`: the low-level actor under
+/// `actor.*` and, for `hierarchy = learned`, the high level under `hl.actor.*` (what rollout
+/// workers and policy servers build before loading weights into it).
+pub fn build_agent(
+    arch: &crate::model::Arch,
+    env: &EnvSpec,
+    hierarchy: &HierarchyConfig,
+) -> Result<(candle_nn::VarMap, Agent)> {
+    let varmap = candle_nn::VarMap::new();
+    let vb = candle_nn::VarBuilder::from_varmap(
+        &varmap,
+        candle_core::DType::F32,
+        &candle_core::Device::Cpu,
+    );
+    let spec = low_level_spec(env, hierarchy)?;
+    let actor = Actor::new(vb.pp("actor"), arch, &spec)?;
+    let high = match (hierarchy.kind, Hierarchy::new(hierarchy, env)?) {
+        (HierarchyKind::Learned, Some(h)) => Some(HighLevelActor::new(
+            vb.pp(crate::model::HL_ACTOR),
+            arch,
+            &h,
+        )?),
+        _ => None,
+    };
+    let agent = Agent::new(actor, env, hierarchy, high)?;
+    Ok((varmap, agent))
 }
 
 /// Each env's robot targets (empty per env without a hierarchy).
 pub type Targets = Vec<Vec<Option<usize>>>;
 
+/// One decision of the learned high level, for one env: what its robots saw and chose.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Decision {
+    /// Env index.
+    pub env: usize,
+    /// High-level observations `[N, hl_dim]`.
+    pub obs: Vec<f32>,
+    /// Choices `[N]` (box index, or `boxes` for none), as f32.
+    pub actions: Vec<f32>,
+    /// Their log-probs `[N]`.
+    pub logp: Vec<f32>,
+}
+
 /// Everything one step of acting produced.
 #[derive(Clone, Debug, Default)]
 pub struct Step {
-    /// What the actor saw, `[B, N, obs_dim]` (the raw observation with the target block
-    /// appended when a hierarchy is on): trajectories record this.
+    /// What the actor saw, `[B, N, obs_dim]` (the low-level observation when a hierarchy is
+    /// on): trajectories record this.
     pub obs: Vec<f32>,
     /// Actions `[B, N, action_dim]`.
     pub actions: Vec<f32>,
     /// Their log-probs `[B, N]`.
     pub logp: Vec<f32>,
+    /// The learned high level's decisions this step (empty otherwise).
+    pub decisions: Vec<Decision>,
 }
 
 /// Low-level actor plus optional assignment layer.
 pub struct Agent {
     actor: Actor,
     hierarchy: Option<Hierarchy>,
+    high: Option<HighLevelActor>,
     raw_dim: usize,
     agents: usize,
 }
 
 impl Agent {
-    /// Wraps `actor` (built for [`low_level_spec`]) for the scenario `env`.
-    pub fn new(actor: Actor, env: &EnvSpec, hierarchy: &HierarchyConfig) -> Result<Self> {
+    /// Wraps `actor` (built for [`low_level_spec`]) for the scenario `env`; `high` is the
+    /// learned high level, required exactly when `hierarchy.kind` is `learned`.
+    pub fn new(
+        actor: Actor,
+        env: &EnvSpec,
+        hierarchy: &HierarchyConfig,
+        high: Option<HighLevelActor>,
+    ) -> Result<Self> {
         let h = Hierarchy::new(hierarchy, env)?;
-        if hierarchy.kind == HierarchyKind::Learned {
-            return Err(PolicyError::config(
-                "hierarchy = learned needs its high-level policy (see Agent::with_high_level)",
-            ));
+        match (hierarchy.kind, &high) {
+            (HierarchyKind::Learned, None) => {
+                return Err(PolicyError::config(
+                    "hierarchy = learned needs its high-level policy",
+                ));
+            }
+            (HierarchyKind::None | HierarchyKind::Scripted, Some(_)) => {
+                return Err(PolicyError::config(
+                    "a high-level policy was given but hierarchy is not learned",
+                ));
+            }
+            _ => {}
         }
         let want = low_level_spec(env, hierarchy)?.obs_dim;
         if actor.spec().obs_dim != want {
@@ -66,6 +126,7 @@ impl Agent {
         Ok(Self {
             actor,
             hierarchy: h,
+            high,
             raw_dim: env.obs_dim,
             agents: env.agents,
         })
@@ -86,9 +147,39 @@ impl Agent {
         self.raw_dim
     }
 
+    /// Length of the learned high level's observation per robot (0 without one).
+    pub fn hl_dim(&self) -> usize {
+        match (&self.high, &self.hierarchy) {
+            (Some(_), Some(h)) => h.hl_dim(),
+            _ => 0,
+        }
+    }
+
+    /// The learned high level's observation of one env under `plan` as it stands (what its
+    /// value is bootstrapped from at the end of a chunk).
+    pub fn hl_peek(&self, raw_env: &[f32], plan: &Plan) -> Vec<f32> {
+        match (&self.high, &self.hierarchy) {
+            (Some(_), Some(h)) => {
+                let view = h.view(raw_env);
+                let mut out = vec![0.0; h.hl_dim() * self.agents];
+                h.hl_obs(raw_env, &view, plan, &mut out);
+                out
+            }
+            _ => Vec::new(),
+        }
+    }
+
     /// Turns raw observations `[B, N, raw]` into the actor's input, advancing each env's plan
-    /// (`plans` has one per env). Returns the input and each env's robot targets.
-    pub fn prepare(&self, raw: &[f32], plans: &mut [Plan]) -> Result<(Vec<f32>, Targets)> {
+    /// (`plans` has one per env): the scripted layer decides itself; the learned one samples
+    /// (or, `deterministic`, takes its mode) for every env due a decision, in one batch.
+    /// Returns the input, each env's robot targets, and the learned decisions.
+    pub fn prepare(
+        &self,
+        raw: &[f32],
+        plans: &mut [Plan],
+        rng: &mut impl Rng,
+        deterministic: bool,
+    ) -> Result<(Vec<f32>, Targets, Vec<Decision>)> {
         let per_env = self.agents * self.raw_dim;
         if per_env == 0 || !raw.len().is_multiple_of(per_env) || raw.len() / per_env != plans.len()
         {
@@ -99,38 +190,94 @@ impl Agent {
             ));
         }
         let Some(h) = &self.hierarchy else {
-            return Ok((raw.to_vec(), vec![Vec::new(); plans.len()]));
+            return Ok((raw.to_vec(), vec![Vec::new(); plans.len()], Vec::new()));
         };
-        let ad = h.aug_dim() * self.agents;
-        let mut out = vec![0.0; plans.len() * ad];
-        let mut targets = Vec::with_capacity(plans.len());
-        for (e, plan) in plans.iter_mut().enumerate() {
-            let r = &raw[e * per_env..(e + 1) * per_env];
-            let view = h.view(r);
-            h.step_scripted(&view, plan);
-            h.augment(r, &view, plan, &mut out[e * ad..(e + 1) * ad]);
-            targets.push(plan.targets());
-        }
-        Ok((out, targets))
-    }
-
-    /// The actor's input for raw observations of one env under `plan` as it stands (no
-    /// decision is taken or recorded): what bootstrap values are computed from.
-    pub fn peek(&self, raw_env: &[f32], plan: &Plan) -> Vec<f32> {
-        match &self.hierarchy {
-            None => raw_env.to_vec(),
-            Some(h) => {
-                let view = h.view(raw_env);
-                let mut p = plan.clone();
-                if h.needs_decision(&view, &p) {
-                    let a = h.scripted_assign(&view, &p.assignment);
-                    h.commit(&view, &mut p, a);
+        let env_raw = |e: usize| &raw[e * per_env..(e + 1) * per_env];
+        let views: Vec<_> = (0..plans.len()).map(|e| h.view(env_raw(e))).collect();
+        let mut decisions = Vec::new();
+        match &self.high {
+            None => {
+                for (view, plan) in views.iter().zip(plans.iter_mut()) {
+                    h.step_scripted(view, plan);
                 }
-                let mut out = vec![0.0; h.aug_dim() * self.agents];
-                h.augment(raw_env, &view, &p, &mut out);
-                out
+            }
+            Some(high) => {
+                let hd = h.hl_dim() * self.agents;
+                let due: Vec<usize> = (0..plans.len())
+                    .filter(|&e| h.needs_decision(&views[e], &plans[e]))
+                    .collect();
+                for (e, plan) in plans.iter_mut().enumerate() {
+                    if !due.contains(&e) {
+                        plan.age += 1;
+                    } else if views[e].episode_start {
+                        // A new episode: nobody is on a box yet.
+                        *plan = Plan::default();
+                    }
+                }
+                if !due.is_empty() {
+                    let mut obs = vec![0.0; due.len() * hd];
+                    for (k, &e) in due.iter().enumerate() {
+                        h.hl_obs(env_raw(e), &views[e], &plans[e], &mut obs[k * hd..(k + 1) * hd]);
+                    }
+                    let (choices, logp) = high.act(&obs, rng, deterministic)?;
+                    let n = self.agents;
+                    for (k, &e) in due.iter().enumerate() {
+                        let a: Vec<i32> = choices[k * n..(k + 1) * n]
+                            .iter()
+                            .map(|&c| {
+                                let c = c as usize;
+                                if c < h.boxes() { c as i32 } else { -1 }
+                            })
+                            .collect();
+                        h.commit(&views[e], &mut plans[e], a);
+                        decisions.push(Decision {
+                            env: e,
+                            obs: obs[k * hd..(k + 1) * hd].to_vec(),
+                            actions: choices[k * n..(k + 1) * n].to_vec(),
+                            logp: logp[k * n..(k + 1) * n].to_vec(),
+                        });
+                    }
+                }
             }
         }
+        let ad = h.ll_dim() * self.agents;
+        let mut out = vec![0.0; plans.len() * ad];
+        let mut targets = Vec::with_capacity(plans.len());
+        for (e, plan) in plans.iter().enumerate() {
+            h.low_level(env_raw(e), &views[e], plan, &mut out[e * ad..(e + 1) * ad]);
+            targets.push(plan.targets());
+        }
+        Ok((out, targets, decisions))
+    }
+
+    /// The actor's input for raw observations of one env under `plan` as it stands (a due
+    /// decision is taken, the scripted way or the learned mode, but not recorded): what
+    /// bootstrap values are computed from.
+    pub fn peek(&self, raw_env: &[f32], plan: &Plan) -> Result<Vec<f32>> {
+        let Some(h) = &self.hierarchy else {
+            return Ok(raw_env.to_vec());
+        };
+        let view = h.view(raw_env);
+        let mut p = plan.clone();
+        if h.needs_decision(&view, &p) {
+            let a = match &self.high {
+                None => h.scripted_assign(&view, &p.assignment),
+                Some(high) => {
+                    let mut obs = vec![0.0; h.hl_dim() * self.agents];
+                    h.hl_obs(raw_env, &view, &p, &mut obs);
+                    // The mode: the RNG is not drawn from.
+                    let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
+                    let (c, _) = high.act(&obs, &mut rng, true)?;
+                    c.iter()
+                        .map(|&c| if (c as usize) < h.boxes() { c as i32 } else { -1 })
+                        .collect()
+                }
+            };
+            h.commit(&view, &mut p, a);
+        }
+        let mut out = vec![0.0; h.ll_dim() * self.agents];
+        h.low_level(raw_env, &view, &p, &mut out);
+        Ok(out)
     }
 
     /// Acts on raw observations: prepares the input, then samples (or takes the mode).
@@ -141,8 +288,16 @@ impl Agent {
         rng: &mut impl Rng,
         deterministic: bool,
     ) -> Result<(Step, Targets)> {
-        let (obs, targets) = self.prepare(raw, plans)?;
+        let (obs, targets, decisions) = self.prepare(raw, plans, rng, deterministic)?;
         let (actions, logp) = self.actor.act(&obs, rng, deterministic)?;
-        Ok((Step { obs, actions, logp }, targets))
+        Ok((
+            Step {
+                obs,
+                actions,
+                logp,
+                decisions,
+            },
+            targets,
+        ))
     }
 }

@@ -19,6 +19,9 @@ use crate::model::{Arch, NetSpec};
 pub struct RolloutConfig {
     /// Registered scenario name.
     pub scenario: String,
+    /// Curriculum stage this config belongs to (chunks carry it; the learner refuses chunks
+    /// of another stage).
+    pub stage: u32,
     /// The scenario's full config.
     pub env: ScenarioConfig,
     /// Policy architecture (what the weights fit).

@@ -346,11 +346,112 @@ impl Beta {
     }
 }
 
-/// A policy's action distribution, either family, with the same method set.
+/// Logit given to choices that are not allowed: `exp` of it underflows to exactly 0.
+pub const MASKED_LOGIT: f64 = -1e9;
+
+/// A categorical distribution over `C` choices per sample, `[M, C]` logits (for discrete
+/// decisions such as the learned hierarchy's choice of box). An action is the chosen index,
+/// stored as an `f32` in an `[M, 1]` tensor like a one-dimensional continuous action, so the
+/// PPO core and trajectories treat it the same way. Choices masked with [`MASKED_LOGIT`] get
+/// probability 0 (and contribute 0 to entropy and KL).
+#[derive(Debug, Clone)]
+pub struct Categorical {
+    logp: Tensor,
+}
+
+impl Categorical {
+    /// From raw logits `[M, C]`; `mask` `[M, C]` (1 = allowed), if given, removes choices.
+    pub fn new(logits: &Tensor, mask: Option<&Tensor>) -> Result<Self> {
+        check_rank2("categorical logits", logits)?;
+        let logits = match mask {
+            Some(m) => {
+                check_same_shape("categorical mask", logits, m)?;
+                let m = m.detach();
+                ((logits * &m)? + ((1.0 - &m)? * MASKED_LOGIT)?)?
+            }
+            None => logits.clone(),
+        };
+        Ok(Self {
+            logp: candle_nn::ops::log_softmax(&logits, D::Minus1)?,
+        })
+    }
+
+    /// Log-probabilities of every choice, `[M, C]`.
+    pub fn log_probs(&self) -> &Tensor {
+        &self.logp
+    }
+
+    fn one_hot(&self, a: &Tensor) -> Result<Tensor> {
+        let (m, c) = self.logp.dims2()?;
+        if a.dims() != [m, 1] {
+            return Err(PolicyError::shape(
+                "categorical action",
+                format!("[{m}, 1]"),
+                format!("{:?}", a.dims()),
+            ));
+        }
+        let idx = Tensor::arange(0u32, c as u32, a.device())?
+            .to_dtype(a.dtype())?
+            .unsqueeze(0)?;
+        Ok(a.detach().broadcast_eq(&idx)?.to_dtype(self.logp.dtype())?)
+    }
+
+    /// Log-probability of the chosen index `a` `[M, 1]` → `[M]`.
+    pub fn log_prob(&self, a: &Tensor) -> Result<Tensor> {
+        Ok((&self.logp * self.one_hot(a)?)?.sum(D::Minus1)?)
+    }
+
+    /// `−Σ_c p_c ln p_c` → `[M]`.
+    pub fn entropy(&self) -> Result<Tensor> {
+        let p = self.logp.exp()?;
+        // Masked choices have p = 0 exactly; 0·ln p must not become NaN, so ln p is clamped.
+        Ok((p * self.logp.clamp(-1e4, 0.0)?)?.sum(D::Minus1)?.neg()?)
+    }
+
+    /// The most likely choice → `[M, 1]`.
+    pub fn mode(&self) -> Result<Tensor> {
+        Ok(self
+            .logp
+            .argmax_keepdim(D::Minus1)?
+            .to_dtype(self.logp.dtype())?)
+    }
+
+    /// `KL(self ‖ other) = Σ_c p_c (ln p_c − ln q_c)` → `[M]`.
+    pub fn kl(&self, other: &Categorical) -> Result<Tensor> {
+        check_same_shape("categorical kl other", &self.logp, &other.logp)?;
+        let p = self.logp.exp()?;
+        let d = (self.logp.clamp(-1e4, 0.0)? - other.logp.clamp(-1e4, 0.0)?)?;
+        Ok((p * d)?.sum(D::Minus1)?)
+    }
+
+    /// Draws an index per row on the host from `rng` → `[M, 1]`, detached.
+    pub fn sample<R: Rng + ?Sized>(&self, rng: &mut R) -> Result<Tensor> {
+        let (m, c) = self.logp.dims2()?;
+        let p = to_host_f64(&self.logp.exp()?)?;
+        let mut out = Vec::with_capacity(m);
+        for row in p.chunks(c) {
+            let u: f64 = rng.random_range(0.0..1.0);
+            let mut acc = 0.0;
+            let mut pick = row.iter().rposition(|&x| x > 0.0).unwrap_or(0);
+            for (k, &x) in row.iter().enumerate() {
+                acc += x;
+                if u < acc {
+                    pick = k;
+                    break;
+                }
+            }
+            out.push(pick as f64);
+        }
+        Ok(Tensor::from_vec(out, (m, 1), self.logp.device())?.to_dtype(self.logp.dtype())?)
+    }
+}
+
+/// A policy's action distribution, any family, with the same method set.
 #[derive(Debug, Clone)]
 pub enum ActionDist {
     Normal(DiagNormal),
     Beta(Beta),
+    Categorical(Categorical),
 }
 
 impl ActionDist {
@@ -402,11 +503,20 @@ impl ActionDist {
         }
     }
 
-    /// Which family this is.
-    pub fn kind(&self) -> DistKind {
+    /// Which continuous family this is (`None` for a categorical).
+    pub fn kind(&self) -> Option<DistKind> {
         match self {
-            Self::Normal(_) => DistKind::Normal,
-            Self::Beta(_) => DistKind::Beta,
+            Self::Normal(_) => Some(DistKind::Normal),
+            Self::Beta(_) => Some(DistKind::Beta),
+            Self::Categorical(_) => None,
+        }
+    }
+
+    fn family(&self) -> &'static str {
+        match self {
+            Self::Normal(_) => "normal",
+            Self::Beta(_) => "beta",
+            Self::Categorical(_) => "categorical",
         }
     }
 
@@ -415,6 +525,7 @@ impl ActionDist {
         match self {
             Self::Normal(d) => d.log_prob(a),
             Self::Beta(d) => d.log_prob(a),
+            Self::Categorical(d) => d.log_prob(a),
         }
     }
 
@@ -423,6 +534,7 @@ impl ActionDist {
         match self {
             Self::Normal(d) => d.entropy(),
             Self::Beta(d) => d.entropy(),
+            Self::Categorical(d) => d.entropy(),
         }
     }
 
@@ -431,14 +543,16 @@ impl ActionDist {
         match self {
             Self::Normal(d) => d.mode(),
             Self::Beta(d) => d.mode(),
+            Self::Categorical(d) => d.mode(),
         }
     }
 
-    /// The distribution mean → `[M, A]`.
+    /// The distribution mean → `[M, A]` (a categorical's most likely choice).
     pub fn mean(&self) -> Result<Tensor> {
         match self {
             Self::Normal(d) => Ok(d.mean().clone()),
             Self::Beta(d) => d.mean(),
+            Self::Categorical(d) => d.mode(),
         }
     }
 
@@ -447,10 +561,11 @@ impl ActionDist {
         match (self, other) {
             (Self::Normal(p), Self::Normal(q)) => p.kl(q),
             (Self::Beta(p), Self::Beta(q)) => p.kl(q),
+            (Self::Categorical(p), Self::Categorical(q)) => p.kl(q),
             _ => Err(PolicyError::config(format!(
                 "KL between different families: {} vs {}",
-                self.kind(),
-                other.kind()
+                self.family(),
+                other.family()
             ))),
         }
     }
@@ -460,6 +575,7 @@ impl ActionDist {
         match self {
             Self::Normal(d) => d.sample(rng),
             Self::Beta(d) => d.sample(rng),
+            Self::Categorical(d) => d.sample(rng),
         }
     }
 }
@@ -659,6 +775,49 @@ mod tests {
 
     /// Central-difference check of autograd through `from_head` (softplus → α, β → lgamma /
     /// digamma), all in f64 so the comparison is tight.
+    /// logits [[0, ln 2, ln 3], [1, 1, 1]] with the last choice of row 1 masked:
+    /// p = [1/6, 2/6, 3/6], [1/2, 1/2, 0]; H = −Σ p ln p = 1.0114042647, ln 2 = 0.6931471806;
+    /// log p(a = [2, 0]) = [ln 0.5, ln 0.5]; KL(p ‖ uniform over 3) = ln 3 − H for row 0.
+    #[test]
+    fn categorical_hand_computed() {
+        let dev = Device::Cpu;
+        let logits = Var::new(
+            &[[0.0f32, 2f32.ln(), 3f32.ln()], [1.0, 1.0, 1.0]],
+            &dev,
+        )
+        .unwrap();
+        let mask = Tensor::new(&[[1.0f32, 1.0, 1.0], [1.0, 1.0, 0.0]], &dev).unwrap();
+        let d = Categorical::new(logits.as_tensor(), Some(&mask)).unwrap();
+        let h = d.entropy().unwrap().to_vec1::<f32>().unwrap();
+        assert!((h[0] - 1.011_404_3).abs() < 1e-5 && (h[1] - 0.693_147_2).abs() < 1e-5, "{h:?}");
+        let a = Tensor::new(&[[2.0f32], [0.0]], &dev).unwrap();
+        let lp = d.log_prob(&a).unwrap().to_vec1::<f32>().unwrap();
+        assert!((lp[0] - 0.5f32.ln()).abs() < 1e-5 && (lp[1] - 0.5f32.ln()).abs() < 1e-5);
+        let mode = d.mode().unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert!(mode[0] == 2.0 && (mode[1] == 0.0 || mode[1] == 1.0));
+        let uniform = Categorical::new(&Tensor::zeros((2, 3), DType::F32, &dev).unwrap(), None)
+            .unwrap();
+        let kl = d.kl(&uniform).unwrap().to_vec1::<f32>().unwrap();
+        assert!((kl[0] - (3f32.ln() - 1.011_404_3)).abs() < 1e-5, "{kl:?}");
+        // Sampling never picks a masked choice, and follows the probabilities.
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let mut counts = [[0usize; 3]; 2];
+        for _ in 0..3000 {
+            let s = d.sample(&mut rng).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            counts[0][s[0] as usize] += 1;
+            counts[1][s[1] as usize] += 1;
+        }
+        assert_eq!(counts[1][2], 0);
+        assert!((counts[0][2] as f32 / 3000.0 - 0.5).abs() < 0.04, "{counts:?}");
+        // Gradients of log p flow to the logits (d/dz_k log p_a = 1[k=a] − p_k).
+        let g = d.log_prob(&a).unwrap().sum_all().unwrap().backward().unwrap();
+        let g = g.get(logits.as_tensor()).unwrap().to_vec2::<f32>().unwrap();
+        let want0 = [-1.0 / 6.0, -2.0 / 6.0, 0.5];
+        for (x, y) in g[0].iter().zip(want0) {
+            assert!((x - y).abs() < 1e-5, "{g:?}");
+        }
+    }
+
     fn fd_check(f: impl Fn(&Tensor) -> Tensor, head0: &[[f64; 4]]) {
         let head = Var::from_tensor(&mat(head0, DType::F64)).unwrap();
         let grads = f(head.as_tensor()).backward().unwrap();

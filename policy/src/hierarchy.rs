@@ -3,12 +3,21 @@
 //! A [`Hierarchy`] sits between the environment's observations and the low-level pushing
 //! policy. From the *joint* observation of an env's robots (a team-level planner may see what
 //! any of its robots sees) it reconstructs where the visible boxes and their goals are, decides
-//! which robot works on which box, and appends a **target block** to every robot's
-//! observation: its box's features (position, velocity, goal, orientation, size, contact), its
-//! partner's relative position (large boxes need two robots) and a has-target flag. The
-//! low-level policy is conditioned on that block; the decision is also handed to the
-//! simulator (`VecEnv::set_targets`) so each robot's approach shaping and `target` credit refer
-//! to its own box.
+//! which robot works on which box, and gives every robot an **egocentric low-level
+//! observation** built around that decision:
+//!
+//! | block | floats | meaning |
+//! |---|---|---|
+//! | own | 11 | the robot's own block of the scenario observation |
+//! | target | 18 | its box: rel pos, velocity, goal rel. to box, goal rel. to robot, cos/sin 4θ, large, touching me, delivered (0), present; its partner's rel pos and presence (large boxes need two robots); has-target |
+//! | `obstacle[k]` × 3 | 8 | the nearest other boxes the robot sees: rel pos, velocity, cos/sin 4θ, large, present |
+//! | `mate[k]` × 3 | 6 | the nearest other robots it sees: rel pos, rel velocity, present, same box as me |
+//!
+//! Its size does not depend on how many boxes or robots the scenario has, so one low-level
+//! pushing skill runs (and warm-starts, `--init-from`) on any of them; what it does not need
+//! — boxes far away, who else is where in the arena — the planner has already used. The
+//! decision is also handed to the simulator (`VecEnv::set_targets`) so each robot's approach
+//! shaping and `target` credit refer to its own box.
 //!
 //! Decisions are made at the start of an episode, whenever a box is delivered, when a robot's
 //! box drops out of view, and every `decide_every` steps; in between the assignment is held
@@ -93,6 +102,10 @@ pub struct HierarchyConfig {
     /// another box, so that clear boxes go first and blocked ones wait until deliveries (which
     /// leave the world) clear the way.
     pub blocked_penalty: f32,
+    /// Scripted: metres of cost added to each robot put on a large box, so that small boxes
+    /// (one robot each, a skill learned much sooner) go first and pairs form once they are
+    /// done.
+    pub large_penalty: f32,
 }
 
 impl Default for HierarchyConfig {
@@ -103,15 +116,27 @@ impl Default for HierarchyConfig {
             keep_bonus: 0.5,
             goal_weight: 0.5,
             blocked_penalty: 2.0,
+            large_penalty: 0.0,
         }
     }
 }
 
-/// Floats in the target block appended to each robot's observation.
+/// Floats in the target block.
 pub const TARGET_DIM: usize = 18;
 /// The target block's 0/1 flags: large, touching me, delivered, visible (the box part mirrors
 /// a box token), partner present, has target.
 pub const TARGET_FLAGS: [usize; 6] = [10, 11, 12, 13, 16, 17];
+/// Floats per box in the learned high level's observation.
+pub const HL_PER_BOX: usize = 10;
+
+/// Nearest other boxes in the low-level observation.
+pub const OBSTACLES: usize = 3;
+/// Floats per obstacle token.
+pub const PER_OBSTACLE: usize = 8;
+/// Nearest other robots in the low-level observation.
+pub const MATES: usize = 3;
+/// Floats per mate token.
+pub const PER_MATE: usize = 6;
 
 /// The assignment of one env, carried between steps.
 #[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -171,6 +196,8 @@ pub struct Hierarchy {
     obs_dim: usize,
     box_offset: usize,
     box_width: usize,
+    robot_offset: Option<usize>,
+    own: usize,
     pos_offset: usize,
     time_offset: usize,
     half: [f32; 2],
@@ -216,6 +243,8 @@ impl Hierarchy {
             obs_dim: env.obs_dim,
             box_offset: block.offset,
             box_width: block.width,
+            robot_offset: env.obs_structure.block("robot").map(|b| b.offset),
+            own: env.obs_structure.own,
             pos_offset: find("self.pos")?,
             time_offset: find("self.time")?,
             half: env.arena_half,
@@ -233,9 +262,47 @@ impl Hierarchy {
         self.obs_dim
     }
 
-    /// Observation length after the target block is appended.
-    pub fn aug_dim(&self) -> usize {
-        self.obs_dim + TARGET_DIM
+    /// Length of the low-level observation.
+    pub fn ll_dim(&self) -> usize {
+        self.own + TARGET_DIM + OBSTACLES * PER_OBSTACLE + MATES * PER_MATE
+    }
+
+    /// The structure of the low-level observation (for normalisation and entity encoders).
+    pub fn ll_structure(&self, own_flags: &[usize]) -> boxpush_sim::scenario::ObsStructure {
+        use boxpush_sim::scenario::EntityBlock;
+        let own = self.own + TARGET_DIM;
+        let mut flags = own_flags.to_vec();
+        flags.extend(TARGET_FLAGS.iter().map(|f| self.own + f));
+        boxpush_sim::scenario::ObsStructure {
+            own,
+            own_flags: flags,
+            entities: vec![
+                EntityBlock {
+                    kind: "box".into(),
+                    offset: own,
+                    count: OBSTACLES,
+                    width: PER_OBSTACLE,
+                    mask: 7,
+                    flags: vec![6, 7],
+                    features: ["rel_x", "rel_y", "vel_x", "vel_y", "cos4", "sin4", "large", "visible"]
+                        .map(String::from)
+                        .to_vec(),
+                },
+                EntityBlock {
+                    kind: "robot".into(),
+                    offset: own + OBSTACLES * PER_OBSTACLE,
+                    count: MATES,
+                    width: PER_MATE,
+                    mask: 4,
+                    flags: vec![4, 5],
+                    features: ["rel_x", "rel_y", "rel_vel_x", "rel_vel_y", "visible", "same_box"]
+                        .map(String::from)
+                        .to_vec(),
+                },
+            ],
+            tail: 0,
+            tail_flags: vec![],
+        }
     }
 
     /// Robots per env.
@@ -331,6 +398,63 @@ impl Hierarchy {
         } else {
             plan.age += 1;
             false
+        }
+    }
+
+    /// Length of the learned high level's observation per robot: its own block, then per box
+    /// (in box order) [`HL_PER_BOX`] floats: choosable, rel pos (2), goal rel. to box (2),
+    /// large, path blocked, distance to goal, other robots on it now / N, mine now.
+    pub fn hl_dim(&self) -> usize {
+        self.own + self.boxes * HL_PER_BOX
+    }
+
+    /// Choices of the learned high level: every box, then "none" (index `boxes`).
+    pub fn hl_choices(&self) -> usize {
+        self.boxes + 1
+    }
+
+    /// Offset, within the high-level observation, of box `b`'s "choosable" flag (the action
+    /// mask of choice `b`).
+    pub fn hl_mask_offset(&self, b: usize) -> usize {
+        self.own + b * HL_PER_BOX
+    }
+
+    /// The learned high level's observation of every robot of one env, `[N, hl_dim]`, given the
+    /// current plan (which boxes robots are on before this decision).
+    pub fn hl_obs(&self, raw: &[f32], view: &TeamView, plan: &Plan, out: &mut [f32]) {
+        let (od, hd) = (self.obs_dim, self.hl_dim());
+        let targets = plan.targets();
+        let n = self.agents as f32;
+        for i in 0..self.agents {
+            let dst = &mut out[i * hd..(i + 1) * hd];
+            dst.fill(0.0);
+            dst[..self.own].copy_from_slice(&raw[i * od..i * od + self.own]);
+            let me = view.robots[i];
+            for b in 0..self.boxes {
+                let Some(v) = view.boxes[b] else { continue };
+                let others = targets
+                    .iter()
+                    .enumerate()
+                    .filter(|&(j, t)| j != i && *t == Some(b))
+                    .count() as f32;
+                let o = self.own + b * HL_PER_BOX;
+                dst[o..o + HL_PER_BOX].copy_from_slice(&[
+                    1.0,
+                    v.pos[0] - me[0],
+                    v.pos[1] - me[1],
+                    v.goal[0] - v.pos[0],
+                    v.goal[1] - v.pos[1],
+                    if v.large { 1.0 } else { 0.0 },
+                    if self.blocked(view, b) { 1.0 } else { 0.0 },
+                    dist(v.pos, v.goal),
+                    others / n,
+                    if targets.get(i).copied().flatten() == Some(b) {
+                        1.0
+                    } else {
+                        0.0
+                    },
+                ]);
+            }
         }
     }
 
@@ -478,50 +602,97 @@ impl Hierarchy {
         assign
     }
 
-    /// Writes every robot's observation with its target block appended: `raw` `[N, obs_dim]`
-    /// → `out` `[N, obs_dim + TARGET_DIM]`.
-    pub fn augment(&self, raw: &[f32], view: &TeamView, plan: &Plan, out: &mut [f32]) {
-        let (od, ad) = (self.obs_dim, self.aug_dim());
+    /// Writes every robot's low-level observation: `raw` `[N, obs_dim]` → `out`
+    /// `[N, ll_dim]` (see the module docs for the layout).
+    pub fn low_level(&self, raw: &[f32], view: &TeamView, plan: &Plan, out: &mut [f32]) {
+        let (od, ld) = (self.obs_dim, self.ll_dim());
         let targets = plan.targets();
         for i in 0..self.agents {
             let src = &raw[i * od..(i + 1) * od];
-            let dst = &mut out[i * ad..(i + 1) * ad];
-            dst[..od].copy_from_slice(src);
-            let tb = &mut dst[od..];
-            tb.fill(0.0);
-            let Some(b) = targets.get(i).copied().flatten() else {
-                continue;
-            };
-            let Some(v) = view.boxes.get(b).copied().flatten() else {
-                continue;
-            };
+            let dst = &mut out[i * ld..(i + 1) * ld];
+            dst.fill(0.0);
+            dst[..self.own].copy_from_slice(&src[..self.own]);
             let me = view.robots[i];
-            let own_token = self.token(src, b);
-            tb[..14].copy_from_slice(&[
-                v.pos[0] - me[0],
-                v.pos[1] - me[1],
-                v.vel[0],
-                v.vel[1],
-                v.goal[0] - v.pos[0],
-                v.goal[1] - v.pos[1],
-                v.goal[0] - me[0],
-                v.goal[1] - me[1],
-                v.orient[0],
-                v.orient[1],
-                if v.large { 1.0 } else { 0.0 },
-                own_token[11],
-                0.0,
-                1.0,
-            ]);
-            let partner = (0..self.agents)
-                .filter(|&j| j != i && targets.get(j).copied().flatten() == Some(b))
-                .min_by(|&a, &c| dist(view.robots[a], me).total_cmp(&dist(view.robots[c], me)));
-            if let Some(j) = partner {
-                tb[14] = view.robots[j][0] - me[0];
-                tb[15] = view.robots[j][1] - me[1];
-                tb[16] = 1.0;
+            let target = targets.get(i).copied().flatten();
+            let tb = &mut dst[self.own..self.own + TARGET_DIM];
+            if let Some(b) = target
+                && let Some(v) = view.boxes.get(b).copied().flatten()
+            {
+                let own_token = self.token(src, b);
+                tb[..14].copy_from_slice(&[
+                    v.pos[0] - me[0],
+                    v.pos[1] - me[1],
+                    v.vel[0],
+                    v.vel[1],
+                    v.goal[0] - v.pos[0],
+                    v.goal[1] - v.pos[1],
+                    v.goal[0] - me[0],
+                    v.goal[1] - me[1],
+                    v.orient[0],
+                    v.orient[1],
+                    if v.large { 1.0 } else { 0.0 },
+                    own_token[11],
+                    0.0,
+                    1.0,
+                ]);
+                let partner = (0..self.agents)
+                    .filter(|&j| j != i && targets.get(j).copied().flatten() == Some(b))
+                    .min_by(|&a, &c| {
+                        dist(view.robots[a], me).total_cmp(&dist(view.robots[c], me))
+                    });
+                if let Some(j) = partner {
+                    tb[14] = view.robots[j][0] - me[0];
+                    tb[15] = view.robots[j][1] - me[1];
+                    tb[16] = 1.0;
+                }
+                tb[17] = 1.0;
             }
-            tb[17] = 1.0;
+            // The nearest other boxes this robot sees (its own sensing: what it may bump).
+            let mut near: [(f32, usize); 64] = [(f32::INFINITY, 0); 64];
+            let mut k = 0;
+            for b in 0..self.boxes.min(64) {
+                let t = self.token(src, b);
+                if t[13] > 0.5 && Some(b) != target {
+                    near[k] = (t[0] * t[0] + t[1] * t[1], b);
+                    k += 1;
+                }
+            }
+            near[..k].sort_by(|a, b| a.0.total_cmp(&b.0));
+            let ob = self.own + TARGET_DIM;
+            for (slot, &(_, b)) in near[..k].iter().take(OBSTACLES).enumerate() {
+                let t = self.token(src, b);
+                let o = ob + slot * PER_OBSTACLE;
+                dst[o..o + PER_OBSTACLE]
+                    .copy_from_slice(&[t[0], t[1], t[2], t[3], t[8], t[9], t[10], 1.0]);
+            }
+            // The nearest other robots it sees, and whether they work on the same box.
+            let mo = ob + OBSTACLES * PER_OBSTACLE;
+            if let Some(ro) = self.robot_offset {
+                let mut mates: [(f32, usize); 32] = [(f32::INFINITY, 0); 32];
+                let mut m = 0;
+                for (slot, j) in (0..self.agents).filter(|&j| j != i).enumerate().take(32) {
+                    let t = &src[ro + slot * 5..ro + slot * 5 + 5];
+                    if t[4] > 0.5 {
+                        mates[m] = (t[0] * t[0] + t[1] * t[1], j);
+                        m += 1;
+                    }
+                }
+                mates[..m].sort_by(|a, b| a.0.total_cmp(&b.0));
+                for (s2, &(_, j)) in mates[..m].iter().take(MATES).enumerate() {
+                    let slot = if j < i { j } else { j - 1 };
+                    let t = &src[ro + slot * 5..ro + slot * 5 + 5];
+                    let same = target.is_some() && targets.get(j).copied().flatten() == target;
+                    let o = mo + s2 * PER_MATE;
+                    dst[o..o + PER_MATE].copy_from_slice(&[
+                        t[0],
+                        t[1],
+                        t[2],
+                        t[3],
+                        1.0,
+                        if same { 1.0 } else { 0.0 },
+                    ]);
+                }
+            }
         }
     }
 }
@@ -613,29 +784,58 @@ mod tests {
     }
 
     #[test]
-    fn augment_appends_the_target_block_and_plans_hold() {
+    fn the_low_level_view_holds_target_obstacles_and_mates() {
         let (h, env) = layer("warehouse");
         let v = h.view(&env.obs);
         let mut plan = Plan::default();
         assert!(h.step_scripted(&v, &mut plan));
-        let mut out = vec![9.0; 4 * h.aug_dim()];
-        h.augment(&env.obs, &v, &plan, &mut out);
-        let ad = h.aug_dim();
+        let ld = h.ll_dim();
+        assert_eq!(ld, 11 + TARGET_DIM + OBSTACLES * PER_OBSTACLE + MATES * PER_MATE);
+        let mut out = vec![9.0; 4 * ld];
+        h.low_level(&env.obs, &v, &plan, &mut out);
+        let od = h.obs_dim();
+        let w = env.world(0);
+        let targets = plan.targets();
         for i in 0..4 {
-            assert_eq!(
-                &out[i * ad..i * ad + h.obs_dim()],
-                &env.obs[i * h.obs_dim()..(i + 1) * h.obs_dim()]
-            );
-            let tb = &out[i * ad + h.obs_dim()..(i + 1) * ad];
-            let b = plan.assignment[i];
-            assert!(b >= 0);
-            let w = env.world(0);
+            let row = &out[i * ld..(i + 1) * ld];
+            assert_eq!(&row[..11], &env.obs[i * od..i * od + 11]);
+            let tb = &row[11..11 + TARGET_DIM];
+            let b = targets[i].unwrap();
             let rel = [
-                w.box_states[b as usize].pos[0] - w.robot_states[i].pos[0],
-                w.box_states[b as usize].pos[1] - w.robot_states[i].pos[1],
+                w.box_states[b].pos[0] - w.robot_states[i].pos[0],
+                w.box_states[b].pos[1] - w.robot_states[i].pos[1],
             ];
             assert!((tb[0] - rel[0]).abs() < 1e-4 && (tb[1] - rel[1]).abs() < 1e-4);
             assert_eq!(tb[17], 1.0);
+            // Obstacles: nearest first, never the target, all within sensing range.
+            let r = w.robots[i].params.sensing_radius;
+            let mut last = 0.0;
+            for k in 0..OBSTACLES {
+                let o = &row[11 + TARGET_DIM + k * PER_OBSTACLE..][..PER_OBSTACLE];
+                if o[7] == 0.0 {
+                    assert!(o.iter().all(|x| *x == 0.0));
+                    continue;
+                }
+                let d = (o[0] * o[0] + o[1] * o[1]).sqrt();
+                assert!(d >= last && d <= r + 1e-4, "{d} {last}");
+                last = d;
+                let same_as_target = (o[0] - rel[0]).abs() < 1e-5 && (o[1] - rel[1]).abs() < 1e-5;
+                assert!(!same_as_target);
+            }
+            // Mates: a partner on the same large box is flagged.
+            for k in 0..MATES {
+                let m = &row[11 + TARGET_DIM + OBSTACLES * PER_OBSTACLE + k * PER_MATE..][..PER_MATE];
+                if m[4] == 1.0 && m[5] == 1.0 {
+                    let j = (0..4)
+                        .find(|&j| {
+                            j != i
+                                && (w.robot_states[j].pos[0] - w.robot_states[i].pos[0] - m[0]).abs()
+                                    < 1e-4
+                        })
+                        .unwrap();
+                    assert_eq!(targets[j], targets[i]);
+                }
+            }
         }
         // Not the episode start any more and nothing changed: the plan is held and ages.
         let mut later = v.clone();

@@ -95,16 +95,6 @@ impl NetSpec {
             structure: spec.obs_structure.clone(),
         })
     }
-
-    /// This spec with `tail` own features appended to every observation (a hierarchy's
-    /// target block), `flags` of them 0/1 flags.
-    pub fn with_tail(&self, tail: usize, flags: Vec<usize>) -> Self {
-        let mut s = self.clone();
-        s.obs_dim += tail;
-        s.structure.tail = tail;
-        s.structure.tail_flags = flags;
-        s
-    }
 }
 
 /// How per-robot observations enter the network.
@@ -473,6 +463,114 @@ impl Actor {
     }
 
     /// The spec the actor was built for.
+    pub fn spec(&self) -> &NetSpec {
+        &self.spec
+    }
+}
+
+/// Variable prefix of the learned high level's policy (next to `actor.*`, travelling with it).
+pub const HL_ACTOR: &str = "hl.actor";
+
+/// The network spec of the learned high level: per robot, the high-level observation in, one
+/// categorical choice out (a box, or none).
+pub fn high_level_spec(h: &crate::hierarchy::Hierarchy) -> NetSpec {
+    let d = h.hl_dim();
+    NetSpec {
+        agents: h.agents(),
+        obs_dim: d,
+        state_dim: 0,
+        action_dim: 1,
+        low: vec![0.0],
+        high: vec![(h.hl_choices() - 1) as f32],
+        pos_offset: 0,
+        vel_offset: 2,
+        structure: ObsStructure {
+            own: d,
+            own_flags: vec![],
+            entities: vec![],
+            tail: 0,
+            tail_flags: vec![],
+        },
+    }
+}
+
+/// The architecture of the learned high level (and its critic): a shared MLP with the run's
+/// hidden widths; no graph, no entity encoder, no observation statistics (its features are
+/// already metres and flags).
+pub fn high_level_arch(base: &Arch) -> Arch {
+    Arch {
+        graph: false,
+        per_robot: false,
+        encoder: Encoder::Mlp,
+        obs_norm: false,
+        agent_id: false,
+        comm_radius: None,
+        ..base.clone()
+    }
+}
+
+/// The learned high level's policy: a categorical over each robot's choices, with boxes that
+/// are not choosable (unseen or delivered) masked out; "none" is always allowed.
+pub struct HighLevelActor {
+    trunk: Trunk,
+    spec: NetSpec,
+    mask_offsets: Vec<usize>,
+}
+
+impl HighLevelActor {
+    /// Builds (or fetches) the variables under `vb` (prefix [`HL_ACTOR`]).
+    pub fn new(vb: VarBuilder, base: &Arch, h: &crate::hierarchy::Hierarchy) -> Result<Self> {
+        let spec = high_level_spec(h);
+        let trunk = Trunk::new(vb, &high_level_arch(base), &spec, 0, h.hl_choices(), 0.01)?;
+        Ok(Self {
+            trunk,
+            spec,
+            mask_offsets: (0..h.boxes()).map(|b| h.hl_mask_offset(b)).collect(),
+        })
+    }
+
+    /// The choice distribution for flat observations `[B·N·hl_dim]` → `[B·N]` rows.
+    pub fn dist(&self, obs: &Tensor) -> Result<ActionDist> {
+        let n = self.spec.agents;
+        let x = obs.reshape(((), n, self.spec.obs_dim))?;
+        let (b, _, _) = x.dims3()?;
+        let pos = x.narrow(2, 0, 2)?;
+        let logits = self.trunk.forward(&x, None, &pos, &pos)?;
+        let rows = b * n;
+        let logits = logits.reshape((rows, self.mask_offsets.len() + 1))?;
+        let flat = x.reshape((rows, self.spec.obs_dim))?;
+        let mut cols: Vec<Tensor> = self
+            .mask_offsets
+            .iter()
+            .map(|&o| flat.narrow(1, o, 1))
+            .collect::<candle_core::Result<_>>()?;
+        cols.push(Tensor::ones((rows, 1), DTYPE, obs.device())?);
+        let mask = Tensor::cat(&cols, 1)?.ge(0.5)?.to_dtype(DTYPE)?;
+        Ok(ActionDist::Categorical(crate::dist::Categorical::new(
+            &logits,
+            Some(&mask),
+        )?))
+    }
+
+    /// Chooses for flat observations: choices `[B·N]` (the index, as f32) and log-probs.
+    pub fn act(
+        &self,
+        obs: &[f32],
+        rng: &mut impl Rng,
+        deterministic: bool,
+    ) -> Result<(Vec<f32>, Vec<f32>)> {
+        let t = Tensor::from_slice(obs, obs.len(), &Device::Cpu)?;
+        let d = self.dist(&t)?;
+        let a = if deterministic {
+            d.mode()?
+        } else {
+            d.sample(rng)?
+        };
+        let logp = d.log_prob(&a)?;
+        Ok((a.flatten_all()?.to_vec1()?, logp.to_vec1()?))
+    }
+
+    /// Its network spec.
     pub fn spec(&self) -> &NetSpec {
         &self.spec
     }

@@ -22,6 +22,8 @@ pub struct Collector {
     stop: Option<Arc<AtomicBool>>,
     /// One box-assignment plan per env (unused without a hierarchy).
     plans: Vec<Plan>,
+    /// Curriculum stage recorded in every chunk.
+    pub stage: u32,
 }
 
 impl Collector {
@@ -49,6 +51,7 @@ impl Collector {
             grouped: group_size > 1,
             stop: None,
             plans: vec![Plan::default(); num_envs],
+            stage: 0,
         })
     }
 
@@ -104,8 +107,13 @@ impl Collector {
             last_state: Vec::new(),
             group_size: self.env.config().group_size,
             policy_version: version,
+            stage: self.stage,
             actor_id: actor_id.to_string(),
             episodes: Vec::new(),
+            high: boxpush_sim::HighLevelSteps {
+                dim: agent.hl_dim(),
+                ..Default::default()
+            },
         };
         for i in 0..e {
             self.env.set_held(i, false);
@@ -126,6 +134,12 @@ impl Collector {
                     self.env.set_targets(i, tg);
                 }
             }
+            for d in st.decisions {
+                t.high.rows.push((step * e + d.env) as u32);
+                t.high.obs.extend_from_slice(&d.obs);
+                t.high.actions.extend_from_slice(&d.actions);
+                t.high.logp.extend_from_slice(&d.logp);
+            }
             let (obs, actions, logp) = (st.obs, st.actions, st.logp);
             t.obs.extend_from_slice(&obs);
             self.env.step(&actions)?;
@@ -142,7 +156,7 @@ impl Collector {
                     t.bootstrap.push(Bootstrap {
                         t: step as u32,
                         env: i as u32,
-                        obs: agent.peek(fin, &self.plans[i]),
+                        obs: agent.peek(fin, &self.plans[i])?,
                         state: self.env.final_state[i * sd..(i + 1) * sd].to_vec(),
                     });
                 }
@@ -166,14 +180,13 @@ impl Collector {
                 t.episodes.push(ep);
             }
         }
-        t.last_obs = (0..e)
-            .flat_map(|i| {
-                agent.peek(
-                    &self.env.obs[i * n * raw..(i + 1) * n * raw],
-                    &self.plans[i],
-                )
-            })
-            .collect();
+        let mut last = Vec::with_capacity(e * n * od);
+        for i in 0..e {
+            let r = &self.env.obs[i * n * raw..(i + 1) * n * raw];
+            last.extend(agent.peek(r, &self.plans[i])?);
+            t.high.last_obs.extend(agent.hl_peek(r, &self.plans[i]));
+        }
+        t.last_obs = last;
         t.last_state = self.env.state.clone();
         Ok(t)
     }

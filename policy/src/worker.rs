@@ -10,10 +10,10 @@ use candle_nn::VarMap;
 
 use boxpush_sim::{Scenario, Trajectory};
 
-use crate::agent::{Agent, low_level_spec};
+use crate::agent::{Agent, build_agent};
 use crate::config::RolloutConfig;
 use crate::error::Result;
-use crate::model::{actor_only, import};
+use crate::model::import;
 use crate::rollout::Collector;
 
 /// Where rollout workers send chunks.
@@ -35,6 +35,8 @@ pub struct Worker {
     agent: Agent,
     /// Version of the weights the local policy runs.
     pub version: u64,
+    /// Curriculum stage of the envs.
+    pub stage: u32,
     steps: usize,
     id: String,
 }
@@ -47,19 +49,20 @@ impl Worker {
         index: u64,
         id: &str,
     ) -> Result<Self> {
-        let spec = low_level_spec(scenario.spec(), &cfg.hierarchy)?;
-        let (varmap, actor) = actor_only(&cfg.arch, &spec)?;
-        let agent = Agent::new(actor, scenario.spec(), &cfg.hierarchy)?;
+        let (varmap, agent) = build_agent(&cfg.arch, scenario.spec(), &cfg.hierarchy)?;
         let seed = cfg
             .seed
             .wrapping_mul(1_000_003)
             .wrapping_add(index * 100_000);
-        let collector = Collector::new(scenario, cfg.num_envs, cfg.group_size, seed, cfg.threads)?;
+        let mut collector =
+            Collector::new(scenario, cfg.num_envs, cfg.group_size, seed, cfg.threads)?;
+        collector.stage = cfg.stage;
         Ok(Self {
             collector,
             varmap,
             agent,
             version: 0,
+            stage: cfg.stage,
             steps: cfg.steps,
             id: id.to_string(),
         })
@@ -86,7 +89,7 @@ impl Worker {
     /// Applies new weights if there are any. Bad weights are refused and the old ones kept.
     pub fn sync(&mut self, weights: &mut dyn WeightSource) -> Result<()> {
         if let Some((v, bytes)) = weights.latest()? {
-            import(&self.varmap, "actor.", &bytes)?;
+            import(&self.varmap, "", &bytes)?;
             self.version = v;
         }
         Ok(())

@@ -13,6 +13,7 @@ pub fn chunk_from_trajectory(t: &Trajectory, session: &str, chunk_id: u64) -> pb
         actor_id: t.actor_id.clone(),
         chunk_id,
         policy_version: t.policy_version,
+        stage: t.stage,
         steps: t.steps as u32,
         envs: t.envs as u32,
         agents: t.agents as u32,
@@ -41,6 +42,14 @@ pub fn chunk_from_trajectory(t: &Trajectory, session: &str, chunk_id: u64) -> pb
             .collect(),
         last_obs: t.last_obs.clone(),
         last_state: t.last_state.clone(),
+        high: (t.high.dim > 0 || !t.high.rows.is_empty()).then(|| pb::HighLevelSteps {
+            dim: t.high.dim as u32,
+            rows: t.high.rows.clone(),
+            obs: t.high.obs.clone(),
+            actions: t.high.actions.clone(),
+            logp: t.high.logp.clone(),
+            last_obs: t.high.last_obs.clone(),
+        }),
         episodes: t
             .episodes
             .iter()
@@ -52,6 +61,8 @@ pub fn chunk_from_trajectory(t: &Trajectory, session: &str, chunk_id: u64) -> pb
                 success: e.success,
                 delivered_frac: e.delivered_frac,
                 components: e.components.to_vec(),
+                large_frac: e.large_frac,
+                small_frac: e.small_frac,
             })
             .collect(),
     }
@@ -90,8 +101,20 @@ impl TryFrom<pb::TrajectoryChunk> for Trajectory {
                 .collect(),
             last_obs: c.last_obs,
             last_state: c.last_state,
+            high: c
+                .high
+                .map(|h| boxpush_sim::HighLevelSteps {
+                    dim: h.dim as usize,
+                    rows: h.rows,
+                    obs: h.obs,
+                    actions: h.actions,
+                    logp: h.logp,
+                    last_obs: h.last_obs,
+                })
+                .unwrap_or_default(),
             group_size: c.group_size as usize,
             policy_version: c.policy_version,
+            stage: c.stage,
             actor_id: c.actor_id,
             episodes: c
                 .episodes
@@ -108,6 +131,8 @@ impl TryFrom<pb::TrajectoryChunk> for Trajectory {
                         length: e.length,
                         success: e.success,
                         delivered_frac: e.delivered_frac,
+                        large_frac: e.large_frac,
+                        small_frac: e.small_frac,
                         components,
                     }
                 })
@@ -151,6 +176,7 @@ mod tests {
             last_state: vec![0.8],
             group_size: 1,
             policy_version: 3,
+            stage: 1,
             actor_id: "a".into(),
             episodes: vec![EpisodeStats {
                 env: 0,
@@ -158,6 +184,14 @@ mod tests {
                 length: 2,
                 ..EpisodeStats::default()
             }],
+            high: boxpush_sim::HighLevelSteps {
+                dim: 1,
+                rows: vec![0],
+                obs: vec![0.5],
+                actions: vec![1.0],
+                logp: vec![-0.7],
+                last_obs: vec![0.25],
+            },
         };
         let c = chunk_from_trajectory(&t, "s", 9);
         assert_eq!(c.chunk_id, 9);

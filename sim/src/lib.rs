@@ -26,5 +26,5 @@ pub mod world;
 pub use config::{Drive, ScenarioConfig};
 pub use error::{Result, SimError};
 pub use scenario::{EnvSpec, Info, REWARD_COMPONENTS, RewardBreakdown, Scenario};
-pub use trajectory::Trajectory;
+pub use trajectory::{HighLevelSteps, Trajectory};
 pub use vec_env::{EpisodeStats, VecEnv, VecEnvConfig};

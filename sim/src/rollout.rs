@@ -23,6 +23,10 @@ pub struct RolloutReport {
     pub success_rate: f32,
     /// Mean fraction of boxes delivered.
     pub boxes_delivered_frac: f32,
+    /// Mean fraction of large boxes delivered.
+    pub large_delivered_frac: f32,
+    /// Mean fraction of small boxes delivered.
+    pub small_delivered_frac: f32,
     /// Mean episode length.
     pub mean_episode_steps: f32,
     /// Mean return per reward component (see `REWARD_COMPONENTS`).
@@ -35,8 +39,27 @@ pub struct RolloutReport {
     pub env_steps_per_s: f64,
 }
 
+/// Means over a set of finished episodes.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct Summary {
+    /// Mean undiscounted team return.
+    pub mean_return: f32,
+    /// Fraction of episodes that delivered every box.
+    pub success_rate: f32,
+    /// Mean fraction of boxes delivered.
+    pub boxes_delivered_frac: f32,
+    /// Mean fraction of large boxes delivered.
+    pub large_delivered_frac: f32,
+    /// Mean fraction of small boxes delivered.
+    pub small_delivered_frac: f32,
+    /// Mean episode length.
+    pub mean_episode_steps: f32,
+    /// Mean return per reward component (see `REWARD_COMPONENTS`).
+    pub components: [f32; NUM_COMPONENTS],
+}
+
 /// Summarises finished episodes.
-pub fn summarize(eps: &[EpisodeStats]) -> (f32, f32, f32, f32, [f32; NUM_COMPONENTS]) {
+pub fn summarize(eps: &[EpisodeStats]) -> Summary {
     let k = eps.len().max(1) as f32;
     let mut comps = [0.0; NUM_COMPONENTS];
     for e in eps {
@@ -44,13 +67,16 @@ pub fn summarize(eps: &[EpisodeStats]) -> (f32, f32, f32, f32, [f32; NUM_COMPONE
             *c += v / k;
         }
     }
-    (
-        eps.iter().map(|e| e.ret).sum::<f32>() / k,
-        eps.iter().filter(|e| e.success).count() as f32 / k,
-        eps.iter().map(|e| e.delivered_frac).sum::<f32>() / k,
-        eps.iter().map(|e| e.length as f32).sum::<f32>() / k,
-        comps,
-    )
+    let mean = |f: fn(&EpisodeStats) -> f32| eps.iter().map(f).sum::<f32>() / k;
+    Summary {
+        mean_return: mean(|e| e.ret),
+        success_rate: eps.iter().filter(|e| e.success).count() as f32 / k,
+        boxes_delivered_frac: mean(|e| e.delivered_frac),
+        large_delivered_frac: mean(|e| e.large_frac),
+        small_delivered_frac: mean(|e| e.small_frac),
+        mean_episode_steps: mean(|e| e.length as f32),
+        components: comps,
+    }
 }
 
 /// Runs `policy` until `episodes` episodes have finished; the first `episodes` to finish are
@@ -76,14 +102,23 @@ pub fn rollout(
     }
     let secs = start.elapsed().as_secs_f64();
     done.truncate(episodes);
-    let (mean_return, success_rate, boxes_delivered_frac, mean_episode_steps, mean_components) =
-        summarize(&done);
+    let Summary {
+        mean_return,
+        success_rate,
+        boxes_delivered_frac,
+        large_delivered_frac,
+        small_delivered_frac,
+        mean_episode_steps,
+        components: mean_components,
+    } = summarize(&done);
     Ok(RolloutReport {
         scenario: name,
         episodes,
         mean_return,
         success_rate,
         boxes_delivered_frac,
+        large_delivered_frac,
+        small_delivered_frac,
         mean_episode_steps,
         mean_components,
         state_hash: format!("{:016x}", env.state_hash()),

@@ -139,6 +139,10 @@ pub struct Info {
     pub delivered: usize,
     /// Boxes in the scenario.
     pub boxes: usize,
+    /// Large boxes delivered so far.
+    pub delivered_large: usize,
+    /// Large boxes in the scenario.
+    pub large: usize,
     /// Large boxes touched by at least two robots right now.
     pub coop_contacts: usize,
     /// Sum over boxes of the box-to-goal distance.

@@ -65,10 +65,35 @@ pub struct Trajectory {
     pub group_size: usize,
     /// Version of the policy that produced the actions.
     pub policy_version: u64,
+    /// Curriculum stage of the scenario config the envs ran (0 without a curriculum).
+    #[serde(default)]
+    pub stage: u32,
     /// Producer.
     pub actor_id: String,
     /// Episodes that finished during this chunk (for the learner's success statistics).
     pub episodes: Vec<EpisodeStats>,
+    /// The learned high level's decisions (empty without one); see [`HighLevelSteps`].
+    #[serde(default)]
+    pub high: HighLevelSteps,
+}
+
+/// The learned high level's side of a chunk: a decision is taken for all robots of an env at
+/// once, at some of its steps; between decisions the assignment holds (a semi-MDP option).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct HighLevelSteps {
+    /// High-level observation length per robot (0: no learned high level).
+    pub dim: usize,
+    /// Row `t · E + e` of every decision, in increasing order.
+    pub rows: Vec<u32>,
+    /// `[D, N, dim]`: what the robots saw at each decision.
+    pub obs: Vec<f32>,
+    /// `[D, N]`: their choices (box index, or the number of boxes for none).
+    pub actions: Vec<f32>,
+    /// `[D, N]`: the choices' log-probs under the behaviour policy.
+    pub logp: Vec<f32>,
+    /// `[E, N, dim]`: the high-level observation after the last step (to bootstrap the
+    /// options still running when the chunk ends).
+    pub last_obs: Vec<f32>,
 }
 
 impl Trajectory {
@@ -122,6 +147,36 @@ impl Trajectory {
         for (name, v) in floats {
             if let Some(i) = v.iter().position(|x| !x.is_finite()) {
                 return Err(format!("{name}[{i}] is not finite ({})", v[i]));
+            }
+        }
+        let h = &self.high;
+        if h.dim > 0 || !h.rows.is_empty() {
+            let d = h.rows.len();
+            let hl = [
+                ("high.obs", h.obs.len(), d * n * h.dim),
+                ("high.actions", h.actions.len(), d * n),
+                ("high.logp", h.logp.len(), d * n),
+                ("high.last_obs", h.last_obs.len(), e * n * h.dim),
+            ];
+            for (name, got, want) in hl {
+                if got != want {
+                    return Err(format!("{name} has {got} values, expected {want}"));
+                }
+            }
+            if h.rows.windows(2).any(|w| w[0] >= w[1])
+                || h.rows.last().is_some_and(|r| *r as usize >= t * e)
+            {
+                return Err("high.rows must increase and lie within the chunk".into());
+            }
+            for (name, v) in [
+                ("high.obs", &h.obs),
+                ("high.actions", &h.actions),
+                ("high.logp", &h.logp),
+                ("high.last_obs", &h.last_obs),
+            ] {
+                if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+                    return Err(format!("{name}[{i}] is not finite"));
+                }
             }
         }
         for b in &self.bootstrap {

@@ -60,6 +60,12 @@ pub struct EpisodeStats {
     pub success: bool,
     /// Fraction of boxes delivered.
     pub delivered_frac: f32,
+    /// Fraction of the large boxes delivered (NaN-free: 0 when there are none).
+    #[serde(default)]
+    pub large_frac: f32,
+    /// Fraction of the small boxes delivered (0 when there are none).
+    #[serde(default)]
+    pub small_frac: f32,
     /// Return per reward component.
     pub components: [f32; NUM_COMPONENTS],
 }
@@ -452,6 +458,9 @@ fn step_one(
         length: s.world.t,
         success: term,
         delivered_frac: info.delivered as f32 / info.boxes.max(1) as f32,
+        large_frac: info.delivered_large as f32 / info.large.max(1) as f32,
+        small_frac: (info.delivered - info.delivered_large) as f32
+            / (info.boxes - info.large).max(1) as f32,
         components: s.comps,
     })
 }

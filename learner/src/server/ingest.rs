@@ -195,6 +195,10 @@ impl LearnerState {
         self.weights.borrow().complete
     }
 
+    fn stage(&self) -> u32 {
+        self.weights.borrow().stage
+    }
+
     fn sessions(&self) -> std::sync::MutexGuard<'_, Sessions> {
         self.sessions.lock().unwrap_or_else(|p| p.into_inner())
     }
@@ -257,6 +261,13 @@ impl LearnerState {
             s.last_seen = Instant::now();
         }
         let t = Trajectory::try_from(chunk)?;
+        let stage = self.stage();
+        if t.stage != stage {
+            return Err(format!(
+                "chunk of curriculum stage {} but the run is at stage {stage}: register again for the stage's config",
+                t.stage
+            ));
+        }
         let current = self.version();
         if t.policy_version > current {
             return Err(format!(
@@ -361,7 +372,10 @@ impl pb::learner_server::Learner for LearnerSvc {
             protocol_version: PROTOCOL_VERSION,
             session: token,
             config_json: serde_json::to_string(&st.cfg).map_err(internal)?,
-            actor_config_json: serde_json::to_string(&st.cfg.rollout()).map_err(internal)?,
+            actor_config_json: serde_json::to_string(
+                &st.cfg.rollout_at(st.stage() as usize).map_err(internal)?,
+            )
+            .map_err(internal)?,
             policy_version: version,
             min_policy_version: version.saturating_sub(st.limits.max_policy_lag),
             run_complete: st.complete(),
@@ -503,6 +517,7 @@ impl pb::learner_server::Learner for LearnerSvc {
                         version: w.version,
                         safetensors: w.bytes.clone(),
                         run_complete: w.complete,
+                        stage: w.stage,
                     };
                     if tx.send(Ok(msg)).await.is_err() || w.complete {
                         return;

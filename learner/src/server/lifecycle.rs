@@ -119,6 +119,7 @@ pub async fn run_learner(
         version: trainer.learner.version,
         bytes: trainer.learner.actor_weights()?,
         complete: trainer.done(),
+        stage: trainer.learner.stage as u32,
     });
     if let Some(dir) = &run.run_dir {
         std::fs::create_dir_all(dir).map_err(|source| LearnerError::Io {
@@ -253,6 +254,7 @@ fn core_loop(
             version,
             bytes,
             complete,
+            stage: trainer.learner.stage as u32,
         }));
         Ok(())
     };
@@ -278,7 +280,8 @@ fn core_loop(
         publish(&trainer, false)?;
         if last_info.elapsed() >= Duration::from_secs(10) {
             last_info = Instant::now();
-            let (ret, success, boxes, ..) = trainer.window.summary();
+            let w = trainer.window.summary();
+            let (ret, success, boxes) = (w.mean_return, w.success_rate, w.boxes_delivered_frac);
             tracing::info!(
                 update = trainer.learner.updates,
                 steps = trainer.learner.env_steps,
@@ -326,6 +329,7 @@ fn publish_final(weights: &watch::Sender<WeightsMsg>, complete: bool) {
                 version: w.version,
                 bytes: w.bytes.clone(),
                 complete: true,
+                stage: w.stage,
             })
         });
     }
@@ -396,6 +400,7 @@ pub async fn serve_checkpoint(
         version: meta.version,
         bytes,
         complete: false,
+        stage: meta.stage as u32,
     }));
     let policy = PolicySvc::new(PolicyState::new(
         &meta.config,

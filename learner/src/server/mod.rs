@@ -29,6 +29,8 @@ pub struct Published {
     pub bytes: Vec<u8>,
     /// The run has reached its budget; these are the final weights.
     pub complete: bool,
+    /// Curriculum stage the weights train.
+    pub stage: u32,
 }
 
 /// The current weights, shared by every stream and the policy service.

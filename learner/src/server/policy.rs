@@ -17,13 +17,13 @@ use rand_chacha::ChaCha8Rng;
 use tokio::sync::{mpsc, oneshot, watch};
 use tonic::{Request, Response, Status};
 
-use boxpush_policy::agent::{Agent, low_level_spec};
+use boxpush_policy::agent::{Agent, build_agent, low_level_spec};
 use boxpush_policy::hierarchy::{HierarchyKind, Plan};
 
 use super::{WeightsMsg, internal};
 use crate::config::TrainConfig;
 use crate::error::Result;
-use crate::model::{Arch, NetSpec, actor_only, import};
+use crate::model::{Arch, NetSpec, import};
 
 /// Requests one `Act` forward pass may combine.
 pub const DEFAULT_MAX_BATCH: usize = 256;
@@ -138,9 +138,9 @@ impl PolicyState {
         let w = self.weights.borrow().clone();
         let mut cache = self.cache.lock().unwrap_or_else(|p| p.into_inner());
         if cache.as_ref().is_none_or(|(v, ..)| *v != w.version) {
-            let (vm, actor) = actor_only(&self.arch, &self.spec).map_err(internal)?;
-            import(&vm, "actor.", &w.bytes).map_err(internal)?;
-            let agent = Agent::new(actor, &self.env, &self.cfg.hierarchy).map_err(internal)?;
+            let (vm, agent) =
+                build_agent(&self.arch, &self.env, &self.cfg.hierarchy).map_err(internal)?;
+            import(&vm, "", &w.bytes).map_err(internal)?;
             *cache = Some((w.version, vm, agent));
         }
         let Some((v, _, agent)) = cache.as_ref() else {

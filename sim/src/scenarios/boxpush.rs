@@ -533,6 +533,8 @@ impl Scenario for BoxPush {
         Info {
             delivered: w.boxes.iter().filter(|b| b.delivered).count(),
             boxes: w.boxes.len(),
+            delivered_large: w.boxes.iter().filter(|b| b.delivered && b.large).count(),
+            large: w.boxes.iter().filter(|b| b.large).count(),
             coop_contacts: (0..w.boxes.len())
                 .filter(|&b| w.boxes[b].large && w.contacts(b) >= 2)
                 .count(),

@@ -1,0 +1,305 @@
+//! The learned high level of the hierarchy (`hierarchy = learned`, seed 001's step 2): a
+//! categorical policy choosing each robot's box, trained by the PPO core's losses on the
+//! semi-MDP of its decisions.
+//!
+//! A decision is taken for all robots of an env at once (at an episode's start, after a
+//! delivery, when a box is lost from view, and every `decide_every` steps) and holds until
+//! the next one: each is an *option* whose reward is the discounted team reward it collected
+//! ([`semi_mdp_gae`]). The high level has its own local critic (on its observation), its own
+//! Adam, and value normalisation; its update uses the clipped surrogate, value loss, entropy
+//! bonus, gradient clipping and decoupled-PPO importance weights of the low level's update
+//! (`crate::loss`), on the decisions of the same batch.
+
+use candle_core::{D, DType, Device, Tensor, Var};
+use candle_nn::{VarBuilder, VarMap};
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+use boxpush_policy::hierarchy::Hierarchy;
+use boxpush_policy::model::{
+    HL_ACTOR, HighLevelActor, NetSpec, Trunk, high_level_arch, high_level_spec, named_vars,
+};
+use boxpush_sim::{EnvSpec, Trajectory};
+
+use crate::advantage::{RunningMeanStd, semi_mdp_gae};
+use crate::config::TrainConfig;
+use crate::error::{LearnerError, Result};
+use crate::loss::{clip_grad_norm, clipped_surrogate, value_loss};
+use crate::optim::{Adam, AdamConfig};
+
+/// Variable prefix of the high level's critic.
+pub const HL_CRITIC: &str = "hl.critic";
+
+/// Diagnostics of one high-level update.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct HighStats {
+    /// Decisions (robot choices) trained on.
+    pub decisions: usize,
+    /// Clipped surrogate loss.
+    pub policy_loss: f32,
+    /// Value loss.
+    pub value_loss: f32,
+    /// Mean entropy of the choices.
+    pub entropy: f32,
+    /// k3 KL estimate to the proximal policy.
+    pub approx_kl: f32,
+    /// Fraction of ratios outside the clip range.
+    pub clipfrac: f32,
+    /// Mean option length (steps).
+    pub option_len: f32,
+    /// Fraction of choices that were "none".
+    pub none_frac: f32,
+}
+
+/// The high level's networks, optimiser and statistics.
+pub struct HighLearner {
+    /// `hl.actor.*` and `hl.critic.*`.
+    pub varmap: VarMap,
+    /// The policy (what actors run).
+    pub actor: HighLevelActor,
+    critic: Trunk,
+    vars: Vec<(String, Var)>,
+    /// Optimiser.
+    pub opt: Adam,
+    /// Value normalisation.
+    pub value_rms: RunningMeanStd,
+    spec: NetSpec,
+    none: usize,
+}
+
+impl HighLearner {
+    /// The high level of `cfg`, or `None` unless `hierarchy.kind` is `learned`.
+    pub fn new(cfg: &TrainConfig, env: &EnvSpec) -> Result<Option<Self>> {
+        if cfg.hierarchy.kind != boxpush_policy::hierarchy::HierarchyKind::Learned {
+            return Ok(None);
+        }
+        let h = Hierarchy::new(&cfg.hierarchy, env)?
+            .ok_or_else(|| LearnerError::config("a learned hierarchy needs its layer"))?;
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+        let arch = cfg.arch();
+        let actor = HighLevelActor::new(vb.pp(HL_ACTOR), &arch, &h)?;
+        let spec = high_level_spec(&h);
+        let critic = Trunk::new(vb.pp(HL_CRITIC), &high_level_arch(&arch), &spec, 0, 1, 1.0)?;
+        let vars = named_vars(&varmap, "");
+        let opt = Adam::new(
+            vars.clone(),
+            AdamConfig {
+                lr: cfg.learning_rate,
+                ..AdamConfig::default()
+            },
+        )?;
+        Ok(Some(Self {
+            varmap,
+            actor,
+            critic,
+            vars,
+            opt,
+            value_rms: RunningMeanStd::new(1),
+            spec,
+            none: h.boxes(),
+        }))
+    }
+
+    fn values(&self, obs: &Tensor) -> Result<Tensor> {
+        let n = self.spec.agents;
+        let x = obs.reshape(((), n, self.spec.obs_dim))?;
+        let pos = x.narrow(2, 0, 2)?;
+        Ok(self.critic.forward(&x, None, &pos, &pos)?.squeeze(D::Minus1)?)
+    }
+
+    /// One PPO update on the decisions in `batch` (chunks already checked). Non-finite
+    /// values leave the weights as they were and report nothing.
+    pub fn update(&mut self, batch: &[Trajectory], cfg: &TrainConfig, seed: u64) -> Result<HighStats> {
+        let n = self.spec.agents;
+        let hd = self.spec.obs_dim;
+        let dev = Device::Cpu;
+        // Values of every decision and every chunk end, in one pass each.
+        let mut obs_all = Vec::new();
+        let mut act_all = Vec::new();
+        let mut logp_all = Vec::new();
+        let mut adv_all = Vec::new();
+        let mut ret_all = Vec::new();
+        let mut option_steps = 0usize;
+        for t in batch {
+            let h = &t.high;
+            if h.dim != hd || h.rows.is_empty() {
+                continue;
+            }
+            let d = h.rows.len();
+            let v = self.denorm(
+                self.values(&Tensor::from_slice(&h.obs, d * n * hd, &dev)?)?
+                    .flatten_all()?
+                    .to_vec1::<f32>()?,
+            )?;
+            let last = self.denorm(
+                self.values(&Tensor::from_slice(&h.last_obs, t.envs * n * hd, &dev)?)?
+                    .flatten_all()?
+                    .to_vec1::<f32>()?,
+            )?;
+            let e_n = t.envs;
+            let mut adv = vec![0f32; d * n];
+            let mut ret = vec![0f32; d * n];
+            for env in 0..e_n {
+                let ks: Vec<usize> = (0..d)
+                    .filter(|&k| h.rows[k] as usize % e_n == env)
+                    .collect();
+                if ks.is_empty() {
+                    continue;
+                }
+                let steps: Vec<usize> = ks.iter().map(|&k| h.rows[k] as usize / e_n).collect();
+                let rewards: Vec<f32> = (0..t.steps).map(|s| t.rewards[s * e_n + env]).collect();
+                let done: Vec<bool> = (0..t.steps)
+                    .map(|s| t.terminated[s * e_n + env] || t.truncated[s * e_n + env])
+                    .collect();
+                option_steps += t.steps - steps[0];
+                for robot in 0..n {
+                    let vals: Vec<f32> = ks.iter().map(|&k| v[k * n + robot]).collect();
+                    let (a, r) = semi_mdp_gae(
+                        &rewards,
+                        &done,
+                        &steps,
+                        &vals,
+                        last[env * n + robot],
+                        cfg.gamma,
+                        cfg.gae_lambda,
+                    )?;
+                    for (j, &k) in ks.iter().enumerate() {
+                        adv[k * n + robot] = a[j];
+                        ret[k * n + robot] = r[j];
+                    }
+                }
+            }
+            obs_all.extend_from_slice(&h.obs);
+            act_all.extend_from_slice(&h.actions);
+            logp_all.extend_from_slice(&h.logp);
+            adv_all.extend(adv);
+            ret_all.extend(ret);
+        }
+        let rows = act_all.len() / n.max(1);
+        let mut stats = HighStats {
+            decisions: act_all.len(),
+            ..HighStats::default()
+        };
+        if rows == 0 {
+            return Ok(stats);
+        }
+        stats.option_len = option_steps as f32 / rows as f32;
+        stats.none_frac = act_all.iter().filter(|a| **a as usize == self.none).count() as f32
+            / act_all.len() as f32;
+        if ret_all.iter().chain(&adv_all).any(|x| !x.is_finite()) {
+            tracing::warn!("high-level advantages are not finite; update skipped");
+            return Ok(stats);
+        }
+        let old_v = {
+            let mut v: Vec<f32> = ret_all.iter().zip(&adv_all).map(|(r, a)| r - a).collect();
+            self.value_rms.update(&ret_all)?;
+            self.value_rms.normalize(&mut v)?;
+            v
+        };
+        let mut targets = ret_all.clone();
+        self.value_rms.normalize(&mut targets)?;
+        let obs = Tensor::from_vec(obs_all, (rows, n * hd), &dev)?;
+        let actions = Tensor::from_vec(act_all, (rows, n), &dev)?;
+        let behaviour = Tensor::from_vec(logp_all, (rows, n), &dev)?;
+        let prox = {
+            let d = self.actor.dist(&obs.reshape(rows * n * hd)?)?;
+            d.log_prob(&actions.reshape((rows * n, 1))?)?
+                .detach()
+                .reshape((rows, n))?
+        };
+        let weight = (&prox - &behaviour)?
+            .exp()?
+            .clamp(0.0, f64::from(cfg.is_clip))?;
+        let adv = Tensor::from_vec(adv_all, (rows, n), &dev)?;
+        let targets = Tensor::from_vec(targets, (rows, n), &dev)?;
+        let old_v = Tensor::from_vec(old_v, (rows, n), &dev)?;
+        let weights_before = crate::model::snapshot(&self.vars)?;
+        let opt_before = self.opt.state()?;
+        let mb = rows.div_ceil(cfg.num_minibatches).max(1);
+        let mut order: Vec<u32> = (0..rows as u32).collect();
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let vars: Vec<Var> = self.vars.iter().map(|(_, v)| v.clone()).collect();
+        let mut count = 0f32;
+        for _ in 0..cfg.update_epochs {
+            order.shuffle(&mut rng);
+            for ids in order.chunks(mb) {
+                let m = ids.len();
+                let ix = Tensor::from_slice(ids, m, &dev)?;
+                let o = obs.index_select(&ix, 0)?.reshape(m * n * hd)?;
+                let a = actions.index_select(&ix, 0)?.reshape((m * n, 1))?;
+                let old = prox.index_select(&ix, 0)?.reshape(m * n)?;
+                let w = weight.index_select(&ix, 0)?.reshape(m * n)?;
+                let mut ad = adv.index_select(&ix, 0)?.reshape(m * n)?;
+                if m * n > 1 {
+                    let mean = ad.mean_all()?;
+                    let c = ad.broadcast_sub(&mean)?;
+                    let std = c.sqr()?.mean_all()?.sqrt()?;
+                    ad = c.broadcast_div(&(std + 1e-8)?)?;
+                }
+                let dist = self.actor.dist(&o)?;
+                let new_logp = dist.log_prob(&a)?;
+                let entropy = dist.entropy()?.mean_all()?;
+                let sur = clipped_surrogate(&new_logp, &old, &ad, cfg.clip_coef, Some(&w))?;
+                let nv = self.values(&o)?.reshape(m * n)?;
+                let vl = value_loss(
+                    &nv,
+                    &old_v.index_select(&ix, 0)?.reshape(m * n)?,
+                    &targets.index_select(&ix, 0)?.reshape(m * n)?,
+                    None,
+                    None,
+                )?;
+                let loss = ((&sur.loss - (&entropy * f64::from(cfg.hierarchy_ent_coef))?)?
+                    + (&vl * f64::from(cfg.vf_coef))?)?;
+                let scalars = Tensor::stack(&[&loss, &sur.loss, &vl, &entropy], 0)?
+                    .to_vec1::<f32>()?;
+                if scalars.iter().any(|x| !x.is_finite()) {
+                    crate::model::restore(&self.vars, &weights_before)?;
+                    self.opt.load_state(opt_before.iter().map(|(k, v)| (k, v)))?;
+                    tracing::warn!("high-level update went non-finite; weights kept");
+                    return Ok(HighStats::default());
+                }
+                let mut grads = loss.backward()?;
+                match clip_grad_norm(&vars, &mut grads, cfg.max_grad_norm) {
+                    Ok(_) => {}
+                    Err(LearnerError::NonFinite { .. }) => {
+                        crate::model::restore(&self.vars, &weights_before)?;
+                        self.opt.load_state(opt_before.iter().map(|(k, v)| (k, v)))?;
+                        tracing::warn!("high-level gradient went non-finite; weights kept");
+                        return Ok(HighStats::default());
+                    }
+                    Err(e) => return Err(e),
+                }
+                self.opt.step(&grads)?;
+                stats.policy_loss += scalars[1];
+                stats.value_loss += scalars[2];
+                stats.entropy += scalars[3];
+                stats.approx_kl += sur.approx_kl;
+                stats.clipfrac += sur.clipfrac;
+                count += 1.0;
+            }
+        }
+        for v in [
+            &mut stats.policy_loss,
+            &mut stats.value_loss,
+            &mut stats.entropy,
+            &mut stats.approx_kl,
+            &mut stats.clipfrac,
+        ] {
+            *v /= count.max(1.0);
+        }
+        Ok(stats)
+    }
+
+    fn denorm(&self, mut v: Vec<f32>) -> Result<Vec<f32>> {
+        self.value_rms.denormalize(&mut v)?;
+        Ok(v)
+    }
+
+    /// Trainable variables (for checkpoints).
+    pub fn named_vars(&self) -> Vec<(String, Var)> {
+        named_vars(&self.varmap, "")
+    }
+}
