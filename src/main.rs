@@ -8,6 +8,12 @@ mod train_cmd;
 
 use clap::{Parser, Subcommand};
 
+/// mimalloc instead of glibc's malloc: training allocates and frees tensors of the same few
+/// sizes thousands of times a second; glibc returned the large ones to the kernel and paid a
+/// page fault per page to get them back (≈10 % of an update in a profile), mimalloc keeps them.
+#[global_allocator]
+static ALLOC: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 /// Cooperative multi-robot box-pushing RL.
 #[derive(Parser)]
 #[command(name = "boxpush", version, about)]

@@ -165,7 +165,7 @@ impl EntityEncoder {
                 .ge(0.5)?
                 .to_dtype(x.dtype())?
                 .detach();
-            let e = super::activation::tanh(&k.token.forward(&tokens)?)?; // [G, M·K, d]
+            let e = k.token.forward_tanh(&tokens)?; // [G, M·K, d]
             let e = e.reshape((g, m, k.count * d))?;
             let spread = mask.broadcast_matmul(&k.spread)?; // [G, M, K·d]
             let summed = (e * spread)?.broadcast_matmul(&k.gather)?; // [G, M, d]

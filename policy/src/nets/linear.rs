@@ -66,20 +66,31 @@ impl GroupedLinear {
     /// `[G, M, in] → [G, M, out]` by one batched matmul. For `G = 1` a rank-2 `[M, in]`
     /// input is also accepted and gives `[M, out]`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.apply(x, false)
+    }
+
+    /// `tanh` of [`GroupedLinear::forward`], with the bias and the activation fused into one
+    /// op ([`super::bias`]).
+    pub fn forward_tanh(&self, x: &Tensor) -> Result<Tensor> {
+        self.apply(x, true)
+    }
+
+    fn apply(&self, x: &Tensor, tanh: bool) -> Result<Tensor> {
         let GroupedLinearConfig { groups, in_dim, .. } = self.cfg;
         match x.dims() {
-            &[g, m, i] if g == groups && i == in_dim => {
-                // The bias rides in the matmul as an extra input row fed by a column of ones:
-                // `[x | 1] · [W ; b]`. Adding it with `broadcast_add` instead makes its
-                // gradient a sum over the batch axis, which candle 0.11 computes with a
-                // per-element div/mod loop; that was a quarter of a whole PPO update.
-                let ones = Tensor::ones((g, m, 1), x.dtype(), x.device())?;
-                let xe = Tensor::cat(&[&x.contiguous()?, &ones], 2)?;
-                let we = Tensor::cat(&[&self.weight, &self.bias], 1)?;
-                Ok(xe.matmul(&we)?)
+            &[g, _, i] if g == groups && i == in_dim => {
+                // The bias is added by a custom op with a fast gradient: candle 0.11's own
+                // broadcast add sums the bias gradient over the batch axis with a per-element
+                // div/mod loop (a quarter of a whole PPO update).
+                let z = x.contiguous()?.matmul(&self.weight)?;
+                Ok(if tanh {
+                    super::bias::bias_tanh(&z, &self.bias)?
+                } else {
+                    super::bias::bias_add(&z, &self.bias)?
+                })
             }
             &[_, i] if groups == 1 && i == in_dim => {
-                Ok(self.forward(&x.unsqueeze(0)?)?.squeeze(0)?)
+                Ok(self.apply(&x.unsqueeze(0)?, tanh)?.squeeze(0)?)
             }
             other => Err(PolicyError::shape(
                 "grouped linear input",

@@ -86,14 +86,15 @@ impl Mlp {
         Ok(Self { layers })
     }
 
-    /// Forward pass, tanh between layers.
+    /// Forward pass, tanh between layers (fused with each hidden layer's bias).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let mut h = x.clone();
         for (i, l) in self.layers.iter().enumerate() {
-            h = l.forward(&h)?;
-            if i + 1 < self.layers.len() {
-                h = super::activation::tanh(&h)?;
-            }
+            h = if i + 1 < self.layers.len() {
+                l.forward_tanh(&h)?
+            } else {
+                l.forward(&h)?
+            };
         }
         Ok(h)
     }

@@ -17,6 +17,7 @@
 //! safetensors save/load.
 
 pub mod activation;
+pub mod bias;
 pub mod entity;
 pub mod gnn;
 pub mod linear;
