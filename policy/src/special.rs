@@ -13,8 +13,15 @@
 //! error at y = 6 is ~1e-10). Cost: about 30 elementwise ops per call.
 //!
 //! All functions work in the input's dtype (f32 in training, f64 in the gradient tests).
+//!
+//! On the CPU, [`lgamma`] and [`digamma`] run as single elementwise custom ops computing the
+//! same series in f64 per element, with backward passes `ψ` and trigamma `ψ₁` (also custom
+//! ops): the composed form's 30-odd tensor ops per call, each with its own backward, were
+//! a large part of a Beta policy's update. The composed form ([`lgamma_composed`],
+//! [`digamma_composed`]) stays for other devices and as the tests' reference.
 
-use candle_core::{Result, Tensor};
+use candle_core::backend::BackendStorage;
+use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 
 /// `ln(2π) / 2`.
 const HALF_LN_2PI: f64 = 0.918_938_533_204_672_8;
@@ -22,11 +29,118 @@ const HALF_LN_2PI: f64 = 0.918_938_533_204_672_8;
 /// How far the argument is shifted up by the recurrence before the asymptotic series is used.
 const SHIFT: usize = 6;
 
-/// `ln Γ(x)` elementwise, for `x > 0`.
+/// `ln Γ(x)` for one `x > 0` (the series of [`lgamma_composed`], in f64).
+pub fn lgamma_f64(x: f64) -> f64 {
+    let mut shift = 0.0;
+    for k in 0..SHIFT {
+        shift += (x + k as f64).ln();
+    }
+    let y = x + SHIFT as f64;
+    let r = 1.0 / y;
+    let r2 = r * r;
+    let inner = 1.0 / 12.0
+        - r2 * (1.0 / 360.0 - r2 * (1.0 / 1260.0 - r2 * (1.0 / 1680.0 - r2 / 1188.0)));
+    (y - 0.5) * y.ln() - y + HALF_LN_2PI + r * inner - shift
+}
+
+/// `ψ(x)` for one `x > 0`.
+pub fn digamma_f64(x: f64) -> f64 {
+    let mut acc = 0.0;
+    for k in 0..SHIFT {
+        acc += 1.0 / (x + k as f64);
+    }
+    let y = x + SHIFT as f64;
+    let r = 1.0 / y;
+    let r2 = r * r;
+    let inner = 1.0 / 12.0
+        - r2 * (1.0 / 120.0 - r2 * (1.0 / 252.0 - r2 * (1.0 / 240.0 - r2 / 132.0)));
+    y.ln() - 0.5 * r - r2 * inner - acc
+}
+
+/// Trigamma `ψ₁(x) = ψ'(x)` for one `x > 0`: `Σ_{k=0}^{5} 1/(x+k)² + ψ₁(y)` with
+/// `ψ₁(y) ≈ 1/y + 1/(2y²) + 1/(6y³) − 1/(30y⁵) + 1/(42y⁷) − 1/(30y⁹) + 5/(66y¹¹)`
+/// (Abramowitz & Stegun 6.4.12).
+pub fn trigamma_f64(x: f64) -> f64 {
+    let mut acc = 0.0;
+    for k in 0..SHIFT {
+        let z = x + k as f64;
+        acc += 1.0 / (z * z);
+    }
+    let y = x + SHIFT as f64;
+    let r = 1.0 / y;
+    let r2 = r * r;
+    let series = r
+        + 0.5 * r2
+        + r * r2 * (1.0 / 6.0 - r2 * (1.0 / 30.0 - r2 * (1.0 / 42.0 - r2 * (1.0 / 30.0 - r2 * 5.0 / 66.0))));
+    acc + series
+}
+
+/// Which special function an elementwise op computes.
+#[derive(Clone, Copy)]
+enum Special {
+    Lgamma,
+    Digamma,
+    Trigamma,
+}
+
+impl CustomOp1 for Special {
+    fn name(&self) -> &'static str {
+        match self {
+            Self::Lgamma => "lgamma",
+            Self::Digamma => "digamma",
+            Self::Trigamma => "trigamma",
+        }
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        use candle_core::cpu_backend::unary_map;
+        let f: fn(f64) -> f64 = match self {
+            Self::Lgamma => lgamma_f64,
+            Self::Digamma => digamma_f64,
+            Self::Trigamma => trigamma_f64,
+        };
+        let out = match s {
+            CpuStorage::F32(v) => CpuStorage::F32(unary_map(v, l, |x| f(f64::from(x)) as f32)),
+            CpuStorage::F64(v) => CpuStorage::F64(unary_map(v, l, f)),
+            other => candle_core::bail!("{}: unsupported dtype {:?}", self.name(), other.dtype()),
+        };
+        Ok((out, l.shape().clone()))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        match self {
+            Self::Lgamma => Ok(Some(grad.mul(&arg.apply_op1(Self::Digamma)?)?)),
+            Self::Digamma => Ok(Some(grad.mul(&arg.apply_op1_no_bwd(&Self::Trigamma)?)?)),
+            Self::Trigamma => Ok(None),
+        }
+    }
+}
+
+/// `ln Γ(x)` elementwise, for `x > 0` (one custom op on the CPU, [`lgamma_composed`]
+/// elsewhere); its gradient is [`digamma`].
+pub fn lgamma(x: &Tensor) -> Result<Tensor> {
+    if x.device().is_cpu() {
+        x.apply_op1(Special::Lgamma)
+    } else {
+        lgamma_composed(x)
+    }
+}
+
+/// `ψ(x)` elementwise, for `x > 0` (one custom op on the CPU, [`digamma_composed`]
+/// elsewhere); its gradient is trigamma.
+pub fn digamma(x: &Tensor) -> Result<Tensor> {
+    if x.device().is_cpu() {
+        x.apply_op1(Special::Digamma)
+    } else {
+        digamma_composed(x)
+    }
+}
+
+/// `ln Γ(x)` elementwise, for `x > 0`, composed from differentiable candle ops.
 ///
 /// `ln Γ(x) = ln Γ(x+6) − Σ_{k=0}^{5} ln(x+k)`, and with `y = x+6`
 /// `ln Γ(y) ≈ (y−½) ln y − y + ½ ln 2π + 1/(12y) − 1/(360y³) + 1/(1260y⁵) − 1/(1680y⁷) + 1/(1188y⁹)`.
-pub fn lgamma(x: &Tensor) -> Result<Tensor> {
+pub fn lgamma_composed(x: &Tensor) -> Result<Tensor> {
     let mut shift = x.log()?;
     for k in 1..SHIFT {
         shift = (shift + (x + k as f64)?.log()?)?;
@@ -42,11 +156,12 @@ pub fn lgamma(x: &Tensor) -> Result<Tensor> {
     ((stirling + HALF_LN_2PI)? + (&r * inner)?)? - shift
 }
 
-/// `ψ(x) = d/dx ln Γ(x)` elementwise, for `x > 0`. Its autograd derivative is trigamma.
+/// `ψ(x) = d/dx ln Γ(x)` elementwise, for `x > 0`, composed from differentiable candle ops.
+/// Its autograd derivative is trigamma.
 ///
 /// `ψ(x) = ψ(x+6) − Σ_{k=0}^{5} 1/(x+k)`, and with `y = x+6`
 /// `ψ(y) ≈ ln y − 1/(2y) − 1/(12y²) + 1/(120y⁴) − 1/(252y⁶) + 1/(240y⁸) − 1/(132y¹⁰)`.
-pub fn digamma(x: &Tensor) -> Result<Tensor> {
+pub fn digamma_composed(x: &Tensor) -> Result<Tensor> {
     let mut acc = x.recip()?;
     for k in 1..SHIFT {
         acc = (acc + (x + k as f64)?.recip()?)?;
@@ -178,6 +293,16 @@ mod tests {
             .backward()
             .unwrap();
         close(&as_f64(g.get(x.as_tensor()).unwrap()), &DIGAMMA, 1e-5, 1e-5);
+    }
+
+    #[test]
+    fn composed_forms_match_the_custom_ops() {
+        let dev = Device::Cpu;
+        let x64 = Tensor::new(&XS, &dev).unwrap();
+        close(&as_f64(&lgamma_composed(&x64).unwrap()), &LGAMMA, 1e-11, 1e-11);
+        close(&as_f64(&digamma_composed(&x64).unwrap()), &DIGAMMA, 1e-11, 1e-11);
+        let t: Vec<f64> = XS.iter().map(|&x| trigamma_f64(x)).collect();
+        close(&t, &TRIGAMMA, 1e-10, 1e-10);
     }
 
     #[test]
