@@ -18,6 +18,16 @@ static ALLOC: mimalloc::MiMalloc = mimalloc::MiMalloc;
 #[derive(Parser)]
 #[command(name = "boxpush", version, about)]
 struct Cli {
+    /// Log format on stderr: `text` for people, `json` (one object per line) for machines.
+    /// The level comes from RUST_LOG (default: info).
+    #[arg(
+        long,
+        global = true,
+        env = "BOXPUSH_LOG_FORMAT",
+        default_value = "text",
+        value_parser = ["text", "json"]
+    )]
+    log_format: String,
     #[command(subcommand)]
     cmd: Cmd,
 }
@@ -69,14 +79,18 @@ fn default_threads() {
 
 fn main() {
     default_threads();
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
     let cli = Cli::parse();
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let logs = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    if cli.log_format == "json" {
+        logs.json().with_current_span(false).init();
+    } else {
+        logs.with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+            .init();
+    }
     let result = match cli.cmd {
         Cmd::Sim(c) => sim_cmd::run_sim(c),
         Cmd::Bench(c) => sim_cmd::run_bench(c),

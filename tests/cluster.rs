@@ -1,5 +1,6 @@
 //! End-to-end tests of the distributed system: real learner and actor processes on 127.0.0.1,
-//! real gRPC, real faults (kill -9).
+//! real gRPC, real faults (kill -9). TLS is in `tls.rs`, hostile peers and the life of a run in
+//! `robustness.rs`.
 #![allow(clippy::unwrap_used)]
 
 mod common;
@@ -46,6 +47,8 @@ fn tiny_chunk(session: &str, id: u64, version: u64) -> pb::TrajectoryChunk {
         last_obs: vec![0.2; 25],
         last_state: vec![0.0; 18],
         episodes: vec![],
+        stage: 0,
+        high: None,
     }
 }
 
@@ -371,118 +374,4 @@ fn the_learner_killed_and_resumed_keeps_its_counter_and_actors_reconnect() {
         log.matches("registered with learner").count() >= 2,
         "actor did not reconnect:\n{log}"
     );
-}
-
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn tls_serves_encrypted_and_an_actor_trains_over_it() {
-    let dir = tmp("tls");
-    // A test CA and a server certificate for localhost signed by it (webpki refuses a CA
-    // certificate used as the server's own). openssl ships with Debian's base system.
-    let (ca, ca_key, cert, key, csr, ext) = (
-        dir.join("ca.pem"),
-        dir.join("ca.key"),
-        dir.join("cert.pem"),
-        dir.join("key.pem"),
-        dir.join("req.csr"),
-        dir.join("ext.cnf"),
-    );
-    std::fs::write(
-        &ext,
-        "subjectAltName=DNS:localhost,IP:127.0.0.1\nbasicConstraints=CA:FALSE\n",
-    )
-    .unwrap();
-    let p = |s: &std::path::Path| s.to_str().unwrap().to_string();
-    for args in [
-        vec![
-            "req",
-            "-x509",
-            "-newkey",
-            "rsa:2048",
-            "-nodes",
-            "-days",
-            "1",
-            "-subj",
-            "/CN=boxpush-test-ca",
-            "-keyout",
-            &p(&ca_key),
-            "-out",
-            &p(&ca),
-        ],
-        vec![
-            "req",
-            "-newkey",
-            "rsa:2048",
-            "-nodes",
-            "-subj",
-            "/CN=localhost",
-            "-keyout",
-            &p(&key),
-            "-out",
-            &p(&csr),
-        ],
-        vec![
-            "x509",
-            "-req",
-            "-in",
-            &p(&csr),
-            "-CA",
-            &p(&ca),
-            "-CAkey",
-            &p(&ca_key),
-            "-CAcreateserial",
-            "-days",
-            "1",
-            "-extfile",
-            &p(&ext),
-            "-out",
-            &p(&cert),
-        ],
-    ] {
-        let ok = std::process::Command::new("openssl")
-            .args(&args)
-            .stderr(std::process::Stdio::null())
-            .status()
-            .expect("openssl is needed to make test certificates");
-        assert!(ok.success(), "openssl {args:?}");
-    }
-    let port = free_port();
-    let _l = learner(
-        port,
-        &dir,
-        &[
-            "--tls-cert",
-            cert.to_str().unwrap(),
-            "--tls-key",
-            key.to_str().unwrap(),
-        ],
-    );
-    let url = format!("https://localhost:{port}");
-    let a = spawn(
-        &[
-            "actor",
-            "--learner",
-            &url,
-            "--id",
-            "a0",
-            "--tls-ca",
-            ca.to_str().unwrap(),
-        ],
-        &dir.join("a0.log"),
-    );
-    wait_until(60, "an update over TLS", || {
-        applied_version(&a.log_text()) >= 2
-    });
-    // Plain text to a TLS port does not get through.
-    let plain = tonic::transport::Endpoint::from_shared(format!("http://127.0.0.1:{port}"))
-        .unwrap()
-        .connect()
-        .await;
-    if let Ok(ch) = plain {
-        assert!(
-            LearnerClient::new(ch)
-                .register(register_req(1))
-                .await
-                .is_err()
-        );
-    }
 }

@@ -195,8 +195,11 @@ impl Progress {
     }
 
     /// Reports progress.
-    pub fn update(&mut self, steps: u64, sps: f64, ret: f32, success: f32, update: u64) {
-        let msg = format!("SPS {sps:.0} return {ret:.2} success {success:.2}");
+    pub fn update(&mut self, steps: u64, sps: f64, w: &boxpush_sim::rollout::Summary, update: u64) {
+        let msg = format!(
+            "SPS {sps:.0} boxes {:.2} success {:.2} return {:.1}",
+            w.boxes_delivered_frac, w.success_rate, w.mean_return
+        );
         if let Some(b) = &self.bar {
             b.set_position(steps);
             b.set_message(msg);
@@ -392,10 +395,8 @@ impl Trainer {
         }
         let sps = self.sps();
         let w = self.window.summary();
-        let (ret, success) = (w.mean_return, w.success_rate);
         let l = &self.learner;
-        self.progress
-            .update(l.env_steps, sps, ret, success, l.updates);
+        self.progress.update(l.env_steps, sps, &w, l.updates);
         if let Some(r) = self.records.as_mut() {
             r.metrics(&metrics_row(l, &self.window, &stats, sps))?;
             r.timings(&json!({

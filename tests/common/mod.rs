@@ -50,13 +50,24 @@ pub fn free_port() -> u16 {
 }
 
 pub fn spawn(args: &[&str], log: &Path) -> Proc {
+    spawn_with_stdout(args, log, None)
+}
+
+/// Like [`spawn`], with stdout (a command's JSON summary) written to `out`.
+pub fn spawn_with_stdout(args: &[&str], log: &Path, out: Option<&Path>) -> Proc {
     let f = std::fs::File::create(log).unwrap();
+    let stdout = match out {
+        Some(p) => Stdio::from(std::fs::File::create(p).unwrap()),
+        None => Stdio::null(),
+    };
     let child = Command::new(env!("CARGO_BIN_EXE_boxpush"))
         .args(args)
         .env("NO_COLOR", "1")
         .env("RUST_LOG", "info,boxpush_actor=debug")
         .env("RAYON_NUM_THREADS", "1")
-        .stdout(Stdio::null())
+        .env_remove("BOXPUSH_TOKEN")
+        .env_remove("BOXPUSH_LOG_FORMAT")
+        .stdout(stdout)
         .stderr(f)
         .spawn()
         .unwrap();
@@ -64,6 +75,46 @@ pub fn spawn(args: &[&str], log: &Path) -> Proc {
         child,
         log: log.to_path_buf(),
     }
+}
+
+/// Waits up to `secs` for the process to exit; its exit status.
+pub fn wait_exit(p: &mut Proc, secs: u64) -> Option<std::process::ExitStatus> {
+    let start = Instant::now();
+    while start.elapsed() < Duration::from_secs(secs) {
+        if let Some(st) = p.child.try_wait().unwrap() {
+            return Some(st);
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    None
+}
+
+/// Resident set size of a process, in kB (Linux).
+pub fn rss_kb(pid: u32) -> u64 {
+    std::fs::read_to_string(format!("/proc/{pid}/status"))
+        .unwrap_or_default()
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        .unwrap_or(0)
+}
+
+/// A tool the end-to-end tests drive (grpcurl, Python with grpcio and prometheus_client):
+/// `.ci/test` installs them under `target/test-tools` (or `$BOXPUSH_TEST_TOOLS`).
+pub fn tool(name: &str) -> PathBuf {
+    let root = std::env::var_os("BOXPUSH_TEST_TOOLS")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| {
+            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("target/test-tools")
+        });
+    let p = root.join("venv/bin").join(name);
+    assert!(
+        p.exists(),
+        "{} is missing: run the tests with `bash .ci/test`, which installs grpcurl, grpcio and prometheus_client into {}",
+        p.display(),
+        root.display()
+    );
+    p
 }
 
 /// Small, fast training settings: updates every 128 env steps.
