@@ -84,7 +84,11 @@ pub fn make(a: &CertsArgs) -> Result<Vec<PathBuf>> {
         bail!("--days must be at least 1");
     }
     for c in &a.clients {
-        if c.is_empty() || !c.chars().all(|ch| ch.is_ascii_alphanumeric() || "-_.".contains(ch)) {
+        if c.is_empty()
+            || !c
+                .chars()
+                .all(|ch| ch.is_ascii_alphanumeric() || "-_.".contains(ch))
+        {
             bail!("--client `{c}`: use letters, digits, '-', '_' or '.' (it names the files)");
         }
         if ["ca", "server"].contains(&c.as_str()) {
@@ -150,7 +154,9 @@ pub fn make(a: &CertsArgs) -> Result<Vec<PathBuf>> {
     put("server-key.pem", server_key.serialize_pem(), true)?;
     for c in &a.clients {
         let mut client = CertificateParams::new(Vec::<String>::new())?;
-        client.distinguished_name.push(DnType::CommonName, c.clone());
+        client
+            .distinguished_name
+            .push(DnType::CommonName, c.clone());
         client.extended_key_usages = vec![ExtendedKeyUsagePurpose::ClientAuth];
         client.key_usages = vec![KeyUsagePurpose::DigitalSignature];
         validity(&mut client, a.days);

@@ -134,6 +134,9 @@ pub struct LearnerArgs {
     /// After the budget is spent, keep serving Policy and health (until a signal).
     #[arg(long)]
     pub serve_after_done: bool,
+    /// Serve Prometheus metrics on http://ADDR/metrics.
+    #[arg(long)]
+    pub metrics_listen: Option<SocketAddr>,
     /// No progress output.
     #[arg(long)]
     pub quiet: bool,
@@ -191,8 +194,11 @@ pub fn learner(a: LearnerArgs) -> Result<()> {
     };
     let rt = runtime()?;
     let summary = rt.block_on(async move {
+        if let Some(addr) = a.metrics_listen {
+            crate::metrics_http::serve(addr, crate::metrics_http::Role::Learner).await?;
+        }
         let shutdown = signal_token();
-        run_learner(cfg, run, net, opts, shutdown).await
+        Ok::<_, anyhow::Error>(run_learner(cfg, run, net, opts, shutdown).await?)
     });
     rt.shutdown_timeout(Duration::from_secs(2));
     let summary = summary?;
@@ -216,6 +222,9 @@ pub struct ActorArgs {
     /// actors in containers, which are all pid 1, still differ).
     #[arg(long)]
     pub id: Option<String>,
+    /// Serve Prometheus metrics on http://ADDR/metrics.
+    #[arg(long)]
+    pub metrics_listen: Option<SocketAddr>,
     #[command(flatten)]
     pub sec: ClientSecurity,
 }
@@ -240,7 +249,13 @@ pub fn actor(a: ActorArgs) -> Result<()> {
         threads: a.threads,
         max_in_flight: 1,
     };
-    runtime()?.block_on(async move { run_actor(opts, signal_token()).await })?;
+    runtime()?.block_on(async move {
+        if let Some(addr) = a.metrics_listen {
+            crate::metrics_http::serve(addr, crate::metrics_http::Role::Actor).await?;
+        }
+        run_actor(opts, signal_token()).await?;
+        Ok::<(), anyhow::Error>(())
+    })?;
     Ok(())
 }
 
@@ -402,20 +417,31 @@ pub fn train_cluster(
     cfg: &ConfigArgs,
     actors: usize,
     listen: Option<SocketAddr>,
+    metrics_listen: Option<SocketAddr>,
     run_dir: Option<PathBuf>,
     resume: bool,
     quiet: bool,
 ) -> Result<()> {
+    // Free loopback ports for whatever was not given.
+    let free =
+        || -> Result<SocketAddr> { Ok(std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?) };
     let listen = match listen {
         Some(l) => l,
-        None => {
-            // Pick a free loopback port for the learner.
-            let l = std::net::TcpListener::bind("127.0.0.1:0")?;
-            l.local_addr()?
-        }
+        None => free()?,
     };
+    let metrics = match metrics_listen {
+        Some(m) => m,
+        None => free()?,
+    };
+    let actor_metrics: Vec<SocketAddr> = (0..actors).map(|_| free()).collect::<Result<_>>()?;
     let exe = std::env::current_exe()?;
-    let mut largs: Vec<String> = vec!["learner".into(), "--listen".into(), listen.to_string()];
+    let mut largs: Vec<String> = vec![
+        "learner".into(),
+        "--listen".into(),
+        listen.to_string(),
+        "--metrics-listen".into(),
+        metrics.to_string(),
+    ];
     if let Some(s) = &cfg.scenario {
         largs.extend(["--scenario".into(), s.clone()]);
     }
@@ -458,6 +484,7 @@ pub fn train_cluster(
         let spawn_actor = |i: usize| -> Result<Child> {
             Command::new(&exe)
                 .args(["actor", "--learner", &url, "--id", &format!("actor-{i}")])
+                .args(["--metrics-listen", &actor_metrics[i].to_string()])
                 .env("RAYON_NUM_THREADS", "1")
                 .kill_on_drop(true)
                 .spawn()
@@ -465,6 +492,14 @@ pub fn train_cluster(
         };
         let mut children: Vec<Child> = (0..actors).map(spawn_actor).collect::<Result<_>>()?;
         eprintln!("learner on {listen} with {actors} actors (Ctrl-C stops all)");
+        let actor_urls: Vec<String> = actor_metrics
+            .iter()
+            .map(|a| format!("http://{a}/metrics"))
+            .collect();
+        eprintln!(
+            "metrics: learner http://{metrics}/metrics; actors {}",
+            actor_urls.join(" ")
+        );
         let mut interrupted = false;
         let mut finished = vec![false; children.len()];
         let status = loop {

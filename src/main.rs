@@ -3,6 +3,7 @@
 mod bench_grpc;
 mod certs_cmd;
 mod dist_cmd;
+mod metrics_http;
 mod sim_cmd;
 mod train_cmd;
 

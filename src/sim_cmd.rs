@@ -303,6 +303,7 @@ pub fn run_bench(cmd: BenchCmd) -> Result<()> {
                 &cfg,
                 actors,
                 None,
+                None,
                 Some(dir.join("cluster")),
                 false,
                 true,

@@ -55,7 +55,10 @@ impl ConfigArgs {
         }
         if let Some(p) = &self.init_from {
             if !p.exists() {
-                bail!("--init-from {}: no such checkpoint or run folder", p.display());
+                bail!(
+                    "--init-from {}: no such checkpoint or run folder",
+                    p.display()
+                );
             }
             set.push(format!(
                 "init_from={}",
@@ -85,6 +88,10 @@ pub struct TrainArgs {
     /// Learner address for the local cluster (default: a free loopback port).
     #[arg(long)]
     pub listen: Option<std::net::SocketAddr>,
+    /// Where the local cluster's learner serves Prometheus metrics (default: a free loopback
+    /// port; the address is printed, with each actor's).
+    #[arg(long)]
+    pub metrics_listen: Option<std::net::SocketAddr>,
     /// Run folder for config.json, metrics.jsonl, timings.jsonl and checkpoints/.
     #[arg(long)]
     pub run_dir: Option<PathBuf>,
@@ -120,7 +127,13 @@ pub fn train(a: TrainArgs) -> Result<()> {
     }
     if !a.inline {
         return crate::dist_cmd::train_cluster(
-            &a.cfg, a.actors, a.listen, run_dir, a.resume, a.quiet,
+            &a.cfg,
+            a.actors,
+            a.listen,
+            a.metrics_listen,
+            run_dir,
+            a.resume,
+            a.quiet,
         );
     }
     let summary = train_inline(

@@ -64,8 +64,7 @@ fn all_finite(bytes: &[u8]) -> bool {
 }
 
 async fn weights(port: u16) -> pb::Weights {
-    let mut c = LearnerClient::new(channel(port).await)
-        .max_decoding_message_size(64 * 1024 * 1024);
+    let mut c = LearnerClient::new(channel(port).await).max_decoding_message_size(64 * 1024 * 1024);
     c.watch_weights(pb::WatchWeightsRequest {
         session: String::new(),
         after_version: 0,
@@ -141,7 +140,9 @@ async fn a_thousand_hostile_chunks_cannot_stop_or_corrupt_training() {
     assert!(rejected >= 800, "{rejected} rejected");
     // Training goes on with the honest actor, the weights stay finite, health still serves.
     let rows = metrics(&dir).len();
-    wait_until(60, "training to continue", || metrics(&dir).len() >= rows + 5);
+    wait_until(60, "training to continue", || {
+        metrics(&dir).len() >= rows + 5
+    });
     let w = weights(port).await;
     assert!(w.version > version);
     assert!(all_finite(&w.safetensors), "weights went non-finite");
@@ -225,7 +226,13 @@ fn a_finished_run_ends_every_process_with_exit_code_zero() {
     let port = free_port();
     let listen = format!("127.0.0.1:{port}");
     let run = dir.join("run");
-    let mut args = vec!["learner", "--listen", &listen, "--run-dir", run.to_str().unwrap()];
+    let mut args = vec![
+        "learner",
+        "--listen",
+        &listen,
+        "--run-dir",
+        run.to_str().unwrap(),
+    ];
     args.extend_from_slice(FAST);
     args.extend_from_slice(&["--set", "total_timesteps=200000"]);
     let out = dir.join("learner.json");
@@ -257,7 +264,13 @@ fn sigterm_trains_every_acked_step_before_the_final_checkpoint() {
     let port = free_port();
     let listen = format!("127.0.0.1:{port}");
     let run = dir.join("run");
-    let mut args = vec!["learner", "--listen", &listen, "--run-dir", run.to_str().unwrap()];
+    let mut args = vec![
+        "learner",
+        "--listen",
+        &listen,
+        "--run-dir",
+        run.to_str().unwrap(),
+    ];
     args.extend_from_slice(FAST);
     let out = dir.join("learner.json");
     let mut l = spawn_with_stdout(&args, &dir.join("learner.log"), Some(&out));
@@ -315,9 +328,11 @@ fn a_resume_needs_no_flags_and_never_reuses_a_weight_version() {
         ],
         &dir.join("learner-resumed.log"),
     );
-    wait_until(60, "the actor to get weights from the resumed learner", || {
-        versions(&a.log_text()).len() > before.len() + 3
-    });
+    wait_until(
+        60,
+        "the actor to get weights from the resumed learner",
+        || versions(&a.log_text()).len() > before.len() + 3,
+    );
     let all = versions(&a.log_text());
     // Versions only ever grow: the resumed learner starts past every version it published.
     assert!(
@@ -377,7 +392,11 @@ fn grpcurl_1_8_lists_and_describes_both_services() {
         listed = String::from_utf8_lossy(&out.stdout).to_string();
         out.status.success()
     });
-    for s in ["boxpush.v1.Learner", "boxpush.v1.Policy", "grpc.health.v1.Health"] {
+    for s in [
+        "boxpush.v1.Learner",
+        "boxpush.v1.Policy",
+        "grpc.health.v1.Health",
+    ] {
         assert!(listed.contains(s), "{listed}");
     }
     for s in ["boxpush.v1.Learner", "boxpush.v1.Policy"] {
@@ -417,8 +436,8 @@ fn json_logs_and_unique_default_actor_ids() {
     let log = l.log_text();
     let mut ids = Vec::new();
     for line in log.lines().filter(|l| l.starts_with('{')) {
-        let v: serde_json::Value = serde_json::from_str(line)
-            .unwrap_or_else(|e| panic!("not JSON ({e}): {line}"));
+        let v: serde_json::Value =
+            serde_json::from_str(line).unwrap_or_else(|e| panic!("not JSON ({e}): {line}"));
         if v["fields"]["message"] == "actor registered" {
             ids.push(v["fields"]["actor"].as_str().unwrap().to_string());
         }

@@ -70,7 +70,13 @@ fn certs_are_written_once_with_private_keys() {
             assert_eq!(mode, 0o600, "{f}");
         }
     }
-    let again = boxpush(&["certs", "--out", c.to_str().unwrap(), "--hosts", "localhost"]);
+    let again = boxpush(&[
+        "certs",
+        "--out",
+        c.to_str().unwrap(),
+        "--hosts",
+        "localhost",
+    ]);
     assert!(!again.status.success());
     assert!(String::from_utf8_lossy(&again.stderr).contains("--force"));
     let forced = boxpush(&[
@@ -138,7 +144,11 @@ fn certificates_from_boxpush_certs_work_for_every_client() {
         .output()
         .unwrap();
     let text = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success() && text.contains("push-one"), "{text}{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success() && text.contains("push-one"),
+        "{text}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     // A Python grpcio client that knows only the .proto.
     let proto = Path::new(env!("CARGO_MANIFEST_DIR")).join("proto/boxpush/v1/boxpush.proto");
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/policy_client.py");

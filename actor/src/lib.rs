@@ -8,6 +8,7 @@
 //!   flush on shutdown.
 
 pub mod client;
+pub mod telemetry;
 pub mod worker;
 
 /// Errors of the actor process, sorted by what to do about them.
@@ -148,7 +149,11 @@ pub fn certificate_advice(msg: &str, ca: Option<&str>) -> String {
             "TLS failed: the learner requires a client certificate (mutual TLS) and this client sent none ({why}). {make} --client NAME` and pass --tls-cert DIR/NAME.pem --tls-key DIR/NAME-key.pem"
         );
     }
-    if msg.contains("BadCertificate") || msg.contains("bad certificate") || msg.contains("unknown ca") || msg.contains("UnknownCA") {
+    if msg.contains("BadCertificate")
+        || msg.contains("bad certificate")
+        || msg.contains("unknown ca")
+        || msg.contains("UnknownCA")
+    {
         return format!(
             "TLS failed: the learner refused this client's certificate ({why}): it must be signed by the CA the learner was given with --tls-client-ca. {make} --client NAME` and use DIR/NAME.pem with the learner's --tls-client-ca DIR/ca.pem"
         );

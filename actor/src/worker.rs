@@ -16,6 +16,7 @@ use boxpush_sim::Trajectory;
 
 use crate::ActorError;
 use crate::client::{Backoff, Connect};
+use crate::telemetry::{self, InFlight};
 
 /// Settings of one actor process.
 #[derive(Clone, Debug)]
@@ -96,6 +97,7 @@ pub async fn run_actor(
             Err(e) => {
                 let d = backoff.next_delay();
                 failures += 1;
+                metrics::counter!(telemetry::RECONNECTS).increment(1);
                 // The first failure and then every tenth are worth a line; the rest is noise.
                 if failures == 1 || failures.is_multiple_of(10) {
                     tracing::warn!(error = %e, failures, retry_in_ms = d.as_millis() as u64, "learner unreachable; retrying");
@@ -233,6 +235,8 @@ async fn session(
     // actor down instead of letting old data pile up in transport buffers.
     let (acked_tx, mut acked_rx) = tokio::sync::watch::channel(0u64);
     let ack_complete = complete.clone();
+    let in_flight = Arc::new(InFlight::default());
+    let ack_times = in_flight.clone();
     let acker = tokio::spawn(async move {
         let mut accepted = 0u64;
         while let Some(ack) = acks.next().await {
@@ -249,12 +253,14 @@ async fn session(
                 Err(s) => return Err(ActorError::from(s)),
             };
             acked_tx.send_replace(ack.chunk_id + 1);
+            ack_times.acked(ack.chunk_id);
             if ack.run_complete {
                 ack_complete.store(true, Ordering::Relaxed);
             }
             if ack.accepted {
                 accepted += 1;
             } else if !ack.run_complete {
+                metrics::counter!(telemetry::CHUNKS_REJECTED).increment(1);
                 tracing::warn!(chunk = ack.chunk_id, reason = %ack.reason, "learner rejected a chunk");
             }
         }
@@ -288,6 +294,7 @@ async fn session(
         }
         if w.version != before {
             tracing::debug!(version = w.version, "applied new weights");
+            metrics::gauge!(telemetry::POLICY_VERSION).set(w.version as f64);
         }
         let Some(t) = out.0 else { continue };
         if t.steps > 0 {
@@ -305,6 +312,7 @@ async fn session(
                     });
                 }
             }
+            in_flight.sent(id);
             if tx
                 .send(chunk_from_trajectory(&t, &reg.session, id))
                 .await
@@ -314,6 +322,8 @@ async fn session(
                     msg: "trajectory stream closed".into(),
                 });
             }
+            metrics::counter!(telemetry::CHUNKS_SENT).increment(1);
+            metrics::counter!(telemetry::ENV_STEPS).increment(t.env_steps() as u64);
         }
         if stop.load(Ordering::Relaxed) {
             break Ok(Ended::Stopped);

@@ -258,8 +258,7 @@ pub fn semi_mdp_gae(
     check_len("semi-MDP dones", done.len(), rewards.len())?;
     check_len("semi-MDP values", values.len(), decisions.len())?;
     let t_len = rewards.len();
-    if decisions.windows(2).any(|w| w[0] >= w[1]) || decisions.last().is_some_and(|&d| d >= t_len)
-    {
+    if decisions.windows(2).any(|w| w[0] >= w[1]) || decisions.last().is_some_and(|&d| d >= t_len) {
         return Err(LearnerError::config(
             "semi-MDP decisions must increase and lie within the chunk",
         ));
@@ -291,7 +290,12 @@ pub fn semi_mdp_gae(
         // A decision right after an episode end starts the next episode: not chained either.
         let chained = !ended;
         let delta = acc + if chained { disc * next_v } else { 0.0 } - f64::from(values[j]);
-        let a = delta + if chained { gl.powi(tau as i32) * next_adv } else { 0.0 };
+        let a = delta
+            + if chained {
+                gl.powi(tau as i32) * next_adv
+            } else {
+                0.0
+            };
         adv[j] = a as f32;
         ret[j] = (a + f64::from(values[j])) as f32;
         next_adv = a;
@@ -614,14 +618,20 @@ mod tests {
             ],
             1e-6,
         );
-        assert!(step_to_go(&[vec![1.0, 1.0], vec![1.0]], 0.9)
-            .iter()
-            .flatten()
-            .all(|x| *x == 0.0));
+        assert!(
+            step_to_go(&[vec![1.0, 1.0], vec![1.0]], 0.9)
+                .iter()
+                .flatten()
+                .all(|x| *x == 0.0)
+        );
         let a = tgrpo(&eps, 0.5, 1.0, 1.0);
         close(
             &a[0],
-            &[-0.7616449706094146, -0.0843883533321631, 0.038749213445519015],
+            &[
+                -0.7616449706094146,
+                -0.0843883533321631,
+                0.038749213445519015,
+            ],
             1e-6,
         );
         close(&a[1], &[-0.6727367587467152, -1.1037182424686025], 1e-6);
@@ -650,14 +660,21 @@ mod tests {
     fn semi_mdp_gae_hand_computed() {
         let r = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0];
         let done = [false, false, false, true, false, false];
-        let (a, ret) = semi_mdp_gae(&r, &done, &[0, 2, 5], &[0.5, 1.0, 2.0], 10.0, 0.9, 0.5)
-            .unwrap();
+        let (a, ret) =
+            semi_mdp_gae(&r, &done, &[0, 2, 5], &[0.5, 1.0, 2.0], 10.0, 0.9, 0.5).unwrap();
         close(&a, &[4.244, 5.6, 13.0], 1e-5);
         close(&ret, &[4.744, 6.6, 15.0], 1e-5);
         // With λ = 1 and one decision per step and no episode end this is GAE(γ, 1).
-        let (a1, _) =
-            semi_mdp_gae(&[1.0, 1.0], &[false, false], &[0, 1], &[0.0, 0.0], 0.0, 0.5, 1.0)
-                .unwrap();
+        let (a1, _) = semi_mdp_gae(
+            &[1.0, 1.0],
+            &[false, false],
+            &[0, 1],
+            &[0.0, 0.0],
+            0.0,
+            0.5,
+            1.0,
+        )
+        .unwrap();
         close(&a1, &[1.5, 1.0], 1e-6);
         assert!(semi_mdp_gae(&r, &done, &[2, 1], &[0.0, 0.0], 0.0, 0.9, 0.5).is_err());
         assert!(semi_mdp_gae(&r, &done, &[6], &[0.0], 0.0, 0.9, 0.5).is_err());

@@ -76,7 +76,12 @@ pub fn save(dir: &Path, learner: &Learner, episodes: u64) -> Result<PathBuf> {
         );
         // The high level's Adam state, under `hl.` so its names (and `adam.step`) do not
         // collide with the low level's.
-        tensors.extend(h.opt.state()?.into_iter().map(|(k, v)| (format!("hl.{k}"), v)));
+        tensors.extend(
+            h.opt
+                .state()?
+                .into_iter()
+                .map(|(k, v)| (format!("hl.{k}"), v)),
+        );
     }
     let bytes = safetensors::tensor::serialize(tensors, None)?;
     let st = dir.join(format!("{stem}.safetensors"));

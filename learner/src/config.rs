@@ -45,6 +45,10 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Stop after this many env steps.
     pub total_timesteps: u64,
+    /// Also stop after this many seconds of training in this process (0: no wall-time budget).
+    /// The final checkpoint is written either way, so a run cut by its clock is still evaluable.
+    #[serde(default)]
+    pub max_wall_secs: f64,
     /// Envs per rollout (per actor).
     pub num_envs: usize,
     /// Steps per env per update (GRPO/TGRPO: the episode length is used).
@@ -151,6 +155,7 @@ impl TrainConfig {
             dist: DistKind::Normal,
             seed: 1,
             total_timesteps: 2_000_000,
+            max_wall_secs: 0.0,
             num_envs: 32,
             num_steps: 64,
             learning_rate: 3e-4,
@@ -202,6 +207,20 @@ impl TrainConfig {
             c.kl_coef = 0.02;
             c.learning_rate = 3e-4;
             c.norm_adv = false;
+        }
+        if scenario.starts_with("warehouse") {
+            // docs/results.md, "warehouse": the scripted box assignment with an egocentric
+            // low-level view, Beta actions, two epochs and a larger step learn the warehouse
+            // within the README's 15-minute budget; the wall-time cap keeps the default run
+            // inside it on a slower machine (the last checkpoint is written either way).
+            c.dist = DistKind::Beta;
+            c.hierarchy.kind = boxpush_policy::hierarchy::HierarchyKind::Scripted;
+            c.update_epochs = 2;
+            if !grouped {
+                c.learning_rate = 1e-3;
+            }
+            c.total_timesteps = 5_000_000;
+            c.max_wall_secs = 840.0;
         }
         Ok(c)
     }
@@ -279,6 +298,12 @@ impl TrainConfig {
         }
         if self.algo.parts().grouped && self.group_size < 2 {
             return bad(format!("{} needs group_size >= 2", self.algo));
+        }
+        if !(self.max_wall_secs.is_finite() && self.max_wall_secs >= 0.0) {
+            return bad(format!(
+                "max_wall_secs must be a non-negative number of seconds, got {}",
+                self.max_wall_secs
+            ));
         }
         if !(self.learning_rate.is_finite() && self.learning_rate > 0.0) {
             return bad(format!(
@@ -416,6 +441,7 @@ impl TrainConfig {
 /// observations mean, so the checkpoint's weights and optimiser state stay valid.
 pub const RESUME_SAFE_KEYS: &[&str] = &[
     "total_timesteps",
+    "max_wall_secs",
     "learning_rate",
     "anneal_lr",
     "ent_coef",

@@ -16,7 +16,7 @@ use boxpush_policy::agent::{Agent, build_agent, low_level_spec};
 use boxpush_policy::hierarchy::Plan;
 
 /// Evaluation result (`--json`).
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
 pub struct EvalReport {
     /// Checkpoint evaluated.
     pub checkpoint: String,
@@ -88,7 +88,8 @@ pub fn load_policy(
         .map_err(|e| LearnerError::config(e.to_string()))?;
     let spec = low_level_spec(scenario.spec(), &meta.config.hierarchy)?;
     checkpoint::check_compatible(&meta, &spec)?;
-    let (varmap, agent) = build_agent(&meta.config.arch(), scenario.spec(), &meta.config.hierarchy)?;
+    let (varmap, agent) =
+        build_agent(&meta.config.arch(), scenario.spec(), &meta.config.hierarchy)?;
     import(
         &varmap,
         "",

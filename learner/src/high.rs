@@ -107,12 +107,20 @@ impl HighLearner {
         let n = self.spec.agents;
         let x = obs.reshape(((), n, self.spec.obs_dim))?;
         let pos = x.narrow(2, 0, 2)?;
-        Ok(self.critic.forward(&x, None, &pos, &pos)?.squeeze(D::Minus1)?)
+        Ok(self
+            .critic
+            .forward(&x, None, &pos, &pos)?
+            .squeeze(D::Minus1)?)
     }
 
     /// One PPO update on the decisions in `batch` (chunks already checked). Non-finite
     /// values leave the weights as they were and report nothing.
-    pub fn update(&mut self, batch: &[Trajectory], cfg: &TrainConfig, seed: u64) -> Result<HighStats> {
+    pub fn update(
+        &mut self,
+        batch: &[Trajectory],
+        cfg: &TrainConfig,
+        seed: u64,
+    ) -> Result<HighStats> {
         let n = self.spec.agents;
         let hd = self.spec.obs_dim;
         let dev = Device::Cpu;
@@ -253,11 +261,12 @@ impl HighLearner {
                 )?;
                 let loss = ((&sur.loss - (&entropy * f64::from(cfg.hierarchy_ent_coef))?)?
                     + (&vl * f64::from(cfg.vf_coef))?)?;
-                let scalars = Tensor::stack(&[&loss, &sur.loss, &vl, &entropy], 0)?
-                    .to_vec1::<f32>()?;
+                let scalars =
+                    Tensor::stack(&[&loss, &sur.loss, &vl, &entropy], 0)?.to_vec1::<f32>()?;
                 if scalars.iter().any(|x| !x.is_finite()) {
                     crate::model::restore(&self.vars, &weights_before)?;
-                    self.opt.load_state(opt_before.iter().map(|(k, v)| (k, v)))?;
+                    self.opt
+                        .load_state(opt_before.iter().map(|(k, v)| (k, v)))?;
                     tracing::warn!("high-level update went non-finite; weights kept");
                     return Ok(HighStats::default());
                 }
@@ -266,7 +275,8 @@ impl HighLearner {
                     Ok(_) => {}
                     Err(LearnerError::NonFinite { .. }) => {
                         crate::model::restore(&self.vars, &weights_before)?;
-                        self.opt.load_state(opt_before.iter().map(|(k, v)| (k, v)))?;
+                        self.opt
+                            .load_state(opt_before.iter().map(|(k, v)| (k, v)))?;
                         tracing::warn!("high-level gradient went non-finite; weights kept");
                         return Ok(HighStats::default());
                     }

@@ -20,6 +20,7 @@
 //! - [`train`]: the training driver over a trajectory sink and a weight source.
 //! - [`eval`]: evaluation of a checkpoint.
 //! - [`bench`]: the PPO update alone on synthetic data (`boxpush bench update`).
+//! - [`telemetry`]: the learner's Prometheus series (`metrics` facade).
 //! - [`server`]: the learner process's gRPC server (Policy, Learner ingest, transport, lifecycle).
 
 pub mod advantage;
@@ -36,6 +37,7 @@ pub mod optim;
 pub mod ppo;
 pub mod records;
 pub mod server;
+pub mod telemetry;
 pub mod train;
 
 pub use boxpush_policy::{dist, nets, rollout, special};

@@ -78,6 +78,20 @@ impl RunDir {
         })
     }
 
+    /// `time/wall_s` of the last metrics row (0 for a new run): a resumed run's wall clock
+    /// continues from there, so curves against wall time and wall-time budgets span restarts.
+    pub fn last_wall_s(&self) -> f64 {
+        std::fs::read_to_string(self.root.join("metrics.jsonl"))
+            .ok()
+            .and_then(|t| {
+                t.lines()
+                    .rev()
+                    .find_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+            })
+            .and_then(|v| v["time/wall_s"].as_f64())
+            .unwrap_or(0.0)
+    }
+
     /// The run folder.
     pub fn root(&self) -> &Path {
         &self.root

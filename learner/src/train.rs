@@ -321,6 +321,8 @@ pub struct Trainer {
     records: Option<RunDir>,
     start: Instant,
     start_steps: u64,
+    /// Wall seconds the run had trained before this process (resume).
+    wall_offset: f64,
     /// Last checkpoint written.
     pub last_checkpoint: Option<PathBuf>,
     /// Updates refused for non-finite values.
@@ -341,7 +343,9 @@ impl Trainer {
         };
         let mut window = EpisodeWindow::new(learner.cfg.stats_window);
         window.total = episodes;
+        let wall_offset = records.as_ref().map_or(0.0, RunDir::last_wall_s);
         Ok(Self {
+            wall_offset,
             progress: Progress::new(learner.cfg.total_timesteps, opts.quiet),
             start_steps: learner.env_steps,
             learner,
@@ -354,9 +358,16 @@ impl Trainer {
         })
     }
 
-    /// Whether the step budget is used up.
+    /// Whether the step budget (or the wall-time budget, when one is set) is used up.
     pub fn done(&self) -> bool {
+        let wall = self.learner.cfg.max_wall_secs;
         self.learner.env_steps >= self.learner.cfg.total_timesteps
+            || (wall > 0.0 && self.wall_s() >= wall)
+    }
+
+    /// Wall seconds this run has trained, across resumes.
+    pub fn wall_s(&self) -> f64 {
+        self.wall_offset + self.start.elapsed().as_secs_f64()
     }
 
     /// Env steps per second since this process started training.
@@ -373,6 +384,7 @@ impl Trainer {
         rollout_ms: f64,
     ) -> Result<crate::ppo::UpdateStats> {
         let mut ok = Vec::with_capacity(batch.len());
+        let version = self.learner.version;
         for t in batch {
             match self.learner.check(&t) {
                 Ok(()) => ok.push(t),
@@ -397,8 +409,27 @@ impl Trainer {
         let w = self.window.summary();
         let l = &self.learner;
         self.progress.update(l.env_steps, sps, &w, l.updates);
+        let lags: Vec<u64> = ok
+            .iter()
+            .map(|t| version.saturating_sub(t.policy_version))
+            .collect();
+        crate::telemetry::update(&crate::telemetry::UpdateRecord {
+            env_steps: l.env_steps,
+            updates: l.updates,
+            episodes: self.window.total,
+            version: l.version,
+            refused: stats.refused.is_some(),
+            sps,
+            window: &w,
+            times: &times,
+            rollout_ms,
+            update_ms,
+            lags: &lags,
+        });
         if let Some(r) = self.records.as_mut() {
-            r.metrics(&metrics_row(l, &self.window, &stats, sps))?;
+            let mut row = metrics_row(l, &self.window, &stats, sps);
+            row["time/wall_s"] = json!(self.wall_offset + self.start.elapsed().as_secs_f64());
+            r.metrics(&row)?;
             r.timings(&json!({
                 "update": l.updates,
                 "rollout": rollout_ms,

@@ -217,7 +217,12 @@ impl Agent {
                 if !due.is_empty() {
                     let mut obs = vec![0.0; due.len() * hd];
                     for (k, &e) in due.iter().enumerate() {
-                        h.hl_obs(env_raw(e), &views[e], &plans[e], &mut obs[k * hd..(k + 1) * hd]);
+                        h.hl_obs(
+                            env_raw(e),
+                            &views[e],
+                            &plans[e],
+                            &mut obs[k * hd..(k + 1) * hd],
+                        );
                     }
                     let (choices, logp) = high.act(&obs, rng, deterministic)?;
                     let n = self.agents;
@@ -269,7 +274,13 @@ impl Agent {
                     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
                     let (c, _) = high.act(&obs, &mut rng, true)?;
                     c.iter()
-                        .map(|&c| if (c as usize) < h.boxes() { c as i32 } else { -1 })
+                        .map(|&c| {
+                            if (c as usize) < h.boxes() {
+                                c as i32
+                            } else {
+                                -1
+                            }
+                        })
                         .collect()
                 }
             };

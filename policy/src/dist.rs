@@ -781,36 +781,56 @@ mod tests {
     #[test]
     fn categorical_hand_computed() {
         let dev = Device::Cpu;
-        let logits = Var::new(
-            &[[0.0f32, 2f32.ln(), 3f32.ln()], [1.0, 1.0, 1.0]],
-            &dev,
-        )
-        .unwrap();
+        let logits = Var::new(&[[0.0f32, 2f32.ln(), 3f32.ln()], [1.0, 1.0, 1.0]], &dev).unwrap();
         let mask = Tensor::new(&[[1.0f32, 1.0, 1.0], [1.0, 1.0, 0.0]], &dev).unwrap();
         let d = Categorical::new(logits.as_tensor(), Some(&mask)).unwrap();
         let h = d.entropy().unwrap().to_vec1::<f32>().unwrap();
-        assert!((h[0] - 1.011_404_3).abs() < 1e-5 && (h[1] - 0.693_147_2).abs() < 1e-5, "{h:?}");
+        assert!(
+            (h[0] - 1.011_404_3).abs() < 1e-5 && (h[1] - std::f32::consts::LN_2).abs() < 1e-5,
+            "{h:?}"
+        );
         let a = Tensor::new(&[[2.0f32], [0.0]], &dev).unwrap();
         let lp = d.log_prob(&a).unwrap().to_vec1::<f32>().unwrap();
         assert!((lp[0] - 0.5f32.ln()).abs() < 1e-5 && (lp[1] - 0.5f32.ln()).abs() < 1e-5);
-        let mode = d.mode().unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        assert!(mode[0] == 2.0 && (mode[1] == 0.0 || mode[1] == 1.0));
-        let uniform = Categorical::new(&Tensor::zeros((2, 3), DType::F32, &dev).unwrap(), None)
+        let mode = d
+            .mode()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
             .unwrap();
+        assert!(mode[0] == 2.0 && (mode[1] == 0.0 || mode[1] == 1.0));
+        let uniform =
+            Categorical::new(&Tensor::zeros((2, 3), DType::F32, &dev).unwrap(), None).unwrap();
         let kl = d.kl(&uniform).unwrap().to_vec1::<f32>().unwrap();
         assert!((kl[0] - (3f32.ln() - 1.011_404_3)).abs() < 1e-5, "{kl:?}");
         // Sampling never picks a masked choice, and follows the probabilities.
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let mut counts = [[0usize; 3]; 2];
         for _ in 0..3000 {
-            let s = d.sample(&mut rng).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let s = d
+                .sample(&mut rng)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
             counts[0][s[0] as usize] += 1;
             counts[1][s[1] as usize] += 1;
         }
         assert_eq!(counts[1][2], 0);
-        assert!((counts[0][2] as f32 / 3000.0 - 0.5).abs() < 0.04, "{counts:?}");
+        assert!(
+            (counts[0][2] as f32 / 3000.0 - 0.5).abs() < 0.04,
+            "{counts:?}"
+        );
         // Gradients of log p flow to the logits (d/dz_k log p_a = 1[k=a] − p_k).
-        let g = d.log_prob(&a).unwrap().sum_all().unwrap().backward().unwrap();
+        let g = d
+            .log_prob(&a)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
         let g = g.get(logits.as_tensor()).unwrap().to_vec2::<f32>().unwrap();
         let want0 = [-1.0 / 6.0, -2.0 / 6.0, 0.5];
         for (x, y) in g[0].iter().zip(want0) {

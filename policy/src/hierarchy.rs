@@ -284,9 +284,11 @@ impl Hierarchy {
                     width: PER_OBSTACLE,
                     mask: 7,
                     flags: vec![6, 7],
-                    features: ["rel_x", "rel_y", "vel_x", "vel_y", "cos4", "sin4", "large", "visible"]
-                        .map(String::from)
-                        .to_vec(),
+                    features: [
+                        "rel_x", "rel_y", "vel_x", "vel_y", "cos4", "sin4", "large", "visible",
+                    ]
+                    .map(String::from)
+                    .to_vec(),
                 },
                 EntityBlock {
                     kind: "robot".into(),
@@ -295,9 +297,16 @@ impl Hierarchy {
                     width: PER_MATE,
                     mask: 4,
                     flags: vec![4, 5],
-                    features: ["rel_x", "rel_y", "rel_vel_x", "rel_vel_y", "visible", "same_box"]
-                        .map(String::from)
-                        .to_vec(),
+                    features: [
+                        "rel_x",
+                        "rel_y",
+                        "rel_vel_x",
+                        "rel_vel_y",
+                        "visible",
+                        "same_box",
+                    ]
+                    .map(String::from)
+                    .to_vec(),
                 },
             ],
             tail: 0,
@@ -637,9 +646,7 @@ impl Hierarchy {
                 ]);
                 let partner = (0..self.agents)
                     .filter(|&j| j != i && targets.get(j).copied().flatten() == Some(b))
-                    .min_by(|&a, &c| {
-                        dist(view.robots[a], me).total_cmp(&dist(view.robots[c], me))
-                    });
+                    .min_by(|&a, &c| dist(view.robots[a], me).total_cmp(&dist(view.robots[c], me)));
                 if let Some(j) = partner {
                     tb[14] = view.robots[j][0] - me[0];
                     tb[15] = view.robots[j][1] - me[1];
@@ -790,7 +797,10 @@ mod tests {
         let mut plan = Plan::default();
         assert!(h.step_scripted(&v, &mut plan));
         let ld = h.ll_dim();
-        assert_eq!(ld, 11 + TARGET_DIM + OBSTACLES * PER_OBSTACLE + MATES * PER_MATE);
+        assert_eq!(
+            ld,
+            11 + TARGET_DIM + OBSTACLES * PER_OBSTACLE + MATES * PER_MATE
+        );
         let mut out = vec![9.0; 4 * ld];
         h.low_level(&env.obs, &v, &plan, &mut out);
         let od = h.obs_dim();
@@ -824,12 +834,14 @@ mod tests {
             }
             // Mates: a partner on the same large box is flagged.
             for k in 0..MATES {
-                let m = &row[11 + TARGET_DIM + OBSTACLES * PER_OBSTACLE + k * PER_MATE..][..PER_MATE];
+                let m =
+                    &row[11 + TARGET_DIM + OBSTACLES * PER_OBSTACLE + k * PER_MATE..][..PER_MATE];
                 if m[4] == 1.0 && m[5] == 1.0 {
                     let j = (0..4)
                         .find(|&j| {
                             j != i
-                                && (w.robot_states[j].pos[0] - w.robot_states[i].pos[0] - m[0]).abs()
+                                && (w.robot_states[j].pos[0] - w.robot_states[i].pos[0] - m[0])
+                                    .abs()
                                     < 1e-4
                         })
                         .unwrap();

@@ -38,8 +38,8 @@ pub fn lgamma_f64(x: f64) -> f64 {
     let y = x + SHIFT as f64;
     let r = 1.0 / y;
     let r2 = r * r;
-    let inner = 1.0 / 12.0
-        - r2 * (1.0 / 360.0 - r2 * (1.0 / 1260.0 - r2 * (1.0 / 1680.0 - r2 / 1188.0)));
+    let inner =
+        1.0 / 12.0 - r2 * (1.0 / 360.0 - r2 * (1.0 / 1260.0 - r2 * (1.0 / 1680.0 - r2 / 1188.0)));
     (y - 0.5) * y.ln() - y + HALF_LN_2PI + r * inner - shift
 }
 
@@ -52,8 +52,8 @@ pub fn digamma_f64(x: f64) -> f64 {
     let y = x + SHIFT as f64;
     let r = 1.0 / y;
     let r2 = r * r;
-    let inner = 1.0 / 12.0
-        - r2 * (1.0 / 120.0 - r2 * (1.0 / 252.0 - r2 * (1.0 / 240.0 - r2 / 132.0)));
+    let inner =
+        1.0 / 12.0 - r2 * (1.0 / 120.0 - r2 * (1.0 / 252.0 - r2 * (1.0 / 240.0 - r2 / 132.0)));
     y.ln() - 0.5 * r - r2 * inner - acc
 }
 
@@ -71,7 +71,9 @@ pub fn trigamma_f64(x: f64) -> f64 {
     let r2 = r * r;
     let series = r
         + 0.5 * r2
-        + r * r2 * (1.0 / 6.0 - r2 * (1.0 / 30.0 - r2 * (1.0 / 42.0 - r2 * (1.0 / 30.0 - r2 * 5.0 / 66.0))));
+        + r * r2
+            * (1.0 / 6.0
+                - r2 * (1.0 / 30.0 - r2 * (1.0 / 42.0 - r2 * (1.0 / 30.0 - r2 * 5.0 / 66.0))));
     acc + series
 }
 
@@ -299,8 +301,18 @@ mod tests {
     fn composed_forms_match_the_custom_ops() {
         let dev = Device::Cpu;
         let x64 = Tensor::new(&XS, &dev).unwrap();
-        close(&as_f64(&lgamma_composed(&x64).unwrap()), &LGAMMA, 1e-11, 1e-11);
-        close(&as_f64(&digamma_composed(&x64).unwrap()), &DIGAMMA, 1e-11, 1e-11);
+        close(
+            &as_f64(&lgamma_composed(&x64).unwrap()),
+            &LGAMMA,
+            1e-11,
+            1e-11,
+        );
+        close(
+            &as_f64(&digamma_composed(&x64).unwrap()),
+            &DIGAMMA,
+            1e-11,
+            1e-11,
+        );
         let t: Vec<f64> = XS.iter().map(|&x| trigamma_f64(x)).collect();
         close(&t, &TRIGAMMA, 1e-10, 1e-10);
     }

@@ -104,9 +104,7 @@ pub fn rss_kb(pid: u32) -> u64 {
 pub fn tool(name: &str) -> PathBuf {
     let root = std::env::var_os("BOXPUSH_TEST_TOOLS")
         .map(PathBuf::from)
-        .unwrap_or_else(|| {
-            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("target/test-tools")
-        });
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("target/test-tools"));
     let p = root.join("venv/bin").join(name);
     assert!(
         p.exists(),

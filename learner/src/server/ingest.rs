@@ -33,6 +33,7 @@ use super::{WeightsMsg, internal};
 use crate::config::TrainConfig;
 use crate::model::NetSpec;
 use crate::ppo::{ChunkBounds, check_chunk_bounded};
+use crate::telemetry;
 
 /// What peers may make the learner hold, and what they may send.
 #[derive(Clone, Debug)]
@@ -216,6 +217,13 @@ impl LearnerState {
         self.counters
             .sessions_expired
             .fetch_add(gone, Ordering::Relaxed);
+        metrics::gauge!(telemetry::SESSIONS).set(self.live_sessions() as f64);
+    }
+
+    /// Updates the training-queue depth gauge.
+    pub fn queue_gauge(&self) {
+        let depth = self.chunks.max_capacity() - self.chunks.capacity();
+        metrics::gauge!(telemetry::QUEUE_DEPTH).set(depth as f64);
     }
 
     /// Gives the session a strike for sending chunks that poisoned an update; returns the
@@ -229,9 +237,12 @@ impl LearnerState {
     }
 
     /// Checks one wire chunk; returns the trajectory or the rejection reason.
-    fn admit(&self, chunk: pb::TrajectoryChunk) -> std::result::Result<Trajectory, String> {
+    fn admit(
+        &self,
+        chunk: pb::TrajectoryChunk,
+    ) -> std::result::Result<Trajectory, (&'static str, String)> {
         if self.complete() {
-            return Err("the run is complete".into());
+            return Err(("run_complete", "the run is complete".into()));
         }
         let chunk_id = chunk.chunk_id;
         let token = chunk.session.clone();
@@ -240,50 +251,69 @@ impl LearnerState {
             // session cannot both get the same id in.
             let mut sessions = self.sessions();
             let Some(s) = sessions.by_token.get_mut(&token) else {
-                return Err(format!(
-                    "unknown actor session `{token}`: call Register first (sessions expire after {} s idle)",
-                    self.limits.session_idle.as_secs()
+                return Err((
+                    "unknown_session",
+                    format!(
+                        "unknown actor session `{token}`: call Register first (sessions expire after {} s idle)",
+                        self.limits.session_idle.as_secs()
+                    ),
                 ));
             };
             if s.strikes >= self.limits.max_strikes {
-                return Err(format!(
-                    "session of {} refused: {} of its chunks made updates non-finite",
-                    s.actor_id, s.strikes
+                return Err((
+                    "struck",
+                    format!(
+                        "session of {} refused: {} of its chunks made updates non-finite",
+                        s.actor_id, s.strikes
+                    ),
                 ));
             }
             if chunk_id < s.next_chunk {
-                return Err(format!(
-                    "duplicate or out-of-order chunk {chunk_id} from {} (next expected id ≥ {})",
-                    s.actor_id, s.next_chunk
+                return Err((
+                    "duplicate",
+                    format!(
+                        "duplicate or out-of-order chunk {chunk_id} from {} (next expected id ≥ {})",
+                        s.actor_id, s.next_chunk
+                    ),
                 ));
             }
             s.next_chunk = chunk_id + 1;
             s.last_seen = Instant::now();
         }
-        let t = Trajectory::try_from(chunk)?;
+        let t = Trajectory::try_from(chunk).map_err(|e| ("malformed", e))?;
         let stage = self.stage();
         if t.stage != stage {
-            return Err(format!(
-                "chunk of curriculum stage {} but the run is at stage {stage}: register again for the stage's config",
-                t.stage
+            return Err((
+                "stage",
+                format!(
+                    "chunk of curriculum stage {} but the run is at stage {stage}: register again for the stage's config",
+                    t.stage
+                ),
             ));
         }
         let current = self.version();
         if t.policy_version > current {
-            return Err(format!(
-                "policy version {} is newer than the learner's {current}",
-                t.policy_version
+            return Err((
+                "future_version",
+                format!(
+                    "policy version {} is newer than the learner's {current}",
+                    t.policy_version
+                ),
             ));
         }
         if current - t.policy_version > self.limits.max_policy_lag {
-            return Err(format!(
-                "stale: policy version {} is {} behind the learner's {current} (max_policy_lag = {})",
-                t.policy_version,
-                current - t.policy_version,
-                self.limits.max_policy_lag
+            return Err((
+                "stale",
+                format!(
+                    "stale: policy version {} is {} behind the learner's {current} (max_policy_lag = {})",
+                    t.policy_version,
+                    current - t.policy_version,
+                    self.limits.max_policy_lag
+                ),
             ));
         }
-        check_chunk_bounded(&self.spec, &self.cfg, &self.limits.bounds, &t)?;
+        check_chunk_bounded(&self.spec, &self.cfg, &self.limits.bounds, &t)
+            .map_err(|e| ("bounds", e))?;
         if let Some(s) = self.sessions().by_token.get_mut(&token) {
             s.version = s.version.max(t.policy_version);
         }
@@ -365,6 +395,7 @@ impl pb::learner_server::Learner for LearnerSvc {
                     strikes: 0,
                 },
             );
+            metrics::gauge!(telemetry::SESSIONS).set(s.by_token.len() as f64);
             old.is_some()
         };
         tracing::info!(actor = %r.actor_id, replaced, version, "actor registered");
@@ -446,6 +477,7 @@ impl pb::learner_server::Learner for LearnerSvc {
                         let steps = t.env_steps() as u64;
                         let admitted = Admitted { session, traj: t };
                         if st.chunks.send(admitted).await.is_err() {
+                            metrics::counter!(telemetry::CHUNKS_REJECTED, "reason" => "queue_closed").increment(1);
                             // The core stopped taking chunks (shutdown or end of run): this one
                             // is not acked, so the actor knows it was not trained.
                             let status = if st.complete() {
@@ -458,6 +490,8 @@ impl pb::learner_server::Learner for LearnerSvc {
                         }
                         ok += 1;
                         st.counters.accepted.fetch_add(1, Ordering::Relaxed);
+                        metrics::counter!(telemetry::CHUNKS_ACCEPTED).increment(1);
+                        st.queue_gauge();
                         st.counters
                             .steps_accepted
                             .fetch_add(steps, Ordering::Relaxed);
@@ -474,9 +508,11 @@ impl pb::learner_server::Learner for LearnerSvc {
                             run_complete: st.complete(),
                         }
                     }
-                    Err(reason) => {
+                    Err((kind, reason)) => {
                         bad += 1;
                         st.counters.rejected.fetch_add(1, Ordering::Relaxed);
+                        metrics::counter!(telemetry::CHUNKS_REJECTED, "reason" => kind)
+                            .increment(1);
                         tracing::debug!(chunk_id, actor = %actor, %reason, "chunk rejected");
                         pb::PushAck {
                             chunk_id,

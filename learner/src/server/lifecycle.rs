@@ -266,6 +266,7 @@ fn core_loop(
             }
         });
         let Some(a) = next else { break };
+        state.queue_gauge();
         if batch.is_empty() {
             wait_started = Instant::now();
         }

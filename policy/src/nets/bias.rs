@@ -46,7 +46,12 @@ impl CustomOp2 for Bias {
         };
         let (g, m, o) = dims3(l1)?;
         if l2.shape().dims() != [g, 1, o] {
-            candle_core::bail!("{}: bias {:?} for input {:?}", self.name(), l2.shape(), l1.shape());
+            candle_core::bail!(
+                "{}: bias {:?} for input {:?}",
+                self.name(),
+                l2.shape(),
+                l1.shape()
+            );
         }
         let (x, b) = (contiguous(x, l1)?, contiguous(b, l2)?);
         let mut out = Vec::with_capacity(x.len());
@@ -139,7 +144,10 @@ mod tests {
         let x0 = crate::nets::test_randn(&[2, 5, 3], 1.0, 4);
         let b0 = crate::nets::test_randn(&[2, 1, 3], 1.0, 5);
         for tanh in [false, true] {
-            let (x, b) = (Var::from_tensor(&x0).unwrap(), Var::from_tensor(&b0).unwrap());
+            let (x, b) = (
+                Var::from_tensor(&x0).unwrap(),
+                Var::from_tensor(&b0).unwrap(),
+            );
             let w = crate::nets::test_randn(&[2, 5, 3], 1.0, 6);
             let ours = if tanh {
                 bias_tanh(x.as_tensor(), b.as_tensor()).unwrap()
@@ -148,15 +156,33 @@ mod tests {
             };
             let g = (&ours * &w).unwrap().sum_all().unwrap().backward().unwrap();
             let (gx, gb) = (
-                g.get(x.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap(),
-                g.get(b.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                g.get(x.as_tensor())
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap(),
+                g.get(b.as_tensor())
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap(),
             );
-            let (x2, b2) = (Var::from_tensor(&x0).unwrap(), Var::from_tensor(&b0).unwrap());
+            let (x2, b2) = (
+                Var::from_tensor(&x0).unwrap(),
+                Var::from_tensor(&b0).unwrap(),
+            );
             let mut reference = x2.as_tensor().broadcast_add(b2.as_tensor()).unwrap();
             if tanh {
                 reference = reference.tanh().unwrap();
             }
-            let g2 = (&reference * &w).unwrap().sum_all().unwrap().backward().unwrap();
+            let g2 = (&reference * &w)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
             let close = |a: &[f32], b: &[f32]| {
                 assert_eq!(a.len(), b.len());
                 for (p, q) in a.iter().zip(b) {
@@ -169,11 +195,21 @@ mod tests {
             );
             close(
                 &gx,
-                &g2.get(x2.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                &g2.get(x2.as_tensor())
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap(),
             );
             close(
                 &gb,
-                &g2.get(b2.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                &g2.get(b2.as_tensor())
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap(),
             );
         }
         let _ = dev;

@@ -87,8 +87,13 @@ pub fn build(name: &str, cfg: ScenarioConfig) -> Result<Arc<dyn Scenario>> {
     Ok(Arc::new(boxpush::BoxPush::new(name, cfg)?))
 }
 
+/// Credit by target box: with a box assignment (`--hierarchy scripted|learned`) each robot
+/// learns from its own box's progress, which its critic can predict; without one it falls back
+/// to `own` (docs/results.md, "credit").
 fn warehouse() -> ScenarioConfig {
-    ScenarioConfig::default()
+    let mut c = ScenarioConfig::default();
+    c.reward.credit = crate::config::Credit::Target;
+    c
 }
 
 fn push_one() -> ScenarioConfig {
@@ -211,7 +216,7 @@ fn warehouse_het() -> ScenarioConfig {
                 ..base
             },
         ],
-        ..ScenarioConfig::default()
+        ..warehouse()
     }
 }
 
