@@ -5,6 +5,7 @@ mod certs_cmd;
 mod dist_cmd;
 mod metrics_http;
 mod sim_cmd;
+mod study_cmd;
 mod train_cmd;
 
 use clap::{Parser, Subcommand};
@@ -58,6 +59,8 @@ enum Cmd {
     Act(dist_cmd::ActArgs),
     /// Make a private CA and TLS certificates signed by it (server, optional clients).
     Certs(certs_cmd::CertsArgs),
+    /// Run a grid of training runs and tabulate their deterministic evals (resumable).
+    Study(study_cmd::StudyArgs),
 }
 
 #[derive(Subcommand)]
@@ -103,6 +106,7 @@ fn main() {
         Cmd::Serve(a) => dist_cmd::serve(a),
         Cmd::Act(a) => dist_cmd::act(a),
         Cmd::Certs(a) => certs_cmd::certs(a),
+        Cmd::Study(a) => study_cmd::study(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");
