@@ -2,6 +2,7 @@
 
 mod bench_grpc;
 mod certs_cmd;
+mod dashboard;
 mod dist_cmd;
 mod metrics_http;
 mod sim_cmd;
@@ -61,6 +62,8 @@ enum Cmd {
     Certs(certs_cmd::CertsArgs),
     /// Run a grid of training runs and tabulate their deterministic evals (resumable).
     Study(study_cmd::StudyArgs),
+    /// Serve a live web dashboard over a folder of runs.
+    Dashboard(dashboard::DashboardArgs),
 }
 
 #[derive(Subcommand)]
@@ -107,6 +110,7 @@ fn main() {
         Cmd::Act(a) => dist_cmd::act(a),
         Cmd::Certs(a) => certs_cmd::certs(a),
         Cmd::Study(a) => study_cmd::study(a),
+        Cmd::Dashboard(a) => dashboard::dashboard(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

@@ -106,7 +106,7 @@ pub fn record(
 /// Writes the recording as `.svg` or `.gif`, chosen by extension.
 pub fn write(rec: &Recording, path: &Path) -> Result<()> {
     match path.extension().and_then(|e| e.to_str()) {
-        Some("svg") => Ok(std::fs::write(path, svg(rec))?),
+        Some("svg") => Ok(std::fs::write(path, to_svg(rec))?),
         Some("gif") => gif(rec, path),
         other => Err(SimError::Render {
             msg: format!(
@@ -121,7 +121,8 @@ const ROBOT_COLORS: [&str; 6] = [
     "#7b3fb5", "#2f6fd0", "#d07a2f", "#2fa36b", "#c23b7a", "#5b5b5b",
 ];
 
-fn svg(rec: &Recording) -> String {
+/// The recording as one animated SVG (SMIL), as `sim render --out X.svg` writes it.
+pub fn to_svg(rec: &Recording) -> String {
     use std::fmt::Write;
     let (hw, hh) = (rec.half[0], rec.half[1]);
     let dur = rec.frames.len() as f32 * rec.dt;
