@@ -102,7 +102,7 @@ fn run_dir(app: &App, name: &str) -> std::result::Result<PathBuf, Response> {
     Ok(dir)
 }
 
-fn find_runs(root: &Path, dir: &Path, depth: usize, out: &mut Vec<PathBuf>) {
+fn find_runs(dir: &Path, depth: usize, out: &mut Vec<PathBuf>) {
     if dir.join("config.json").is_file() {
         out.push(dir.to_path_buf());
         return;
@@ -120,7 +120,7 @@ fn find_runs(root: &Path, dir: &Path, depth: usize, out: &mut Vec<PathBuf>) {
         .collect();
     subs.sort();
     for s in subs {
-        find_runs(root, &s, depth - 1, out);
+        find_runs(&s, depth - 1, out);
     }
 }
 
@@ -174,7 +174,7 @@ fn count_lines(p: &Path) -> usize {
 
 async fn runs(State(app): State<Arc<App>>) -> Response {
     let mut dirs = Vec::new();
-    find_runs(&app.root, &app.root, 3, &mut dirs);
+    find_runs(&app.root, 3, &mut dirs);
     let list: Vec<Value> = dirs
         .iter()
         .filter_map(|d| {
