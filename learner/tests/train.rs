@@ -327,3 +327,178 @@ fn a_checkpoint_for_another_scenario_shape_is_refused_clearly() {
         .to_string();
     assert!(e.contains("agents=2") && e.contains("agents=1"), "{e}");
 }
+
+fn train_small(dir: &std::path::Path, c: TrainConfig) -> boxpush_learner::train::TrainSummary {
+    train_inline(
+        c,
+        &RunOptions {
+            run_dir: Some(dir.to_path_buf()),
+            quiet: true,
+            ..RunOptions::default()
+        },
+    )
+    .unwrap()
+}
+
+const SMALL: [&str; 3] = ["num_envs=4", "num_steps=32", "checkpoint_interval=0"];
+
+#[test]
+fn init_from_copies_every_matching_tensor_and_is_recorded() {
+    let a = tmp("init-a");
+    let mut set = SMALL.to_vec();
+    set.push("total_timesteps=1024");
+    train_small(&a, cfg("push-one", "ippo", &set));
+    let from = format!(
+        "init_from={}",
+        serde_json::to_string(a.to_str().unwrap()).unwrap()
+    );
+    let mut set_b = SMALL.to_vec();
+    set_b.push(&from);
+    set_b.push("seed=9");
+    let c = cfg("push-one", "ippo", &set_b);
+    let (learner, _) = boxpush_learner::train::make_learner(&c, &RunOptions::default()).unwrap();
+    assert_eq!(learner.updates, 0, "a warm start is a new run");
+    let path = checkpoint::resolve(&a).unwrap();
+    let (_, saved) = checkpoint::load(&path).unwrap();
+    let mut compared = 0;
+    for (name, var) in learner.model.named_vars() {
+        if boxpush_policy::model::is_buffer(&name) {
+            continue;
+        }
+        let want = saved
+            .get(&name)
+            .unwrap_or_else(|| panic!("{name} not in checkpoint"));
+        let got: Vec<f32> = var.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+        let want: Vec<f32> = want.flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(got, want, "{name} was not copied");
+        compared += 1;
+    }
+    assert!(compared >= 4, "{compared} tensors");
+    // A fresh learner with another seed differs, so the equality above is the warm start's.
+    let fresh = cfg("push-one", "ippo", &["seed=9"]);
+    let (l2, _) = boxpush_learner::train::make_learner(&fresh, &RunOptions::default()).unwrap();
+    let (n0, v0) = &l2.model.named_vars()[0];
+    let w0: Vec<f32> = v0.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+    let s0: Vec<f32> = saved[n0].flatten_all().unwrap().to_vec1().unwrap();
+    assert_ne!(w0, s0);
+    // The run records where it started from.
+    let b = tmp("init-b");
+    let mut set_run = set_b.clone();
+    set_run.push("total_timesteps=256");
+    train_small(&b, cfg("push-one", "ippo", &set_run));
+    let rec: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(b.join("config.json")).unwrap()).unwrap();
+    assert_eq!(rec["config"]["init_from"], a.to_str().unwrap());
+}
+
+#[test]
+fn curriculum_stages_advance_on_their_threshold_and_are_recorded() {
+    let toml = r#"
+stats_window = 4
+[[curriculum]]
+name = "near"
+set = ["min_goal_distance=0.3"]
+advance_at = 0.0
+[[curriculum]]
+name = "all"
+set = []
+advance_at = 1.0
+"#;
+    let set: Vec<String> = SMALL
+        .iter()
+        .map(|s| s.to_string())
+        .chain(["total_timesteps=8192".to_string()])
+        .collect();
+    let c = TrainConfig::resolve(Some("push-one"), Some("ippo"), Some(toml), &set).unwrap();
+    let dir = tmp("curriculum");
+    train_small(&dir, c);
+    let rows: Vec<serde_json::Value> = std::fs::read_to_string(dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let stages: Vec<u64> = rows
+        .iter()
+        .map(|r| r["curriculum/stage"].as_u64().unwrap())
+        .collect();
+    assert_eq!(stages[0], 0);
+    assert_eq!(
+        *stages.last().unwrap(),
+        1,
+        "passes stage 0 (threshold 0) and stays in stage 1 (every box of every episode)"
+    );
+    assert!(
+        stages.windows(2).all(|w| w[1] >= w[0]),
+        "stages only advance"
+    );
+    let rec: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
+    assert_eq!(rec["config"]["curriculum"][0]["name"], "near");
+    // A stage whose overrides are not scenario keys is refused when the config is loaded.
+    let bad = toml.replace("min_goal_distance=0.3", "no_such_key=1");
+    let e = TrainConfig::resolve(Some("push-one"), Some("ippo"), Some(&bad), &set);
+    assert!(
+        e.is_err(),
+        "a bad stage override must be rejected at load time"
+    );
+}
+
+#[test]
+fn the_learned_hierarchy_trains_its_high_level_and_evaluates_as_one_policy() {
+    let dir = tmp("learned-hl");
+    let mut set = SMALL.to_vec();
+    set.push("total_timesteps=512");
+    set.push("hierarchy.kind=learned");
+    let c = cfg("warehouse", "ippo", &set);
+    train_small(&dir, c);
+    let rows = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
+    let last: serde_json::Value = serde_json::from_str(rows.lines().last().unwrap()).unwrap();
+    assert!(last["high/decisions"].as_f64().unwrap() > 0.0, "{last}");
+    for k in ["high/entropy", "high/policy_loss", "high/value_loss"] {
+        assert!(last[k].as_f64().unwrap().is_finite(), "{k}: {last}");
+    }
+    let r = evaluate(&dir, 2, true, 0, 2, &[]).unwrap();
+    assert_eq!(r.episodes, 2);
+    assert!(r.boxes_delivered_frac.is_finite());
+}
+
+#[test]
+fn a_wall_time_budget_ends_the_run_with_a_checkpoint() {
+    let dir = tmp("wall");
+    let mut set = SMALL.to_vec();
+    set.push("total_timesteps=1000000000");
+    set.push("max_wall_secs=1.5");
+    let s = train_small(&dir, cfg("push-one", "ippo", &set));
+    assert!(s.env_steps < 1_000_000_000);
+    assert!(s.wall_s >= 1.5, "stopped before its budget: {}", s.wall_s);
+    assert!(checkpoint::resolve(&dir).is_ok(), "no final checkpoint");
+    let rows = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
+    let last: serde_json::Value = serde_json::from_str(rows.lines().last().unwrap()).unwrap();
+    assert!(last["time/wall_s"].as_f64().unwrap() >= 1.4, "{last}");
+    let e = TrainConfig::resolve(Some("push-one"), None, None, &["max_wall_secs=-1".into()]);
+    assert!(e.unwrap_err().to_string().contains("max_wall_secs"));
+}
+
+#[test]
+fn warehouse_defaults_are_the_documented_ones() {
+    let c = cfg("warehouse", "ippo", &[]);
+    assert_eq!(c.dist, boxpush_learner::dist::DistKind::Beta);
+    assert_eq!(
+        c.hierarchy.kind,
+        boxpush_policy::hierarchy::HierarchyKind::Scripted
+    );
+    assert_eq!(c.env.reward.credit, boxpush_sim::config::Credit::Target);
+    assert!(
+        c.max_wall_secs > 0.0 && c.max_wall_secs <= 900.0,
+        "the README run fits 15 minutes"
+    );
+    // warehouse-het shares them; other scenarios keep theirs.
+    let h = cfg("warehouse-het", "mappo", &[]);
+    assert_eq!(h.env.reward.credit, boxpush_sim::config::Credit::Target);
+    let p = cfg("push-one", "ippo", &[]);
+    assert_eq!(
+        p.hierarchy.kind,
+        boxpush_policy::hierarchy::HierarchyKind::None
+    );
+    assert_eq!(p.max_wall_secs, 0.0);
+}
