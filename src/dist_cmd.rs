@@ -412,6 +412,18 @@ pub fn act(a: ActArgs) -> Result<()> {
     })
 }
 
+/// Envs per actor of a local cluster: the run's `num_envs` split among the actors, so that one
+/// update's batch holds a chunk from every actor, each made with the weights of the update
+/// before (policy lag about 1), and the batch has the size it has inline. With one full-size
+/// chunk per actor, each update trained on one actor's chunk while the others' waited in the
+/// queue (lag 5-7 versions on push-one and pair-large). `None` (every actor runs `num_envs`)
+/// when the split is uneven or would break the GRPO groups.
+fn actor_envs(num_envs: usize, group_size: usize, actors: usize) -> Option<usize> {
+    let n = num_envs / actors.max(1);
+    (actors > 1 && n > 0 && num_envs.is_multiple_of(actors) && n.is_multiple_of(group_size.max(1)))
+        .then_some(n)
+}
+
 /// Distributed `boxpush train`: a learner and N actor child processes on loopback.
 pub fn train_cluster(
     cfg: &ConfigArgs,
@@ -473,7 +485,8 @@ pub fn train_cluster(
         largs.push("--quiet".into());
     }
     // Validate the config here so a typo fails before any process starts.
-    cfg.resolve()?;
+    let resolved = cfg.resolve()?;
+    let envs = actor_envs(resolved.num_envs, resolved.group_size, actors);
     let url = format!("http://{listen}");
     runtime()?.block_on(async move {
         let mut learner = Command::new(&exe)
@@ -485,6 +498,7 @@ pub fn train_cluster(
             Command::new(&exe)
                 .args(["actor", "--learner", &url, "--id", &format!("actor-{i}")])
                 .args(["--metrics-listen", &actor_metrics[i].to_string()])
+                .args(envs.iter().flat_map(|n| ["--envs".to_string(), n.to_string()]))
                 .env("RAYON_NUM_THREADS", "1")
                 .kill_on_drop(true)
                 .spawn()

@@ -207,6 +207,15 @@ impl TrainConfig {
             c.kl_coef = 0.02;
             c.learning_rate = 3e-4;
             c.norm_adv = false;
+            // docs/results.md, "critic-less": with Normal actions the mean drifts past the
+            // action bounds (the env clips, so nothing pulls it back) and tgrpo diverged; the
+            // bounded Beta learns. Seed 002's budget for pair-large is 5 M steps.
+            c.dist = DistKind::Beta;
+            c.total_timesteps = 5_000_000;
+        }
+        if scenario == "pair-large" && !grouped {
+            // The budget docs/results.md reports pair-large at (mappo: 1.00 deterministic).
+            c.total_timesteps = 3_000_000;
         }
         if scenario.starts_with("warehouse") {
             // docs/results.md, "warehouse": the scripted box assignment with an egocentric
@@ -219,7 +228,7 @@ impl TrainConfig {
             if !grouped {
                 c.learning_rate = 1e-3;
             }
-            c.total_timesteps = 5_000_000;
+            c.total_timesteps = 12_000_000;
             c.max_wall_secs = 840.0;
         }
         Ok(c)
