@@ -137,6 +137,45 @@ pub fn group_relative(returns: &[f32]) -> Vec<f32> {
         .collect()
 }
 
+/// GRPO with a per-step group baseline: `G_{i,t} = Σ_{j≥t} γ^{j−t} r_{i,j}` is compared with
+/// the same step of the group's other episodes still running at `t`,
+/// `A_{i,t} = (G_{i,t} − mean_j G_{j,t}) / std_j G_{j,t}` (population std; 0 where fewer than
+/// two episodes run or the std is below [`ZERO_STD`]). Still critic-less: the group is the
+/// baseline, but an action is no longer credited with rewards that came before it.
+pub fn group_to_go(rewards: &[Vec<f32>], gamma: f32) -> Vec<Vec<f32>> {
+    let g = f64::from(gamma);
+    let to_go: Vec<Vec<f64>> = rewards
+        .iter()
+        .map(|ep| {
+            let mut acc = 0.0;
+            let mut out = vec![0.0; ep.len()];
+            for (t, &r) in ep.iter().enumerate().rev() {
+                acc = f64::from(r) + g * acc;
+                out[t] = acc;
+            }
+            out
+        })
+        .collect();
+    let mut out: Vec<Vec<f32>> = rewards.iter().map(|ep| vec![0.0; ep.len()]).collect();
+    let max_len = rewards.iter().map(Vec::len).max().unwrap_or(0);
+    for t in 0..max_len {
+        let alive: Vec<f64> = to_go.iter().filter_map(|ep| ep.get(t).copied()).collect();
+        if alive.len() < 2 {
+            continue;
+        }
+        let (mean, std) = mean_pop_std(alive.iter().copied());
+        if std < ZERO_STD {
+            continue;
+        }
+        for (ep, o) in to_go.iter().zip(out.iter_mut()) {
+            if let Some(&x) = ep.get(t) {
+                o[t] = ((x - mean) / std) as f32;
+            }
+        }
+    }
+    out
+}
+
 /// TGRPO step-level advantage `S_{i,t}`: for `G` episodes of possibly different lengths,
 /// normalise `r_{i,t}` across the episodes still alive at step `t` (population std, same
 /// zero-variance guard as [`group_relative`]; a step where only one episode is alive gets 0).
@@ -549,6 +588,27 @@ mod tests {
         let mut one = [5.0];
         normalize(&mut one);
         assert_eq!(one, [5.0]);
+    }
+
+    #[test]
+    fn grpo_to_go_by_hand() {
+        // γ = 1: returns-to-go [3, 2] and [1, 0] and [2]; at t = 0 the group is {3, 1, 2}
+        // (mean 2, population std sqrt(2/3)); at t = 1 it is {2, 0} (mean 1, std 1); the third
+        // episode has ended.
+        let a = group_to_go(&[vec![1.0, 2.0], vec![1.0, 0.0], vec![2.0]], 1.0);
+        let s = (2.0f64 / 3.0).sqrt();
+        assert!((f64::from(a[0][0]) - 1.0 / s).abs() < 1e-6, "{a:?}");
+        assert!((f64::from(a[1][0]) + 1.0 / s).abs() < 1e-6, "{a:?}");
+        assert!(a[2][0].abs() < 1e-6, "{a:?}");
+        assert_eq!((a[0][1], a[1][1]), (1.0, -1.0));
+        // γ = 0.5 discounts: to-go of [0, 2] is [1, 2]; of [0, 0] is [0, 0].
+        let b = group_to_go(&[vec![0.0, 2.0], vec![0.0, 0.0]], 0.5);
+        assert_eq!(b, vec![vec![1.0, 1.0], vec![-1.0, -1.0]]);
+        // A group whose members all scored the same carries no signal.
+        assert_eq!(
+            group_to_go(&[vec![1.0], vec![1.0]], 1.0),
+            vec![vec![0.0], vec![0.0]]
+        );
     }
 
     #[test]

@@ -120,6 +120,12 @@ pub struct TrainConfig {
     pub ref_update_interval: u64,
     /// TGRPO α1 (step-level weight).
     pub tgrpo_alpha1: f32,
+    /// GRPO's baseline: `false` gives every step of an episode the group-normalised episode
+    /// return (Shao et al. 2024, outcome supervision); `true` compares each step's discounted
+    /// return-to-go with the same step of the other episodes of the group, so an action is
+    /// credited only with what followed it.
+    #[serde(default)]
+    pub grpo_to_go: bool,
     /// TGRPO α2 (trajectory-level weight).
     pub tgrpo_alpha2: f32,
     /// Env-stepping threads per rollout worker.
@@ -189,6 +195,7 @@ impl TrainConfig {
             kl_coef: 0.0,
             ref_update_interval: 10,
             tgrpo_alpha1: 0.5,
+            grpo_to_go: false,
             tgrpo_alpha2: 1.0,
             threads: 1,
             hierarchy: boxpush_policy::hierarchy::HierarchyConfig::default(),
@@ -212,6 +219,9 @@ impl TrainConfig {
             // bounded Beta learns. Seed 002's budget for pair-large is 5 M steps.
             c.dist = DistKind::Beta;
             c.total_timesteps = 5_000_000;
+            // docs/results.md: the per-step group baseline learns about twice as fast as the
+            // episode-level one (`grpo_to_go=false`, seed 003's form).
+            c.grpo_to_go = true;
         }
         if scenario == "pair-large" && !grouped {
             // The budget docs/results.md reports pair-large at (mappo: 1.00 deterministic).
@@ -476,6 +486,7 @@ pub const RESUME_SAFE_KEYS: &[&str] = &[
     "gamma",
     "gae_lambda",
     "tgrpo_alpha1",
+    "grpo_to_go",
     "tgrpo_alpha2",
 ];
 

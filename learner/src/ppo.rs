@@ -18,7 +18,7 @@ use serde::Serialize;
 
 use boxpush_sim::Trajectory;
 
-use crate::advantage::{RunningMeanStd, gae, group_relative, tgrpo};
+use crate::advantage::{RunningMeanStd, gae, group_relative, group_to_go, tgrpo};
 use crate::algo::{AdvantageKind, CriticKind};
 use crate::config::TrainConfig;
 use crate::error::{LearnerError, Result};
@@ -550,20 +550,24 @@ impl Learner {
                         let eps: Vec<Vec<f32>> = (group * g..(group + 1) * g)
                             .map(|env| episode(env, robot))
                             .collect();
-                        let per_step: Vec<Vec<f32>> = if parts.advantage
-                            == AdvantageKind::GroupRelative
-                        {
-                            let returns: Vec<f32> = eps.iter().map(|r| r.iter().sum()).collect();
-                            let a = group_relative(&returns);
-                            eps.iter().zip(a).map(|(r, a)| vec![a; r.len()]).collect()
-                        } else {
-                            tgrpo(
-                                &eps,
-                                self.cfg.tgrpo_alpha1,
-                                self.cfg.tgrpo_alpha2,
-                                self.cfg.gamma,
-                            )
-                        };
+                        let per_step: Vec<Vec<f32>> =
+                            if parts.advantage == AdvantageKind::GroupRelative {
+                                if self.cfg.grpo_to_go {
+                                    group_to_go(&eps, self.cfg.gamma)
+                                } else {
+                                    let returns: Vec<f32> =
+                                        eps.iter().map(|r| r.iter().sum()).collect();
+                                    let a = group_relative(&returns);
+                                    eps.iter().zip(a).map(|(r, a)| vec![a; r.len()]).collect()
+                                }
+                            } else {
+                                tgrpo(
+                                    &eps,
+                                    self.cfg.tgrpo_alpha1,
+                                    self.cfg.tgrpo_alpha2,
+                                    self.cfg.gamma,
+                                )
+                            };
                         for (k, env) in (group * g..(group + 1) * g).enumerate() {
                             let mut j = 0;
                             for s in 0..steps {
