@@ -375,3 +375,46 @@ fn the_learner_killed_and_resumed_keeps_its_counter_and_actors_reconnect() {
         "actor did not reconnect:\n{log}"
     );
 }
+
+/// `train --actors 2` splits the envs between the actors and runs them in lockstep: every
+/// update trains on chunks of the current policy (lag 0), as inline training does.
+#[test]
+fn a_local_cluster_trains_on_current_policy_data() {
+    let dir = tmp("lockstep");
+    let run = dir.join("run");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_boxpush"))
+        .args([
+            "train",
+            "--actors",
+            "2",
+            "--quiet",
+            "--run-dir",
+            run.to_str().unwrap(),
+            "--scenario",
+            "push-one",
+            "--set",
+            "num_envs=8",
+            "--set",
+            "num_steps=32",
+            "--set",
+            "total_timesteps=12800",
+        ])
+        .env("RAYON_NUM_THREADS", "1")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let rows = metrics(&dir);
+    assert!(rows.len() >= 40, "{} updates", rows.len());
+    // Each update's batch is one 4-env chunk from each actor.
+    let lags: Vec<f64> = rows
+        .iter()
+        .skip(1)
+        .map(|r| r["charts/policy_lag_mean"].as_f64().unwrap())
+        .collect();
+    let mean = lags.iter().sum::<f64>() / lags.len() as f64;
+    assert!(mean <= 0.25, "mean policy lag {mean} (lags {lags:?})");
+}

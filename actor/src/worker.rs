@@ -4,6 +4,9 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
+/// The longest an actor in lockstep waits for the update its chunk feeds.
+const LOCKSTEP_WAIT: Duration = Duration::from_secs(2);
+
 use tokio::sync::mpsc;
 use tokio_stream::StreamExt;
 use tokio_util::sync::CancellationToken;
@@ -192,6 +195,7 @@ async fn session(
         return Ok(Ended::Complete);
     }
     *slot.0.lock().unwrap_or_else(|p| p.into_inner()) = Some((first.version, first.safetensors));
+    let (ver_tx, mut ver_rx) = tokio::sync::watch::channel(first.version);
     let watch_slot = slot.clone();
     let complete = Arc::new(AtomicBool::new(false));
     let watch_complete = complete.clone();
@@ -213,8 +217,10 @@ async fn session(
                             ),
                         });
                     }
+                    let v = wm.version;
                     *watch_slot.0.lock().unwrap_or_else(|p| p.into_inner()) =
-                        Some((wm.version, wm.safetensors))
+                        Some((v, wm.safetensors));
+                    ver_tx.send_replace(v);
                 }
                 Err(e) => return Err::<(), ActorError>(ActorError::from(e)),
             }
@@ -324,6 +330,12 @@ async fn session(
             }
             metrics::counter!(telemetry::CHUNKS_SENT).increment(1);
             metrics::counter!(telemetry::ENV_STEPS).increment(t.env_steps() as u64);
+            if w.lockstep() {
+                // Wait for the update this chunk feeds; a timeout (a dead or slow peer, a
+                // learner that needs more chunks) just lets the next chunk start.
+                let used = t.policy_version;
+                let _ = tokio::time::timeout(LOCKSTEP_WAIT, ver_rx.wait_for(|v| *v > used)).await;
+            }
         }
         if stop.load(Ordering::Relaxed) {
             break Ok(Ended::Stopped);

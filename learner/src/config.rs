@@ -120,6 +120,12 @@ pub struct TrainConfig {
     pub ref_update_interval: u64,
     /// TGRPO α1 (step-level weight).
     pub tgrpo_alpha1: f32,
+    /// Actors wait after each chunk for the weights trained on it (up to a couple of
+    /// seconds, so a dead peer cannot stall the others): with `num_envs` split among the
+    /// actors, each update then trains on chunks of the current policy only, as inline
+    /// training does, while the actors still step their envs in parallel.
+    #[serde(default)]
+    pub lockstep_actors: bool,
     /// GRPO's baseline: `false` gives every step of an episode the group-normalised episode
     /// return (Shao et al. 2024, outcome supervision); `true` compares each step's discounted
     /// return-to-go with the same step of the other episodes of the group, so an action is
@@ -196,6 +202,7 @@ impl TrainConfig {
             ref_update_interval: 10,
             tgrpo_alpha1: 0.5,
             grpo_to_go: false,
+            lockstep_actors: true,
             tgrpo_alpha2: 1.0,
             threads: 1,
             hierarchy: boxpush_policy::hierarchy::HierarchyConfig::default(),
@@ -447,6 +454,7 @@ impl TrainConfig {
             seed: self.seed,
             threads: self.threads,
             hierarchy: self.hierarchy.clone(),
+            lockstep: self.lockstep_actors,
         }
     }
 
@@ -487,6 +495,7 @@ pub const RESUME_SAFE_KEYS: &[&str] = &[
     "gae_lambda",
     "tgrpo_alpha1",
     "grpo_to_go",
+    "lockstep_actors",
     "tgrpo_alpha2",
 ];
 

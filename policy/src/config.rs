@@ -38,6 +38,10 @@ pub struct RolloutConfig {
     pub threads: usize,
     /// The box-assignment layer.
     pub hierarchy: HierarchyConfig,
+    /// Lockstep: after sending a chunk, wait (briefly) for the weights that chunk trains, so
+    /// every chunk is made by the newest policy (see `TrainConfig::lockstep_actors`).
+    #[serde(default)]
+    pub lockstep: bool,
 }
 
 impl RolloutConfig {

@@ -39,6 +39,7 @@ pub struct Worker {
     pub stage: u32,
     steps: usize,
     id: String,
+    lockstep: bool,
 }
 
 impl Worker {
@@ -65,7 +66,13 @@ impl Worker {
             stage: cfg.stage,
             steps: cfg.steps,
             id: id.to_string(),
+            lockstep: cfg.lockstep,
         })
+    }
+
+    /// Whether the run asks actors to wait for the weights each chunk trains.
+    pub fn lockstep(&self) -> bool {
+        self.lockstep
     }
 
     /// Applies new weights if there are any, then collects and submits one chunk.
