@@ -4,9 +4,6 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-/// The longest an actor in lockstep waits for the update its chunk feeds.
-const LOCKSTEP_WAIT: Duration = Duration::from_secs(2);
-
 use tokio::sync::mpsc;
 use tokio_stream::StreamExt;
 use tokio_util::sync::CancellationToken;
@@ -20,6 +17,9 @@ use boxpush_sim::Trajectory;
 use crate::ActorError;
 use crate::client::{Backoff, Connect};
 use crate::telemetry::{self, InFlight};
+
+/// The longest an actor in lockstep waits for the update its chunk feeds.
+const LOCKSTEP_WAIT: Duration = Duration::from_secs(2);
 
 /// Settings of one actor process.
 #[derive(Clone, Debug)]
