@@ -830,7 +830,7 @@ mod tests {
         // scipy.stats.trim_mean([1, 2, 3, 4, 100, 7, 5, 6], 0.25) == 4.5
         assert_eq!(iqm(&[1.0, 2.0, 3.0, 4.0, 100.0, 7.0, 5.0, 6.0]), 4.5);
         // n = 3 cuts nothing: the mean.
-        assert_eq!(iqm(&[0.0, 0.3, 0.9]), 0.4);
+        assert!((iqm(&[0.0, 0.3, 0.9]) - 0.4).abs() < 1e-12);
         // scipy.stats.trim_mean([0, 1, 2, 3, 10], 0.25) == 2.0 (cuts one from each end)
         assert_eq!(iqm(&[10.0, 0.0, 1.0, 2.0, 3.0]), 2.0);
     }
