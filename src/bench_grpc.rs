@@ -156,7 +156,21 @@ pub async fn run(scenario: &str, seconds: f64) -> Result<serde_json::Value> {
     // Act latency: a checkpoint of a fresh model, served with and without batching.
     let dir = std::env::temp_dir().join(format!("boxpush-bench-grpc-{}", std::process::id()));
     let ckpt = boxpush_learner::checkpoint::save(&dir, &learner, 0)?;
-    let obs = traj.obs[..traj.agents * traj.obs_dim].to_vec();
+    // Policy.Act takes the scenario's observation (a hierarchical policy derives its
+    // low-level view itself), not the low-level view the chunks carry; a real one from a reset.
+    let obs = {
+        let sc = boxpush_sim::scenarios::make::<&str>(scenario, &[])?;
+        let env = boxpush_sim::VecEnv::new(
+            sc,
+            boxpush_sim::VecEnvConfig {
+                num_envs: 1,
+                seed: 0,
+                group_size: 1,
+                threads: 1,
+            },
+        )?;
+        env.obs.clone()
+    };
     let mut act = Vec::new();
     for max_batch in [1usize, 256] {
         let p = port()?;
