@@ -143,31 +143,39 @@ pub fn group_relative(returns: &[f32]) -> Vec<f32> {
 /// two episodes run or the std is below [`ZERO_STD`]). Still critic-less: the group is the
 /// baseline, but an action is no longer credited with rewards that came before it.
 pub fn group_to_go(rewards: &[Vec<f32>], gamma: f32) -> Vec<Vec<f32>> {
-    let g = f64::from(gamma);
     let to_go: Vec<Vec<f64>> = rewards
         .iter()
-        .map(|ep| {
-            let mut acc = 0.0;
-            let mut out = vec![0.0; ep.len()];
-            for (t, &r) in ep.iter().enumerate().rev() {
-                acc = f64::from(r) + g * acc;
-                out[t] = acc;
-            }
-            out
-        })
+        .map(|ep| discounted_to_go(ep, f64::from(gamma), f64::from))
         .collect();
-    let mut out: Vec<Vec<f32>> = rewards.iter().map(|ep| vec![0.0; ep.len()]).collect();
-    let max_len = rewards.iter().map(Vec::len).max().unwrap_or(0);
+    per_step_z(&to_go)
+}
+
+/// `Σ_{j≥t} γ^{j−t} f(r_j)` for every step `t` of one episode.
+fn discounted_to_go(ep: &[f32], gamma: f64, f: impl Fn(f32) -> f64) -> Vec<f64> {
+    let mut acc = 0.0;
+    let mut out = vec![0.0; ep.len()];
+    for (t, &r) in ep.iter().enumerate().rev() {
+        acc = f(r) + gamma * acc;
+        out[t] = acc;
+    }
+    out
+}
+
+/// For every step `t`, the z-score (population std) of each episode's value at `t` across the
+/// episodes still running at `t`; 0 where fewer than two run or the std is below [`ZERO_STD`].
+fn per_step_z(values: &[Vec<f64>]) -> Vec<Vec<f32>> {
+    let mut out: Vec<Vec<f32>> = values.iter().map(|ep| vec![0.0; ep.len()]).collect();
+    let max_len = values.iter().map(Vec::len).max().unwrap_or(0);
     for t in 0..max_len {
-        let alive: Vec<f64> = to_go.iter().filter_map(|ep| ep.get(t).copied()).collect();
-        if alive.len() < 2 {
+        let alive = values.iter().filter_map(|ep| ep.get(t).copied());
+        if alive.clone().count() < 2 {
             continue;
         }
-        let (mean, std) = mean_pop_std(alive.iter().copied());
+        let (mean, std) = mean_pop_std(alive);
         if std < ZERO_STD {
             continue;
         }
-        for (ep, o) in to_go.iter().zip(out.iter_mut()) {
+        for (ep, o) in values.iter().zip(out.iter_mut()) {
             if let Some(&x) = ep.get(t) {
                 o[t] = ((x - mean) / std) as f32;
             }
@@ -180,27 +188,11 @@ pub fn group_to_go(rewards: &[Vec<f32>], gamma: f32) -> Vec<Vec<f32>> {
 /// normalise `r_{i,t}` across the episodes still alive at step `t` (population std, same
 /// zero-variance guard as [`group_relative`]; a step where only one episode is alive gets 0).
 pub fn step_relative(rewards: &[Vec<f32>]) -> Vec<Vec<f32>> {
-    let mut out: Vec<Vec<f32>> = rewards.iter().map(|ep| vec![0.0; ep.len()]).collect();
-    let max_len = rewards.iter().map(Vec::len).max().unwrap_or(0);
-    for t in 0..max_len {
-        let alive = rewards
-            .iter()
-            .filter_map(|ep| ep.get(t))
-            .map(|&r| f64::from(r));
-        if alive.clone().count() < 2 {
-            continue;
-        }
-        let (mean, std) = mean_pop_std(alive);
-        if std < ZERO_STD {
-            continue;
-        }
-        for (ep, o) in rewards.iter().zip(out.iter_mut()) {
-            if let Some(&r) = ep.get(t) {
-                o[t] = ((f64::from(r) - mean) / std) as f32;
-            }
-        }
-    }
-    out
+    let values: Vec<Vec<f64>> = rewards
+        .iter()
+        .map(|ep| ep.iter().map(|&r| f64::from(r)).collect())
+        .collect();
+    per_step_z(&values)
 }
 
 /// TGRPO's fused advantage `A_{i,t} = α₁ · S_{i,t} + α₂ · T_i`.
@@ -229,18 +221,9 @@ pub fn step_to_go(rewards: &[Vec<f32>], gamma: f32) -> Vec<Vec<f32>> {
     if std < ZERO_STD {
         return rewards.iter().map(|e| vec![0.0; e.len()]).collect();
     }
-    let g = f64::from(gamma);
     let to_go: Vec<Vec<f64>> = rewards
         .iter()
-        .map(|ep| {
-            let mut acc = 0.0;
-            let mut out = vec![0.0; ep.len()];
-            for (t, &r) in ep.iter().enumerate().rev() {
-                acc = (f64::from(r) - mean) / std + g * acc;
-                out[t] = acc;
-            }
-            out
-        })
+        .map(|ep| discounted_to_go(ep, f64::from(gamma), |r| (f64::from(r) - mean) / std))
         .collect();
     let (_, scale) = mean_pop_std(to_go.iter().flatten().copied());
     let scale = if scale < ZERO_STD { 1.0 } else { scale };
