@@ -6,8 +6,8 @@
 //! - `GET /api/runs`: every run folder under `--runs` (a folder holding `config.json`, up to
 //!   three levels deep, so study cells are found too) with its config and the keys it overrides
 //!   against its scenario's and algorithm's preset;
-//! - `GET /api/metrics?run=R&from=N`, `GET /api/timings?run=R&from=N`: rows N.. of
-//!   metrics.jsonl / timings.jsonl;
+//! - `GET /api/metrics?run=R&from=B`, `GET /api/timings?run=R&from=B`: the rows of
+//!   metrics.jsonl / timings.jsonl after byte offset B (the previous answer's `next`);
 //! - `GET /api/replay?run=R&seed=S`: an animated SVG of one deterministic episode of the run's
 //!   latest checkpoint, drawn by the simulator's renderer.
 
@@ -168,10 +168,6 @@ pub fn overrides(cfg: &Value) -> BTreeMap<String, Value> {
         .collect()
 }
 
-fn count_lines(p: &Path) -> usize {
-    std::fs::read_to_string(p).map_or(0, |t| t.lines().filter(|l| !l.trim().is_empty()).count())
-}
-
 async fn runs(State(app): State<Arc<App>>) -> Response {
     let mut dirs = Vec::new();
     find_runs(&app.root, 3, &mut dirs);
@@ -195,7 +191,6 @@ async fn runs(State(app): State<Arc<App>>) -> Response {
                 "seed": cfg["seed"],
                 "hierarchy": cfg["hierarchy"]["kind"],
                 "overrides": overrides(&cfg),
-                "rows": count_lines(&d.join("metrics.jsonl")),
                 "checkpoints": checkpoints,
             }))
         })
@@ -206,24 +201,34 @@ async fn runs(State(app): State<Arc<App>>) -> Response {
 #[derive(Deserialize)]
 struct RowsQuery {
     run: String,
+    /// Byte offset: the `next` of the previous answer.
     #[serde(default)]
-    from: usize,
+    from: u64,
 }
 
-/// Rows `from..` of a JSONL file; a half-written last line is left for the next poll.
-fn rows_from(path: &Path, from: usize) -> Value {
-    let text = std::fs::read_to_string(path).unwrap_or_default();
-    let complete = match text.rfind('\n') {
-        Some(i) => &text[..=i],
-        None => "",
+/// The complete rows of a JSONL file after byte offset `from`, and the offset to ask for next
+/// (a half-written last line waits for the next poll). Each poll reads only what was appended.
+/// A file shorter than `from` was rewritten (a resumed run trims its rows): it is read from the
+/// start and the answer says `reset`, so the page drops what it had.
+fn rows_from(path: &Path, from: u64) -> Value {
+    use std::io::{Read, Seek, SeekFrom};
+    let Ok(mut f) = std::fs::File::open(path) else {
+        return json!({ "next": 0, "reset": from > 0, "rows": [] });
     };
-    let lines: Vec<&str> = complete.lines().filter(|l| !l.trim().is_empty()).collect();
-    let rows: Vec<Value> = lines
-        .iter()
-        .skip(from)
+    let len = f.metadata().map_or(0, |m| m.len());
+    let reset = from > len;
+    let start = if reset { 0 } else { from };
+    let mut buf = Vec::new();
+    if f.seek(SeekFrom::Start(start)).is_err() || f.read_to_end(&mut buf).is_err() {
+        return json!({ "next": from, "reset": false, "rows": [] });
+    }
+    let complete = buf.iter().rposition(|&b| b == b'\n').map_or(0, |i| i + 1);
+    let rows: Vec<Value> = String::from_utf8_lossy(&buf[..complete])
+        .lines()
+        .filter(|l| !l.trim().is_empty())
         .map(|l| serde_json::from_str(l).unwrap_or(Value::Null))
         .collect();
-    json!({ "from": from, "next": lines.len().max(from), "rows": rows })
+    json!({ "next": start + complete as u64, "reset": reset, "rows": rows })
 }
 
 async fn metrics(State(app): State<Arc<App>>, Query(q): Query<RowsQuery>) -> Response {
