@@ -224,19 +224,8 @@ async fn a_register_flood_and_idle_streams_keep_memory_flat() {
 fn a_finished_run_ends_every_process_with_exit_code_zero() {
     let dir = tmp("finish");
     let port = free_port();
-    let listen = format!("127.0.0.1:{port}");
-    let run = dir.join("run");
-    let mut args = vec![
-        "learner",
-        "--listen",
-        &listen,
-        "--run-dir",
-        run.to_str().unwrap(),
-    ];
-    args.extend_from_slice(FAST);
-    args.extend_from_slice(&["--set", "total_timesteps=200000"]);
     let out = dir.join("learner.json");
-    let mut l = spawn_with_stdout(&args, &dir.join("learner.log"), Some(&out));
+    let mut l = learner_with_summary(port, &dir, &["--set", "total_timesteps=200000"]);
     let mut a0 = actor(port, &dir, "a0");
     let mut a1 = actor(port, &dir, "a1");
     let st = wait_exit(&mut l, 300).expect("the learner did not finish its budget");
@@ -262,18 +251,8 @@ fn a_finished_run_ends_every_process_with_exit_code_zero() {
 fn sigterm_trains_every_acked_step_before_the_final_checkpoint() {
     let dir = tmp("drain");
     let port = free_port();
-    let listen = format!("127.0.0.1:{port}");
-    let run = dir.join("run");
-    let mut args = vec![
-        "learner",
-        "--listen",
-        &listen,
-        "--run-dir",
-        run.to_str().unwrap(),
-    ];
-    args.extend_from_slice(FAST);
     let out = dir.join("learner.json");
-    let mut l = spawn_with_stdout(&args, &dir.join("learner.log"), Some(&out));
+    let mut l = learner_with_summary(port, &dir, &[]);
     let _a0 = actor(port, &dir, "a0");
     let _a1 = actor(port, &dir, "a1");
     wait_until(60, "some updates", || metrics(&dir).len() >= 10);

@@ -128,20 +128,35 @@ pub const FAST: &[&str] = &[
     "--quiet",
 ];
 
-pub fn learner(port: u16, dir: &Path, extra: &[&str]) -> Proc {
-    let listen = format!("127.0.0.1:{port}");
-    let run = dir.join("run");
-    let mut args = vec![
-        "learner",
-        "--listen",
-        &listen,
-        "--run-dir",
-        run.to_str().unwrap(),
+/// `learner --listen 127.0.0.1:PORT --run-dir DIR/run`, then [`FAST`] and `extra`.
+pub fn learner_args(port: u16, dir: &Path, extra: &[&str]) -> Vec<String> {
+    let mut args: Vec<String> = vec![
+        "learner".into(),
+        "--listen".into(),
+        format!("127.0.0.1:{port}"),
+        "--run-dir".into(),
+        dir.join("run").display().to_string(),
     ];
-    args.extend_from_slice(FAST);
-    args.extend_from_slice(extra);
+    args.extend(FAST.iter().chain(extra).map(|s| s.to_string()));
+    args
+}
+
+pub fn learner(port: u16, dir: &Path, extra: &[&str]) -> Proc {
+    let args = learner_args(port, dir, extra);
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
     let n = std::fs::read_dir(dir).map(|d| d.count()).unwrap_or(0);
     spawn(&args, &dir.join(format!("learner-{n}.log")))
+}
+
+/// A learner whose stdout (its JSON summary) goes to DIR/learner.json; log in DIR/learner.log.
+pub fn learner_with_summary(port: u16, dir: &Path, extra: &[&str]) -> Proc {
+    let args = learner_args(port, dir, extra);
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    spawn_with_stdout(
+        &args,
+        &dir.join("learner.log"),
+        Some(&dir.join("learner.json")),
+    )
 }
 
 pub fn actor(port: u16, dir: &Path, id: &str) -> Proc {
