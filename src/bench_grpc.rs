@@ -72,6 +72,8 @@ pub async fn run(scenario: &str, seconds: f64) -> Result<serde_json::Value> {
     let chunk_steps = traj.env_steps() as u64;
     let chunk_bytes = chunk_from_trajectory(&traj, "", 0).encoded_len() as u64;
 
+    let control = control_latency(scenario).await?;
+
     let mut ingest = Vec::new();
     for clients in [1usize, 2, 4] {
         let p = port()?;
@@ -234,8 +236,83 @@ pub async fn run(scenario: &str, seconds: f64) -> Result<serde_json::Value> {
         "scenario": scenario,
         "chunk_env_steps": chunk_steps,
         "chunk_bytes": chunk_bytes,
+        "control": control,
         "ingest": ingest,
         "act": act,
     }))
     .context("bench grpc")
+}
+
+/// p50/p99 (µs) of a sample.
+fn percentiles(mut lat: Vec<f64>) -> serde_json::Value {
+    lat.sort_by(f64::total_cmp);
+    let pct = |q: f64| {
+        lat.get(((lat.len() as f64 - 1.0) * q) as usize)
+            .copied()
+            .unwrap_or(0.0)
+    };
+    json!({"n": lat.len(), "p50_us": pct(0.5), "p99_us": pct(0.99)})
+}
+
+/// Control-plane latency on an idle loopback learner: `Register` (its response carries the
+/// config JSON, several TCP segments) and a weights message (the whole actor model, as every
+/// broadcast sends it), timed from the `WatchWeights` call to the arrival of the learner's
+/// current weights. Both are where Nagle's algorithm meeting delayed ACKs would add ~40 ms.
+async fn control_latency(scenario: &str) -> Result<serde_json::Value> {
+    const ROUNDS: usize = 200;
+    let p = port()?;
+    let _srv = spawn(&[
+        "learner".into(),
+        "--listen".into(),
+        format!("127.0.0.1:{p}"),
+        "--scenario".into(),
+        scenario.into(),
+        "--set".into(),
+        "total_timesteps=1000000000000".into(),
+        "--quiet".into(),
+    ])?;
+    let c = connect(&format!("http://127.0.0.1:{p}")).await?;
+    let mut client = c.learner().await?;
+    let mut register = Vec::with_capacity(ROUNDS);
+    let mut session = String::new();
+    let mut response_bytes = 0;
+    for _ in 0..ROUNDS {
+        let t = Instant::now();
+        let reg = client
+            .register(pb::RegisterRequest {
+                protocol_version: PROTOCOL_VERSION,
+                actor_id: "bench-control".into(),
+                run_id: "bench-control".into(),
+                capabilities: vec![],
+            })
+            .await?
+            .into_inner();
+        register.push(t.elapsed().as_secs_f64() * 1e6);
+        response_bytes = reg.encoded_len();
+        session = reg.session;
+    }
+    let mut weights = Vec::with_capacity(ROUNDS);
+    let mut weights_bytes = 0;
+    for _ in 0..ROUNDS {
+        let t = Instant::now();
+        let mut stream = client
+            .watch_weights(pb::WatchWeightsRequest {
+                session: session.clone(),
+                after_version: 0,
+            })
+            .await?
+            .into_inner();
+        let w = stream
+            .message()
+            .await?
+            .context("the learner closed the weights stream without sending weights")?;
+        weights.push(t.elapsed().as_secs_f64() * 1e6);
+        weights_bytes = w.encoded_len();
+    }
+    Ok(json!({
+        "register": percentiles(register),
+        "register_response_bytes": response_bytes,
+        "weights": percentiles(weights),
+        "weights_message_bytes": weights_bytes,
+    }))
 }

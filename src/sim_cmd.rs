@@ -145,7 +145,7 @@ pub enum BenchCmd {
         #[arg(long)]
         json: bool,
     },
-    /// Raw simulator throughput with zero actions.
+    /// Raw simulator throughput (policy time excluded).
     Sim {
         #[command(flatten)]
         scen: ScenarioArgs,
@@ -158,6 +158,9 @@ pub enum BenchCmd {
         /// Worker threads.
         #[arg(long, default_value_t = 1)]
         threads: usize,
+        /// Envs sharing one rapier world (1: a world per env, as before shared worlds).
+        #[arg(long, default_value_t = boxpush_sim::world::ENVS_PER_WORLD)]
+        envs_per_world: usize,
         /// Policy driving the envs (random keeps every body moving).
         #[arg(long, default_value = "random")]
         policy: String,
@@ -367,13 +370,14 @@ pub fn run_bench(cmd: BenchCmd) -> Result<()> {
             envs,
             steps,
             threads,
+            envs_per_world,
             policy,
             json,
         } => {
             let scenario = scenarios::make(&scen.scenario, &scen.set)?;
             let agents = scenario.spec().agents;
             let mut policy = policy.parse::<Baseline>()?.build(0);
-            let mut env = VecEnv::new(
+            let mut env = VecEnv::with_envs_per_world(
                 scenario,
                 VecEnvConfig {
                     num_envs: envs,
@@ -381,6 +385,7 @@ pub fn run_bench(cmd: BenchCmd) -> Result<()> {
                     group_size: 1,
                     threads,
                 },
+                envs_per_world,
             )?;
             let mut actions = vec![0.0; envs * agents * env.spec().action_dim];
             // Policy time is excluded: actions are drawn once per step outside the timed region.
@@ -397,6 +402,7 @@ pub fn run_bench(cmd: BenchCmd) -> Result<()> {
                 "envs": envs,
                 "steps": steps,
                 "threads": threads,
+                "envs_per_world": envs_per_world,
                 "env_steps_per_s": env_steps / sim_secs,
                 "agent_steps_per_s": env_steps * agents as f64 / sim_secs,
                 "ns_per_env_step": sim_secs * 1e9 / env_steps,

@@ -305,6 +305,16 @@ impl ScenarioConfig {
             nonneg(&format!("{p}.max_torque"), r.max_torque)?;
             nonneg(&format!("{p}.linear_damping"), r.linear_damping)?;
             pos(&format!("{p}.sensing_radius"), r.sensing_radius)?;
+            // The physics runs without CCD: a robot must not move further than its own radius
+            // in one substep by more than its diameter, or it could pass through another robot.
+            let travel = r.max_speed * self.dt / self.substeps as f32;
+            if travel > 2.0 * r.radius {
+                return bad(format!(
+                    "{p}.max_speed × dt / substeps = {travel} m exceeds the diameter of {p} ({}): a robot \
+                     could pass through objects in one substep; raise substeps or lower max_speed",
+                    2.0 * r.radius
+                ));
+            }
         }
         if !self.goals.is_empty() && self.goals.len() != self.boxes() {
             return bad(format!(

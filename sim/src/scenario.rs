@@ -158,13 +158,6 @@ pub trait Scenario: Send + Sync {
     /// Draws a start state from `rng`. Never fails for a scenario that was built: a config
     /// whose start states cannot be drawn is rejected when the scenario is built.
     fn sample_layout(&self, rng: &mut ChaCha8Rng) -> Layout;
-    /// Builds the world of a start state.
-    fn build_world(&self, layout: &Layout) -> World;
-    /// Builds a fresh world for a start state drawn from `rng`.
-    fn reset(&self, rng: &mut ChaCha8Rng) -> World {
-        let layout = self.sample_layout(rng);
-        self.build_world(&layout)
-    }
     /// Writes agent `agent`'s local observation into `out` (`obs_dim` floats).
     fn observe(&self, world: &World, agent: usize, out: &mut [f32]);
     /// Writes the global state into `out` (`state_dim` floats).

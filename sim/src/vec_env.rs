@@ -19,7 +19,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::error::{Result, SimError};
 use crate::scenario::{EnvSpec, Info, NUM_COMPONENTS, Scenario};
-use crate::world::{FNV_OFFSET, World, fnv};
+use crate::world::{ENVS_PER_WORLD, FNV_OFFSET, Shard, World, fnv};
 
 /// How a `VecEnv` is laid out.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -81,6 +81,12 @@ struct Slot {
     held: bool,
 }
 
+/// Envs `[k·K, (k+1)·K)` and the rapier world they share (K = envs per world).
+struct Block {
+    shard: Shard,
+    slots: Vec<Slot>,
+}
+
 /// Per-env output buffers for one step, borrowed disjointly so envs can step on threads.
 struct Out<'a> {
     obs: &'a mut [f32],
@@ -94,11 +100,15 @@ struct Out<'a> {
     final_state: &'a mut [f32],
 }
 
+/// One env's clipped actions, output buffers and `was_active` flag for a step.
+type EnvIo<'a> = (&'a [f32], Out<'a>, &'a mut bool);
+
 /// B envs of one scenario.
 pub struct VecEnv {
     scenario: Arc<dyn Scenario>,
     cfg: VecEnvConfig,
-    slots: Vec<Slot>,
+    blocks: Vec<Block>,
+    per_world: usize,
     clipped: Vec<f32>,
     /// Observations `[B, N, obs_dim]`.
     pub obs: Vec<f32>,
@@ -124,8 +134,25 @@ pub struct VecEnv {
 }
 
 impl VecEnv {
-    /// Builds B envs and resets them all.
+    /// Builds B envs and resets them all; envs share rapier worlds [`ENVS_PER_WORLD`] at a time.
     pub fn new(scenario: Arc<dyn Scenario>, cfg: VecEnvConfig) -> Result<Self> {
+        Self::with_envs_per_world(scenario, cfg, ENVS_PER_WORLD)
+    }
+
+    /// [`VecEnv::new`] with `k` envs per rapier world (1: a world per env). Env i always sits in
+    /// place `i % k` of world `i / k`, so its trajectory depends on its seed and `k`, never on
+    /// the batch size or the thread count. Benchmarks vary `k`; everything else uses the
+    /// default.
+    pub fn with_envs_per_world(
+        scenario: Arc<dyn Scenario>,
+        cfg: VecEnvConfig,
+        k: usize,
+    ) -> Result<Self> {
+        if k == 0 {
+            return Err(SimError::InvalidConfig {
+                msg: "envs per world must be at least 1".into(),
+            });
+        }
         if cfg.num_envs == 0 {
             return Err(SimError::InvalidConfig {
                 msg: "num_envs must be at least 1".into(),
@@ -141,11 +168,21 @@ impl VecEnv {
         }
         let spec = scenario.spec().clone();
         let (b, n) = (cfg.num_envs, spec.agents);
-        let mut slots = Vec::with_capacity(b);
+        let mut blocks: Vec<Block> = Vec::with_capacity(b.div_ceil(k));
         for i in 0..b {
             let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_add(i as u64));
-            let world = scenario.reset(&mut rng);
-            slots.push(Slot {
+            if i % k == 0 {
+                blocks.push(Block {
+                    shard: Shard::new(scenario.config(), k),
+                    slots: Vec::with_capacity(k.min(b - i)),
+                });
+            }
+            let Some(block) = blocks.last_mut() else {
+                unreachable!("a block was pushed for env 0");
+            };
+            let layout = scenario.sample_layout(&mut rng);
+            let world = block.shard.insert(scenario.config(), &layout);
+            block.slots.push(Slot {
                 world,
                 rng,
                 prev_dist: vec![0.0; scenario.memory_len()],
@@ -170,7 +207,8 @@ impl VecEnv {
             final_state: vec![0.0; b * spec.state_dim],
             was_active: vec![true; b],
             finished: Vec::new(),
-            slots,
+            blocks,
+            per_world: k,
             cfg,
         };
         if v.cfg.group_size > 1 {
@@ -209,25 +247,43 @@ impl VecEnv {
         &self.cfg
     }
 
+    fn slot(&self, i: usize) -> &Slot {
+        &self.blocks[i / self.per_world].slots[i % self.per_world]
+    }
+
+    fn slot_mut(&mut self, i: usize) -> &mut Slot {
+        &mut self.blocks[i / self.per_world].slots[i % self.per_world]
+    }
+
+    /// Envs per rapier world.
+    pub fn envs_per_world(&self) -> usize {
+        self.per_world
+    }
+
     /// World of env `i` (read-only: scripted policies and renderers look at it).
     pub fn world(&self, i: usize) -> &World {
-        &self.slots[i].world
+        &self.slot(i).world
+    }
+
+    /// Fingerprint of env `i`'s trajectory so far (what [`VecEnv::state_hash`] combines).
+    pub fn env_hash(&self, i: usize) -> u64 {
+        self.slot(i).hash
     }
 
     /// Progress of env `i`.
     pub fn info(&self, i: usize) -> Info {
-        self.scenario.info(&self.slots[i].world)
+        self.scenario.info(&self.slot(i).world)
     }
 
     /// Whether env `i` will be stepped (false while it waits for its group).
     pub fn active(&self, i: usize) -> bool {
-        self.slots[i].active
+        self.slot(i).active
     }
 
     /// Holds env `i`: it is not stepped (and reports `was_active = false`) until released.
     /// Group rollouts use this to stop a group after one episode per chunk.
     pub fn set_held(&mut self, i: usize, held: bool) {
-        self.slots[i].held = held;
+        self.slot_mut(i).held = held;
     }
 
     /// Takes the episodes finished since the last call, in the order they finished.
@@ -239,7 +295,7 @@ impl VecEnv {
     /// rewards at every step, in env order).
     pub fn state_hash(&self) -> u64 {
         let mut h = FNV_OFFSET;
-        for s in &self.slots {
+        for s in self.blocks.iter().flat_map(|b| &b.slots) {
             fnv(&mut h, s.hash);
         }
         h
@@ -248,18 +304,26 @@ impl VecEnv {
     fn reset_group(&mut self, g: usize) {
         let gs = self.cfg.group_size;
         let leader = g * gs;
-        let layout = self.scenario.sample_layout(&mut self.slots[leader].rng);
+        let scenario = Arc::clone(&self.scenario);
+        let layout = scenario.sample_layout(&mut self.slot_mut(leader).rng);
         for i in leader..leader + gs {
-            self.slots[i].world = self.scenario.build_world(&layout);
-            self.slots[i].active = true;
+            self.relayout(i, &layout);
+            self.slot_mut(i).active = true;
         }
+    }
+
+    /// Puts env `i` back to the start state `layout`.
+    fn relayout(&mut self, i: usize, layout: &crate::world::Layout) {
+        let k = self.per_world;
+        let block = &mut self.blocks[i / k];
+        block.shard.relayout(&mut block.slots[i % k].world, layout);
     }
 
     /// Sets the box each robot of env `i` is assigned to (a high-level layer's decision). It
     /// shapes the robots' rewards (approach, explore, `target` credit), never the physics.
     /// Cleared at every reset.
     pub fn set_targets(&mut self, i: usize, targets: &[Option<usize>]) {
-        let w = &mut self.slots[i].world;
+        let w = &mut self.slot_mut(i).world;
         for (t, v) in w.targets.iter_mut().zip(targets) {
             *t = *v;
         }
@@ -269,7 +333,8 @@ impl VecEnv {
     fn after_reset(&mut self, i: usize) {
         let spec = self.scenario.spec();
         let (n, od, sd) = (spec.agents, spec.obs_dim, spec.state_dim);
-        let s = &mut self.slots[i];
+        let k = self.per_world;
+        let s = &mut self.blocks[i / k].slots[i % k];
         self.scenario.init_memory(&s.world, &mut s.prev_dist);
         s.ret = 0.0;
         s.comps = [0.0; NUM_COMPONENTS];
@@ -344,33 +409,41 @@ impl VecEnv {
                     final_state,
                 },
             );
-        let mut work: Vec<(&mut Slot, &[f32], Out, &mut bool)> = self
-            .slots
-            .iter_mut()
-            .zip(self.clipped.chunks(n * ad))
+        let k = self.per_world;
+        let mut per_env = self
+            .clipped
+            .chunks(n * ad)
             .zip(outs)
             .zip(self.was_active.iter_mut())
-            .map(|(((s, a), o), w)| (s, a, o, w))
+            .map(|((a, o), w)| (a, o, w));
+        let mut work: Vec<(&mut Block, Vec<EnvIo>)> = self
+            .blocks
+            .iter_mut()
+            .map(|bl| {
+                let envs = per_env.by_ref().take(bl.slots.len()).collect();
+                (bl, envs)
+            })
             .collect();
         let mut results: Vec<Option<EpisodeStats>> = vec![None; b];
+        let gs = self.cfg.group_size;
+        let threads = threads.min(work.len());
         if threads == 1 {
-            for (i, ((s, a, o, w), r)) in work.iter_mut().zip(results.iter_mut()).enumerate() {
-                *r = step_one(scenario, i, s, a, o, w, self.cfg.group_size);
+            for (c, ((bl, envs), r)) in work.iter_mut().zip(results.chunks_mut(k)).enumerate() {
+                step_block(scenario, c * k, bl, envs, r, gs);
             }
         } else {
-            let per = b.div_ceil(threads);
-            let gs = self.cfg.group_size;
+            let per = work.len().div_ceil(threads);
             std::thread::scope(|sc| {
-                for (c, (wchunk, rchunk)) in work
+                for (t, (wchunk, rchunk)) in work
                     .chunks_mut(per)
-                    .zip(results.chunks_mut(per))
+                    .zip(results.chunks_mut(per * k))
                     .enumerate()
                 {
                     sc.spawn(move || {
-                        for (k, ((s, a, o, w), r)) in
-                            wchunk.iter_mut().zip(rchunk.iter_mut()).enumerate()
+                        for (c, ((bl, envs), r)) in
+                            wchunk.iter_mut().zip(rchunk.chunks_mut(k)).enumerate()
                         {
-                            *r = step_one(scenario, c * per + k, s, a, o, w, gs);
+                            step_block(scenario, (t * per + c) * k, bl, envs, r, gs);
                         }
                     });
                 }
@@ -382,8 +455,9 @@ impl VecEnv {
             if let Some(ep) = r {
                 self.finished.push(ep);
                 if self.cfg.group_size == 1 {
-                    let s = &mut self.slots[i];
-                    s.world = self.scenario.reset(&mut s.rng);
+                    let scenario = Arc::clone(&self.scenario);
+                    let layout = scenario.sample_layout(&mut self.slot_mut(i).rng);
+                    self.relayout(i, &layout);
                     self.after_reset(i);
                 }
             }
@@ -391,7 +465,7 @@ impl VecEnv {
         if self.cfg.group_size > 1 {
             let gs = self.cfg.group_size;
             for g in 0..self.num_groups() {
-                if self.slots[g * gs..(g + 1) * gs].iter().all(|s| !s.active) {
+                if (g * gs..(g + 1) * gs).all(|i| !self.slot(i).active) {
                     self.reset_group(g);
                     for i in g * gs..(g + 1) * gs {
                         self.after_reset(i);
@@ -403,28 +477,62 @@ impl VecEnv {
     }
 }
 
-/// Steps one env and fills its outputs; returns the episode summary if it just ended.
-fn step_one(
+/// Steps the envs of one block (env indices from `first`): the physics of all of them at once,
+/// then each env's rewards and observations. Envs that wait or are held get no forces and keep
+/// their state (their robots are at rest at a start state, or their episode is over).
+fn step_block(
+    scenario: &dyn Scenario,
+    first: usize,
+    bl: &mut Block,
+    envs: &mut [EnvIo],
+    results: &mut [Option<EpisodeStats>],
+    group_size: usize,
+) {
+    for (s, (_, _, w)) in bl.slots.iter().zip(envs.iter_mut()) {
+        **w = s.active && !s.held;
+    }
+    for _ in 0..bl.shard.substeps() {
+        for (s, (a, _, w)) in bl.slots.iter_mut().zip(envs.iter()) {
+            bl.shard.apply(&mut s.world, w.then_some(*a));
+        }
+        bl.shard.step_physics();
+        for (s, (_, _, w)) in bl.slots.iter().zip(envs.iter()) {
+            if **w {
+                bl.shard.limit_speed(&s.world);
+            }
+        }
+    }
+    for (j, ((s, (_, o, w)), r)) in bl
+        .slots
+        .iter_mut()
+        .zip(envs.iter_mut())
+        .zip(results.iter_mut())
+        .enumerate()
+    {
+        *o.terminated = false;
+        *o.truncated = false;
+        if !**w {
+            *o.reward = 0.0;
+            o.agent_reward.fill(0.0);
+            *o.components = [0.0; NUM_COMPONENTS];
+            continue;
+        }
+        bl.shard.finish_step(&mut s.world);
+        *r = finish_one(scenario, first + j, s, o, group_size);
+    }
+}
+
+/// Rewards, observations and episode end of env `i`, whose physics just stepped; returns the
+/// episode summary if it just ended.
+fn finish_one(
     scenario: &dyn Scenario,
     i: usize,
     s: &mut Slot,
-    actions: &[f32],
     o: &mut Out,
-    was_active: &mut bool,
     group_size: usize,
 ) -> Option<EpisodeStats> {
-    *o.terminated = false;
-    *o.truncated = false;
-    *was_active = s.active && !s.held;
-    if !*was_active {
-        *o.reward = 0.0;
-        o.agent_reward.fill(0.0);
-        *o.components = [0.0; NUM_COMPONENTS];
-        return None;
-    }
     let spec = scenario.spec();
     let (n, od, sd) = (spec.agents, spec.obs_dim, spec.state_dim);
-    s.world.step(actions);
     let r = scenario.reward(&mut s.world, &mut s.prev_dist, o.agent_reward);
     *o.reward = r.team;
     *o.components = r.components;

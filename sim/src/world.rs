@@ -200,9 +200,10 @@ pub struct BodyState {
     pub angvel: f32,
 }
 
-/// One environment's physical world.
+/// One environment's task state and its bodies' handles. The bodies themselves live in a
+/// [`Shard`], a rapier world shared with other envs; every position here is in the env's own
+/// frame (its arena centred on the origin), whatever the env's place in the shard.
 pub struct World {
-    physics: PhysicsWorld,
     /// Robots, in agent order.
     pub robots: Vec<Robot>,
     /// Boxes, small first.
@@ -219,15 +220,113 @@ pub struct World {
     pub t: u32,
     /// Box each robot is assigned to by a high-level layer (hierarchy), if any; shapes rewards.
     pub targets: Vec<Option<usize>>,
-    substeps: u32,
+    /// Where this env's arena centre sits in its shard.
+    origin: Vector,
+    /// Boxes delivered and removed since the last physics step, still to be taken out of it.
+    pending_removal: Vec<usize>,
 }
 
-impl World {
-    /// Builds the rapier world for a layout.
-    pub fn new(cfg: &ScenarioConfig, layout: &Layout) -> Self {
+/// Envs whose physics share one rapier world, unless a caller asks otherwise
+/// ([`crate::VecEnv::with_envs_per_world`]). One rapier step costs a fixed overhead (islands,
+/// broad phase, solver set-up) plus work per body; with a handful of bodies per env the overhead
+/// dominates, so sharing it between many envs is what makes large batches fast.
+pub const ENVS_PER_WORLD: usize = 64;
+/// Arenas per row of a shard's grid.
+const GRID_COLUMNS: usize = 8;
+
+/// One rapier world holding the physics of several envs. Each env gets its own walled arena at
+/// its own place on a grid, far enough from the others that no body of one env can ever touch a
+/// body of another (the walls keep everything inside), so the envs are as independent as if each
+/// had a world of its own: contacts, joints and solver islands never span two envs.
+///
+/// Start positions are rounded to a power-of-two quantum (a few µm) at which adding and
+/// removing any env's origin is exact, so two envs given the same start state observe exactly
+/// the same numbers wherever they sit (group reset relies on it).
+pub struct Shard {
+    physics: PhysicsWorld,
+    substeps: u32,
+    spacing: f32,
+    quantum: f32,
+    slots: usize,
+}
+
+impl Shard {
+    /// An empty shard for up to `capacity` envs of `cfg`.
+    pub fn new(cfg: &ScenarioConfig, capacity: usize) -> Self {
         let mut physics = PhysicsWorld::new();
         physics.gravity = Vector::ZERO;
         physics.integration_parameters.dt = cfg.dt / cfg.substeps as f32;
+        // No CCD at all (rapier's automatic CCD sweeps every body that moves more than half its
+        // radius in a step against the fixed walls). Config validation bounds a robot's travel
+        // per substep by its radius, and walls are 1 m thick, so nothing can tunnel; the sweeps
+        // cost a fifth of a step.
+        physics.integration_parameters.max_ccd_substeps = 0;
+        let reach = cfg.arena.width.max(cfg.arena.height) / 2.0 + 2.0 * WALL;
+        // Whole metres apart, so every origin is a multiple of the quantum below.
+        let spacing = (2.0 * reach + 1.0).ceil();
+        let mut s = Self {
+            physics,
+            substeps: cfg.substeps,
+            spacing,
+            quantum: 1.0,
+            slots: 0,
+        };
+        // Largest coordinate a start state can have, over every place of the grid.
+        let extent = (0..capacity.max(1))
+            .map(|k| {
+                let o = s.origin(k);
+                o.x.abs().max(o.y.abs()) + reach
+            })
+            .fold(1.0_f32, f32::max);
+        // f32 spacing below 2^(e+1) is 2^(e-23); one step coarser leaves a margin.
+        s.quantum = 2.0_f32.powi(extent.log2().floor() as i32 - 22);
+        s
+    }
+
+    /// A shard holding one env with the start state `layout`.
+    pub fn single(cfg: &ScenarioConfig, layout: &Layout) -> (Self, World) {
+        let mut s = Self::new(cfg, 1);
+        let w = s.insert(cfg, layout);
+        (s, w)
+    }
+
+    /// Physics substeps per env step.
+    pub fn substeps(&self) -> u32 {
+        self.substeps
+    }
+
+    /// Arena centre of the `k`-th env of a shard: a grid of [`GRID_COLUMNS`] columns centred on
+    /// the origin for the first 64 envs, so coordinates stay small (and f32 precise).
+    fn origin(&self, k: usize) -> Vector {
+        let half = (GRID_COLUMNS - 1) as f32 / 2.0;
+        Vector::new(
+            ((k % GRID_COLUMNS) as f32 - half) * self.spacing,
+            ((k / GRID_COLUMNS) as f32 - half) * self.spacing,
+        )
+    }
+
+    /// `p` (env frame) in the shard's frame, for an env at `origin`: rounded to the quantum, so
+    /// that subtracting the origin again gives back exactly the rounded `p`.
+    fn place(&self, origin: Vector, p: [f32; 2]) -> Vector {
+        let q = self.quantum;
+        origin + Vector::new((p[0] / q).round() * q, (p[1] / q).round() * q)
+    }
+
+    /// Adds an env with the start state `layout` in the next free place of the grid.
+    pub fn insert(&mut self, cfg: &ScenarioConfig, layout: &Layout) -> World {
+        let origin = self.origin(self.slots);
+        self.slots += 1;
+        let robot_at: Vec<Vector> = layout
+            .robots
+            .iter()
+            .map(|(p, _)| self.place(origin, *p))
+            .collect();
+        let box_at: Vec<Vector> = layout
+            .boxes
+            .iter()
+            .map(|(p, _)| self.place(origin, *p))
+            .collect();
+        let physics = &mut self.physics;
         let (hw, hh) = (cfg.arena.width / 2.0, cfg.arena.height / 2.0);
 
         // Walls: four thick fixed cuboids outside the inner rectangle.
@@ -238,8 +337,8 @@ impl World {
             (-hw - WALL, 0.0, WALL, hh + 2.0 * WALL),
         ];
         for (x, y, ex, ey) in walls {
-            let body =
-                physics.insert_body(RigidBodyBuilder::fixed().translation(Vector::new(x, y)));
+            let body = physics
+                .insert_body(RigidBodyBuilder::fixed().translation(origin + Vector::new(x, y)));
             physics.insert_collider(
                 ColliderBuilder::cuboid(ex, ey)
                     .friction(0.3)
@@ -247,10 +346,15 @@ impl World {
                 Some(body),
             );
         }
-        let ground = physics.insert_body(RigidBodyBuilder::fixed());
+        let ground = physics.insert_body(RigidBodyBuilder::fixed().translation(origin));
 
         let mut boxes = Vec::with_capacity(layout.boxes.len());
-        for (b, ((p, angle), goal)) in layout.boxes.iter().zip(&layout.goals).enumerate() {
+        for (b, ((at, (_, angle)), goal)) in box_at
+            .iter()
+            .zip(&layout.boxes)
+            .zip(&layout.goals)
+            .enumerate()
+        {
             let large = b >= cfg.small_boxes;
             let bc = if large {
                 &cfg.large_box
@@ -260,11 +364,15 @@ impl World {
             let half = bc.size / 2.0;
             let (body, collider) = physics.insert(
                 RigidBodyBuilder::dynamic()
-                    .translation(Vector::new(p[0], p[1]))
+                    .translation(*at)
                     .rotation(*angle)
                     // A trace of damping keeps a frictionless (transport) box from drifting forever.
                     .linear_damping(0.05)
-                    .angular_damping(0.5),
+                    .angular_damping(0.5)
+                    // Rapier puts islands to sleep together, and islands of different envs of a
+                    // shard can be grouped: a sleeping box would make one env's trajectory
+                    // depend on its neighbours.
+                    .can_sleep(false),
                 ColliderBuilder::cuboid(half, half)
                     .mass(bc.mass)
                     .friction(0.4)
@@ -296,12 +404,11 @@ impl World {
         }
 
         let mut robots = Vec::with_capacity(layout.robots.len());
-        for (i, (p, heading)) in layout.robots.iter().enumerate() {
+        for (i, (at, (_, heading))) in robot_at.iter().zip(&layout.robots).enumerate() {
             let rc = cfg.robot_params(i).clone();
             let mut rb = RigidBodyBuilder::dynamic()
-                .translation(Vector::new(p[0], p[1]))
+                .translation(*at)
                 .linear_damping(rc.linear_damping)
-                .ccd_enabled(true)
                 .can_sleep(false);
             rb = match rc.drive {
                 Drive::Holonomic => rb.lock_rotations(),
@@ -320,8 +427,7 @@ impl World {
                 params: rc,
             });
         }
-        let mut w = Self {
-            physics,
+        let mut w = World {
             touching: vec![0; boxes.len()],
             robot_states: vec![BodyState::default(); robots.len()],
             box_states: vec![BodyState::default(); boxes.len()],
@@ -330,73 +436,160 @@ impl World {
             half: [hw, hh],
             t: 0,
             targets: vec![None; layout.robots.len()],
-            substeps: cfg.substeps,
+            origin,
+            pending_removal: Vec::new(),
         };
-        w.refresh();
+        self.refresh_states(&mut w);
         w
     }
 
-    /// Advances one control period. `actions` holds 2 values per robot, already clipped to
-    /// [-1, 1]; they are scaled by each robot's force (and torque) limit.
-    pub fn step(&mut self, actions: &[f32]) {
-        for _ in 0..self.substeps {
-            for (i, r) in self.robots.iter().enumerate() {
-                let (a0, a1) = (actions[2 * i], actions[2 * i + 1]);
-                let Some(rb) = self.physics.bodies.get_mut(r.body) else {
-                    continue;
+    /// Puts env `w` back to a new start state: every body is moved to `layout`, at rest, and
+    /// removed boxes come back. The bodies (and their handles) are reused, so a reset allocates
+    /// nothing. Contacts are read again only after the next step, as for a new world.
+    pub fn relayout(&mut self, w: &mut World, layout: &Layout) {
+        let o = w.origin;
+        for (r, (p, heading)) in w.robots.iter().zip(&layout.robots) {
+            let at = self.place(o, *p);
+            if let Some(rb) = self.physics.bodies.get_mut(r.body) {
+                let angle = match r.params.drive {
+                    Drive::Holonomic => 0.0,
+                    Drive::DiffDrive => *heading,
                 };
+                rb.set_position(Pose::new(at, angle), true);
+                rb.set_linvel(Vector::ZERO, true);
+                rb.set_angvel(0.0, true);
                 rb.reset_forces(true);
                 rb.reset_torques(true);
-                let p = &r.params;
-                match p.drive {
-                    Drive::Holonomic => {
-                        // The action is a force in a disc of radius max_force (seed 001: ‖u‖ ≤ u_max).
-                        let mut f = Vector::new(a0, a1);
-                        let n = f.length();
-                        if n > 1.0 {
-                            f /= n;
-                        }
-                        rb.add_force(f * p.max_force, true);
-                    }
-                    Drive::DiffDrive => {
-                        let angle = rb.rotation().angle();
-                        let fwd = Vector::new(angle.cos(), angle.sin());
-                        let side = Vector::new(-fwd.y, fwd.x);
-                        // Wheels resist sideways slip: a stiff lateral damper.
-                        let v_side = rb.linvel().dot(side);
-                        let lateral = side * (-v_side * p.mass * 20.0);
-                        rb.add_force(fwd * (a0 * p.max_force) + lateral, true);
-                        rb.add_torque(a1 * p.max_torque, true);
-                    }
-                }
-            }
-            self.physics.step();
-            // Motor speed limit.
-            for r in &self.robots {
-                if let Some(rb) = self.physics.bodies.get_mut(r.body) {
-                    let v = rb.linvel();
-                    let s = v.length();
-                    if s > r.params.max_speed {
-                        rb.set_linvel(v * (r.params.max_speed / s), true);
-                    }
-                }
             }
         }
-        self.t += 1;
-        self.refresh();
+        for (b, ((p, angle), goal)) in w
+            .boxes
+            .iter_mut()
+            .zip(layout.boxes.iter().zip(&layout.goals))
+        {
+            if b.removed
+                && let Some(c) = self.physics.colliders.get_mut(b.collider)
+            {
+                c.set_enabled(true);
+            }
+            let at = self.place(o, *p);
+            if let Some(rb) = self.physics.bodies.get_mut(b.body) {
+                rb.set_enabled(true);
+                rb.set_position(Pose::new(at, *angle), true);
+                rb.set_linvel(Vector::ZERO, true);
+                rb.set_angvel(0.0, true);
+            }
+            b.goal = *goal;
+            b.delivered = false;
+            b.removed = false;
+        }
+        w.touching.fill(0);
+        w.t = 0;
+        w.targets.fill(None);
+        w.pending_removal.clear();
+        self.refresh_states(w);
     }
 
-    /// Re-reads body states and the robot–box contact graph.
-    fn refresh(&mut self) {
-        for (s, r) in self.robot_states.iter_mut().zip(&self.robots) {
-            *s = body_state(&self.physics, r.body);
-        }
-        for (s, b) in self.box_states.iter_mut().zip(&self.boxes) {
-            if !b.removed {
-                *s = body_state(&self.physics, b.body);
+    /// Sets the forces of env `w`'s robots for the next physics step from `actions` (2 values
+    /// per robot, already clipped to [-1, 1], scaled by each robot's force and torque limits),
+    /// or clears them (`None`: an env that is not stepped). Takes boxes removed since the last
+    /// step out of the physics first.
+    pub fn apply(&mut self, w: &mut World, actions: Option<&[f32]>) {
+        for b in w.pending_removal.drain(..) {
+            let (body, collider) = (w.boxes[b].body, w.boxes[b].collider);
+            if let Some(c) = self.physics.colliders.get_mut(collider) {
+                c.set_enabled(false);
+            }
+            if let Some(rb) = self.physics.bodies.get_mut(body) {
+                rb.set_enabled(false);
             }
         }
-        for (mask, b) in self.touching.iter_mut().zip(&self.boxes) {
+        for (i, r) in w.robots.iter().enumerate() {
+            let Some(rb) = self.physics.bodies.get_mut(r.body) else {
+                continue;
+            };
+            rb.reset_forces(true);
+            rb.reset_torques(true);
+            let Some(actions) = actions else {
+                continue;
+            };
+            let (a0, a1) = (actions[2 * i], actions[2 * i + 1]);
+            let p = &r.params;
+            match p.drive {
+                Drive::Holonomic => {
+                    // The action is a force in a disc of radius max_force (seed 001: ‖u‖ ≤ u_max).
+                    let mut f = Vector::new(a0, a1);
+                    let n = f.length();
+                    if n > 1.0 {
+                        f /= n;
+                    }
+                    rb.add_force(f * p.max_force, true);
+                }
+                Drive::DiffDrive => {
+                    let angle = rb.rotation().angle();
+                    let fwd = Vector::new(angle.cos(), angle.sin());
+                    let side = Vector::new(-fwd.y, fwd.x);
+                    // Wheels resist sideways slip: a stiff lateral damper.
+                    let v_side = rb.linvel().dot(side);
+                    let lateral = side * (-v_side * p.mass * 20.0);
+                    rb.add_force(fwd * (a0 * p.max_force) + lateral, true);
+                    rb.add_torque(a1 * p.max_torque, true);
+                }
+            }
+        }
+    }
+
+    /// One physics substep of every env in the shard.
+    pub fn step_physics(&mut self) {
+        self.physics.step();
+    }
+
+    /// Motor speed limit of env `w`'s robots, after a substep.
+    pub fn limit_speed(&mut self, w: &World) {
+        for r in &w.robots {
+            if let Some(rb) = self.physics.bodies.get_mut(r.body) {
+                let v = rb.linvel();
+                let s = v.length();
+                if s > r.params.max_speed {
+                    rb.set_linvel(v * (r.params.max_speed / s), true);
+                }
+            }
+        }
+    }
+
+    /// Ends env `w`'s step: counts it and re-reads its body states and contacts.
+    pub fn finish_step(&mut self, w: &mut World) {
+        w.t += 1;
+        self.refresh_states(w);
+        self.refresh_contacts(w);
+    }
+
+    /// Advances the single env `w` of this shard one control period (tests and tools; a
+    /// `VecEnv` steps all of a shard's envs together).
+    pub fn step_one(&mut self, w: &mut World, actions: &[f32]) {
+        for _ in 0..self.substeps {
+            self.apply(w, Some(actions));
+            self.step_physics();
+            self.limit_speed(w);
+        }
+        self.finish_step(w);
+    }
+
+    fn refresh_states(&self, w: &mut World) {
+        let o = w.origin;
+        for (s, r) in w.robot_states.iter_mut().zip(&w.robots) {
+            *s = body_state(&self.physics, r.body, o);
+        }
+        for (s, b) in w.box_states.iter_mut().zip(&w.boxes) {
+            if !b.removed {
+                *s = body_state(&self.physics, b.body, o);
+            }
+        }
+    }
+
+    /// Re-reads the robot–box contact graph.
+    fn refresh_contacts(&self, w: &mut World) {
+        for (mask, b) in w.touching.iter_mut().zip(&w.boxes) {
             *mask = 0;
             if b.removed {
                 continue;
@@ -419,16 +612,15 @@ impl World {
             }
         }
     }
+}
 
-    /// Takes box `b` out of the physics: it no longer collides, moves or is touched. Its last
-    /// pose stays in `box_states` (for rendering and the frozen box-to-goal distance).
+impl World {
+    /// Takes box `b` out of the physics: from the next step on it no longer collides, moves or
+    /// is touched. Its last pose stays in `box_states` (for rendering and the frozen
+    /// box-to-goal distance).
     pub fn remove_box(&mut self, b: usize) {
-        let (body, collider) = (self.boxes[b].body, self.boxes[b].collider);
-        if let Some(c) = self.physics.colliders.get_mut(collider) {
-            c.set_enabled(false);
-        }
-        if let Some(rb) = self.physics.bodies.get_mut(body) {
-            rb.set_enabled(false);
+        if !self.boxes[b].removed {
+            self.pending_removal.push(b);
         }
         self.touching[b] = 0;
         self.boxes[b].removed = true;
@@ -464,10 +656,10 @@ pub fn fnv(h: &mut u64, word: u64) {
 /// FNV-1a offset basis.
 pub const FNV_OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
 
-fn body_state(p: &PhysicsWorld, h: RigidBodyHandle) -> BodyState {
+fn body_state(p: &PhysicsWorld, h: RigidBodyHandle, origin: Vector) -> BodyState {
     match p.bodies.get(h) {
         Some(rb) => {
-            let t = rb.translation();
+            let t = rb.translation() - origin;
             let v = rb.linvel();
             BodyState {
                 pos: [t.x, t.y],

@@ -36,6 +36,47 @@ fn same_seed_same_hash_different_seed_different_hash() {
     assert_ne!(a.state_hash, c.state_hash);
 }
 
+/// Per-env hashes after `steps` steps of the heuristic (whose actions for an env depend on that
+/// env alone), with `envs` envs on `threads` threads.
+fn env_hashes(name: &str, envs: usize, threads: usize, steps: usize) -> Vec<u64> {
+    let s = scenarios::make::<&str>(name, &[]).unwrap();
+    let mut env = VecEnv::new(
+        s,
+        VecEnvConfig {
+            threads,
+            ..cfg(envs, 11)
+        },
+    )
+    .unwrap();
+    let mut p = Baseline::Heuristic.build(0);
+    let spec = env.spec().clone();
+    let mut actions = vec![0.0; envs * spec.agents * spec.action_dim];
+    let mut episodes = 0;
+    for _ in 0..steps {
+        p.act(&env, &mut actions);
+        env.step(&actions).unwrap();
+        episodes += env.drain_episodes().len();
+    }
+    assert!(
+        episodes >= envs,
+        "every env should have reset at least once"
+    );
+    (0..envs).map(|i| env.env_hash(i)).collect()
+}
+
+#[test]
+fn an_envs_trajectory_does_not_depend_on_the_batch_it_shares_a_world_with() {
+    // 70 envs fill one shared rapier world (64) and start a second; each env must evolve exactly
+    // as it does with fewer (or no) neighbours in its world, and on any number of threads.
+    const { assert!(boxpush_sim::world::ENVS_PER_WORLD <= 64) };
+    for name in ["warehouse", "warehouse-het"] {
+        let big = env_hashes(name, 70, 1, 420);
+        assert_eq!(env_hashes(name, 3, 1, 420)[..], big[..3], "{name}");
+        assert_eq!(env_hashes(name, 66, 1, 420)[..], big[..66], "{name}");
+        assert_eq!(env_hashes(name, 70, 2, 420), big, "{name}");
+    }
+}
+
 #[test]
 fn threads_do_not_change_the_trajectory() {
     let s = scenarios::make::<&str>("warehouse-het", &[]).unwrap();

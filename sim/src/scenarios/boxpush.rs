@@ -310,10 +310,6 @@ impl Scenario for BoxPush {
         Layout::sample(&self.cfg, rng).unwrap_or_else(|| self.fallback.mirrored(rng))
     }
 
-    fn build_world(&self, layout: &Layout) -> World {
-        World::new(&self.cfg, layout)
-    }
-
     fn observe(&self, w: &World, agent: usize, out: &mut [f32]) {
         out.fill(0.0);
         let me = w.robot_states[agent];
