@@ -230,7 +230,7 @@ pub struct World {
 /// ([`crate::VecEnv::with_envs_per_world`]). One rapier step costs a fixed overhead (islands,
 /// broad phase, solver set-up) plus work per body; with a handful of bodies per env the overhead
 /// dominates, so sharing it between many envs is what makes large batches fast.
-pub const ENVS_PER_WORLD: usize = 64;
+pub const ENVS_PER_WORLD: usize = 32;
 /// Arenas per row of a shard's grid.
 const GRID_COLUMNS: usize = 8;
 
@@ -296,7 +296,7 @@ impl Shard {
     }
 
     /// Arena centre of the `k`-th env of a shard: a grid of [`GRID_COLUMNS`] columns centred on
-    /// the origin for the first 64 envs, so coordinates stay small (and f32 precise).
+    /// the origin (for up to 64 envs), so coordinates stay small (and f32 precise).
     fn origin(&self, k: usize) -> Vector {
         let half = (GRID_COLUMNS - 1) as f32 / 2.0;
         Vector::new(

@@ -66,7 +66,7 @@ fn env_hashes(name: &str, envs: usize, threads: usize, steps: usize) -> Vec<u64>
 
 #[test]
 fn an_envs_trajectory_does_not_depend_on_the_batch_it_shares_a_world_with() {
-    // 70 envs fill one shared rapier world (64) and start a second; each env must evolve exactly
+    // 70 envs fill shared rapier worlds (32 each) and start a third; each env must evolve exactly
     // as it does with fewer (or no) neighbours in its world, and on any number of threads.
     const { assert!(boxpush_sim::world::ENVS_PER_WORLD <= 64) };
     for name in ["warehouse", "warehouse-het"] {
