@@ -380,7 +380,30 @@ fn the_learner_killed_and_resumed_keeps_its_counter_and_actors_reconnect() {
 /// update trains on chunks of the current policy (lag 0), as inline training does.
 #[test]
 fn a_local_cluster_trains_on_current_policy_data() {
-    let dir = tmp("lockstep");
+    let lags = cluster_lags("lockstep", &[]);
+    let mean = lags.iter().sum::<f64>() / lags.len() as f64;
+    assert!(mean <= 0.25, "mean policy lag {mean} (lags {lags:?})");
+}
+
+#[test]
+fn pipelined_lockstep_trains_on_data_one_version_old() {
+    // `lockstep_lag=1`: actors collect the next chunk while the learner trains on the last, so
+    // data is one version old, never more.
+    let lags = cluster_lags("lockstep-lag1", &["--set", "lockstep_lag=1"]);
+    let mean = lags.iter().sum::<f64>() / lags.len() as f64;
+    assert!(
+        lags.iter().skip(2).all(|l| *l <= 1.0),
+        "policy lag above 1 (lags {lags:?})"
+    );
+    assert!(
+        mean >= 0.5,
+        "collection did not overlap training: lags {lags:?}"
+    );
+}
+
+/// `charts/policy_lag_mean` of every update but the first of a small local push-one cluster.
+fn cluster_lags(name: &str, extra: &[&str]) -> Vec<f64> {
+    let dir = tmp(name);
     let run = dir.join("run");
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_boxpush"))
         .args([
@@ -399,6 +422,7 @@ fn a_local_cluster_trains_on_current_policy_data() {
             "--set",
             "total_timesteps=12800",
         ])
+        .args(extra)
         .env("RAYON_NUM_THREADS", "1")
         .output()
         .unwrap();
@@ -410,11 +434,8 @@ fn a_local_cluster_trains_on_current_policy_data() {
     let rows = metrics(&dir);
     assert!(rows.len() >= 40, "{} updates", rows.len());
     // Each update's batch is one 4-env chunk from each actor.
-    let lags: Vec<f64> = rows
-        .iter()
+    rows.iter()
         .skip(1)
         .map(|r| r["charts/policy_lag_mean"].as_f64().unwrap())
-        .collect();
-    let mean = lags.iter().sum::<f64>() / lags.len() as f64;
-    assert!(mean <= 0.25, "mean policy lag {mean} (lags {lags:?})");
+        .collect()
 }

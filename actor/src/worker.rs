@@ -274,6 +274,8 @@ async fn session(
     });
 
     let mut slot_src = slot.clone();
+    // Lockstep: the weights version the next chunk must wait for, counted from the first.
+    let mut next_needed: Option<u64> = None;
     let first_id = chunk_ids.load(Ordering::Relaxed);
     let result = loop {
         if complete.load(Ordering::Relaxed) {
@@ -331,10 +333,28 @@ async fn session(
             metrics::counter!(telemetry::CHUNKS_SENT).increment(1);
             metrics::counter!(telemetry::ENV_STEPS).increment(t.env_steps() as u64);
             if w.lockstep() {
-                // Wait for the update this chunk feeds; a timeout (a dead or slow peer, a
-                // learner that needs more chunks) just lets the next chunk start.
+                // In a local cluster each update trains one chunk from every actor, so chunk j
+                // after the first is trained by update j: for a lag of at most L, chunk j + 1
+                // may start once the weights count j + 1 − L updates past the first chunk's.
+                // Never less than the weights trained on this chunk when L = 0. A timeout (a
+                // dead or slow peer, a learner that needs more chunks) lets the next chunk
+                // start and re-bases the count on the weights at hand.
+                let lag = w.lockstep_lag();
                 let used = t.policy_version;
-                let _ = tokio::time::timeout(LOCKSTEP_WAIT, ver_rx.wait_for(|v| *v > used)).await;
+                let needed = match next_needed {
+                    Some(n) => n + 1,
+                    None => (used + 1).saturating_sub(lag),
+                };
+                let needed = if lag == 0 {
+                    needed.max(used + 1)
+                } else {
+                    needed
+                };
+                let in_step = matches!(
+                    tokio::time::timeout(LOCKSTEP_WAIT, ver_rx.wait_for(|v| *v >= needed)).await,
+                    Ok(Ok(_))
+                );
+                next_needed = Some(if in_step { needed } else { *ver_rx.borrow() });
             }
         }
         if stop.load(Ordering::Relaxed) {

@@ -233,17 +233,39 @@ pub fn step_to_go(rewards: &[Vec<f32>], gamma: f32) -> Vec<Vec<f32>> {
         .collect()
 }
 
+/// Which step-level term TGRPO fuses with its trajectory-level one.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TgrpoStep {
+    /// [`step_to_go`]: normalised step rewards summed to go (what runs saved before the choice
+    /// existed used, hence the serde default; new configs default to `Group`).
+    #[default]
+    ToGo,
+    /// [`group_to_go`]: each step's return-to-go z-scored against the same step of the group.
+    Group,
+}
+
 /// TGRPO advantages for one group (seed 002): `A_{i,t} = α₁·S_{i,t} + α₂·T_i`, the step-level
-/// [`step_to_go`] fused with the trajectory-level [`group_relative`] of each episode's
-/// undiscounted return `Σ_t r_{i,t}`. Output has the same ragged shape as `rewards`.
-pub fn tgrpo(rewards: &[Vec<f32>], alpha1: f32, alpha2: f32, gamma: f32) -> Vec<Vec<f32>> {
+/// [`step_to_go`] (or [`group_to_go`], `step`) fused with the trajectory-level
+/// [`group_relative`] of each episode's undiscounted return `Σ_t r_{i,t}`. Output has the same
+/// ragged shape as `rewards`.
+pub fn tgrpo(
+    rewards: &[Vec<f32>],
+    alpha1: f32,
+    alpha2: f32,
+    gamma: f32,
+    step: TgrpoStep,
+) -> Vec<Vec<f32>> {
     let returns: Vec<f32> = rewards
         .iter()
         .map(|ep| ep.iter().map(|&r| f64::from(r)).sum::<f64>() as f32)
         .collect();
     let traj = group_relative(&returns);
-    step_to_go(rewards, gamma)
-        .into_iter()
+    let s = match step {
+        TgrpoStep::ToGo => step_to_go(rewards, gamma),
+        TgrpoStep::Group => group_to_go(rewards, gamma),
+    };
+    s.into_iter()
         .zip(traj)
         .map(|(steps, ti)| {
             steps
@@ -667,7 +689,7 @@ mod tests {
                 .flatten()
                 .all(|x| *x == 0.0)
         );
-        let a = tgrpo(&eps, 0.5, 1.0, 1.0);
+        let a = tgrpo(&eps, 0.5, 1.0, 1.0, TgrpoStep::ToGo);
         close(
             &a[0],
             &[
@@ -690,6 +712,31 @@ mod tests {
         );
         assert_eq!(fuse(2.0, 3.0, 0.5, 2.0), 7.0);
         assert!(step_relative(&[]).is_empty());
+        // `group` step term, by hand (γ = 1): returns-to-go [3, 2] and [1, 0] z-score to
+        // [1, 1] and [−1, −1] step by step; returns 3 and 1 to T = [1, −1]; with α₁ = 0.5,
+        // α₂ = 2: [2.5, 2.5] and [−2.5, −2.5]. A third, shorter episode [4] (to-go 4) joins
+        // step 0 only: to-go {3, 1, 4} → mean 8/3, pop std √(14/9); returns {3, 1, 4} too.
+        let g = tgrpo(
+            &[vec![1.0, 2.0], vec![1.0, 0.0]],
+            0.5,
+            2.0,
+            1.0,
+            TgrpoStep::Group,
+        );
+        close(&g[0], &[2.5, 2.5], 1e-6);
+        close(&g[1], &[-2.5, -2.5], 1e-6);
+        let g = tgrpo(
+            &[vec![1.0, 2.0], vec![1.0, 0.0], vec![4.0]],
+            0.5,
+            2.0,
+            1.0,
+            TgrpoStep::Group,
+        );
+        let (m, sd) = (8.0 / 3.0, (14.0f64 / 9.0).sqrt());
+        let z = |x: f64| (x - m) / sd;
+        close(&g[0], &[2.5 * z(3.0), 0.5 + 2.0 * z(3.0)], 1e-6);
+        close(&g[1], &[2.5 * z(1.0), -0.5 + 2.0 * z(1.0)], 1e-6);
+        close(&g[2], &[2.5 * z(4.0)], 1e-6);
     }
 
     /// T = 6, decisions at 0, 2 and 5, an episode ending at step 3, γ = 0.9, λ = 0.5:

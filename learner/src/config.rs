@@ -126,6 +126,11 @@ pub struct TrainConfig {
     /// training does, while the actors still step their envs in parallel.
     #[serde(default)]
     pub lockstep_actors: bool,
+    /// With `lockstep_actors`: 0 = each chunk is made by the weights that train it; 1 = actors
+    /// collect the next chunk while the learner trains on the last (policy lag exactly 1,
+    /// collection and training overlapped).
+    #[serde(default)]
+    pub lockstep_lag: u64,
     /// GRPO's baseline: `false` gives every step of an episode the group-normalised episode
     /// return (Shao et al. 2024, outcome supervision); `true` compares each step's discounted
     /// return-to-go with the same step of the other episodes of the group, so an action is
@@ -134,6 +139,11 @@ pub struct TrainConfig {
     pub grpo_to_go: bool,
     /// TGRPO α2 (trajectory-level weight).
     pub tgrpo_alpha2: f32,
+    /// TGRPO's step-level term `S`: `to_go` (normalised step rewards summed to go, one baseline
+    /// for the whole group) or `group` (each step's return-to-go against the same step of the
+    /// group's other episodes, GRPO's per-step baseline).
+    #[serde(default)]
+    pub tgrpo_step: crate::advantage::TgrpoStep,
     /// Env-stepping threads per rollout worker.
     pub threads: usize,
     /// The box-assignment layer (seed 001's hierarchy): `hierarchy.kind` = none, scripted or
@@ -200,10 +210,15 @@ impl TrainConfig {
             group_size: 1,
             kl_coef: 0.0,
             ref_update_interval: 10,
-            tgrpo_alpha1: 0.5,
+            // docs/results.md, "critic-less": the per-step group baseline as S, weighted above
+            // the episode-level T, learns pair-large 3.75× better than S = normalised rewards
+            // to go with α1 0.5, α2 1 (0.60 against 0.16 in 5 M steps).
+            tgrpo_alpha1: 1.0,
             grpo_to_go: false,
             lockstep_actors: true,
-            tgrpo_alpha2: 1.0,
+            lockstep_lag: 0,
+            tgrpo_alpha2: 0.5,
+            tgrpo_step: crate::advantage::TgrpoStep::Group,
             threads: 1,
             hierarchy: boxpush_policy::hierarchy::HierarchyConfig::default(),
             hierarchy_ent_coef: 0.01,
@@ -455,6 +470,7 @@ impl TrainConfig {
             threads: self.threads,
             hierarchy: self.hierarchy.clone(),
             lockstep: self.lockstep_actors,
+            lockstep_lag: self.lockstep_lag,
         }
     }
 
@@ -496,7 +512,9 @@ pub const RESUME_SAFE_KEYS: &[&str] = &[
     "tgrpo_alpha1",
     "grpo_to_go",
     "lockstep_actors",
+    "lockstep_lag",
     "tgrpo_alpha2",
+    "tgrpo_step",
 ];
 
 impl TrainConfig {

@@ -566,6 +566,7 @@ impl Learner {
                                     self.cfg.tgrpo_alpha1,
                                     self.cfg.tgrpo_alpha2,
                                     self.cfg.gamma,
+                                    self.cfg.tgrpo_step,
                                 )
                             };
                         for (k, env) in (group * g..(group + 1) * g).enumerate() {

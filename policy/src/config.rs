@@ -42,6 +42,12 @@ pub struct RolloutConfig {
     /// every chunk is made by the newest policy (see `TrainConfig::lockstep_actors`).
     #[serde(default)]
     pub lockstep: bool,
+    /// With `lockstep`: how many versions a chunk may lag the weights that train it. 0 waits
+    /// for the weights trained on the last chunk before collecting the next; 1 collects the
+    /// next chunk while the learner trains on the last (a lag of exactly one version, which
+    /// decoupled PPO corrects, with collection and training overlapped).
+    #[serde(default)]
+    pub lockstep_lag: u64,
 }
 
 impl RolloutConfig {

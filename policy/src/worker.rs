@@ -40,6 +40,7 @@ pub struct Worker {
     steps: usize,
     id: String,
     lockstep: bool,
+    lockstep_lag: u64,
 }
 
 impl Worker {
@@ -67,12 +68,18 @@ impl Worker {
             steps: cfg.steps,
             id: id.to_string(),
             lockstep: cfg.lockstep,
+            lockstep_lag: cfg.lockstep_lag,
         })
     }
 
     /// Whether the run asks actors to wait for the weights each chunk trains.
     pub fn lockstep(&self) -> bool {
         self.lockstep
+    }
+
+    /// With lockstep, how many versions a chunk may lag the weights that train it.
+    pub fn lockstep_lag(&self) -> u64 {
+        self.lockstep_lag
     }
 
     /// Applies new weights if there are any, then collects and submits one chunk.
