@@ -76,19 +76,7 @@ pub async fn run(scenario: &str, seconds: f64) -> Result<serde_json::Value> {
 
     let mut ingest = Vec::new();
     for clients in [1usize, 2, 4] {
-        let p = port()?;
-        let _srv = spawn(&[
-            "learner".into(),
-            "--listen".into(),
-            format!("127.0.0.1:{p}"),
-            "--scenario".into(),
-            scenario.into(),
-            "--set".into(),
-            "total_timesteps=1000000000000".into(),
-            "--max-policy-lag".into(),
-            "1000000".into(),
-            "--quiet".into(),
-        ])?;
+        let (_srv, p) = spawn_learner(scenario, &["--max-policy-lag", "1000000"])?;
         let c = connect(&format!("http://127.0.0.1:{p}")).await?;
         let accepted = Arc::new(AtomicU64::new(0));
         let deadline = Instant::now() + Duration::from_secs_f64(seconds);
@@ -216,19 +204,12 @@ pub async fn run(scenario: &str, seconds: f64) -> Result<serde_json::Value> {
                 all.extend(t.await??);
             }
             let secs = start.elapsed().as_secs_f64();
-            all.sort_by(f64::total_cmp);
-            let pct = |q: f64| {
-                all.get(((all.len() as f64 - 1.0) * q) as usize)
-                    .copied()
-                    .unwrap_or(0.0)
-            };
-            act.push(json!({
-                "server_batching": max_batch > 1,
-                "clients": clients,
-                "qps": all.len() as f64 / secs,
-                "p50_us": pct(0.5),
-                "p99_us": pct(0.99),
-            }));
+            let qps = all.len() as f64 / secs;
+            let mut row = percentiles(all);
+            row["server_batching"] = json!(max_batch > 1);
+            row["clients"] = json!(clients);
+            row["qps"] = json!(qps);
+            act.push(row);
         }
     }
     let _ = std::fs::remove_dir_all(&dir);
@@ -241,6 +222,23 @@ pub async fn run(scenario: &str, seconds: f64) -> Result<serde_json::Value> {
         "act": act,
     }))
     .context("bench grpc")
+}
+
+/// A learner on a free loopback port with an endless budget (plus `extra` flags), and its port.
+fn spawn_learner(scenario: &str, extra: &[&str]) -> Result<(Server, u16)> {
+    let p = port()?;
+    let mut args: Vec<String> = vec![
+        "learner".into(),
+        "--listen".into(),
+        format!("127.0.0.1:{p}"),
+        "--scenario".into(),
+        scenario.into(),
+        "--set".into(),
+        "total_timesteps=1000000000000".into(),
+        "--quiet".into(),
+    ];
+    args.extend(extra.iter().map(|a| a.to_string()));
+    Ok((spawn(&args)?, p))
 }
 
 /// p50/p99 (µs) of a sample.
@@ -260,17 +258,7 @@ fn percentiles(mut lat: Vec<f64>) -> serde_json::Value {
 /// current weights. Both are where Nagle's algorithm meeting delayed ACKs would add ~40 ms.
 async fn control_latency(scenario: &str) -> Result<serde_json::Value> {
     const ROUNDS: usize = 200;
-    let p = port()?;
-    let _srv = spawn(&[
-        "learner".into(),
-        "--listen".into(),
-        format!("127.0.0.1:{p}"),
-        "--scenario".into(),
-        scenario.into(),
-        "--set".into(),
-        "total_timesteps=1000000000000".into(),
-        "--quiet".into(),
-    ])?;
+    let (_srv, p) = spawn_learner(scenario, &[])?;
     let c = connect(&format!("http://127.0.0.1:{p}")).await?;
     let mut client = c.learner().await?;
     let mut register = Vec::with_capacity(ROUNDS);
