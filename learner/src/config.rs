@@ -65,6 +65,11 @@ pub struct TrainConfig {
     pub num_minibatches: usize,
     /// Epochs per update.
     pub update_epochs: usize,
+    /// Data-parallel shards of each minibatch, computed on their own threads with their
+    /// gradients summed in shard order (the update is the same whatever the thread count;
+    /// 1 = one pass on the calling thread; runs recorded before this key existed read 1).
+    #[serde(default = "one_shard")]
+    pub update_shards: usize,
     /// Normalise advantages per minibatch.
     pub norm_adv: bool,
     /// PPO clip ε.
@@ -186,6 +191,7 @@ impl TrainConfig {
             gae_lambda: 0.95,
             num_minibatches: 4,
             update_epochs: 4,
+            update_shards: 2,
             norm_adv: true,
             clip_coef: 0.2,
             decoupled: true,
@@ -326,9 +332,11 @@ impl TrainConfig {
             || self.num_steps == 0
             || self.num_minibatches == 0
             || self.update_epochs == 0
+            || self.update_shards == 0
         {
             return bad(
-                "num_envs, num_steps, num_minibatches and update_epochs must be at least 1".into(),
+                "num_envs, num_steps, num_minibatches, update_epochs and update_shards must be at least 1"
+                    .into(),
             );
         }
         if self.group_size == 0 || !self.num_envs.is_multiple_of(self.group_size) {
@@ -480,6 +488,10 @@ impl TrainConfig {
     }
 }
 
+fn one_shard() -> usize {
+    1
+}
+
 /// Keys that may change when a run resumes: none of them changes a tensor's shape or what the
 /// observations mean, so the checkpoint's weights and optimiser state stay valid.
 pub const RESUME_SAFE_KEYS: &[&str] = &[
@@ -493,6 +505,7 @@ pub const RESUME_SAFE_KEYS: &[&str] = &[
     "clip_coef",
     "target_kl",
     "update_epochs",
+    "update_shards",
     "num_minibatches",
     "num_envs",
     "num_steps",

@@ -122,6 +122,8 @@ pub struct Learner {
     /// Inline training stops a diverging run; the learner process never stops because of
     /// data a peer sent (it drops the culprits instead).
     pub stop_on_bad_updates: bool,
+    /// Threads that compute minibatch shards and chunks' advantages (built on first use).
+    pool: std::sync::OnceLock<rayon::ThreadPool>,
 }
 
 impl Learner {
@@ -168,6 +170,7 @@ impl Learner {
             env_steps: 0,
             bad_updates: 0,
             stop_on_bad_updates: true,
+            pool: std::sync::OnceLock::new(),
             stage: 0,
             high,
         };
@@ -350,13 +353,15 @@ impl Learner {
         let mut adv = Vec::with_capacity(rows * n);
         let mut values = Vec::with_capacity(rows * n);
         let mut valid = Vec::with_capacity(rows);
-        for t in batch {
+        // Chunks' advantages are independent (each evaluates the critic on its own rows):
+        // they are computed on up to `update_shards` threads, in chunk order.
+        let per_chunk = self.parallel_map(batch, |t| self.advantages(t))?;
+        for (t, (a, v)) in batch.iter().zip(per_chunk) {
             obs.extend_from_slice(&t.obs);
             state.extend_from_slice(&t.state);
             actions.extend_from_slice(&t.actions);
             logp.extend_from_slice(&t.logp);
             valid.extend_from_slice(&t.valid);
-            let (a, v) = self.advantages(t)?;
             adv.extend(a);
             values.extend(v);
         }
@@ -388,7 +393,14 @@ impl Learner {
         let actions = Tensor::from_vec(actions, (rows, n * ad), &dev)?;
         let behaviour = Tensor::from_vec(logp, (rows, n), &dev)?;
         let mut is_clipfrac = 0.0;
-        let (logp, weight) = if self.cfg.decoupled {
+        // Decoupled PPO's proximal policy is the learner's current one. When every chunk was
+        // collected by exactly these weights (lockstep, inline), it is the behaviour policy:
+        // the recomputation would give the same log-probs (to rounding) and weights of 1, so
+        // it is skipped. A peer that claims the current version with false log-probs gains
+        // nothing it could not do with false rewards: both are bounded by validation, and a
+        // non-finite update is refused and traced to its chunk.
+        let current = batch.iter().all(|t| t.policy_version == self.version);
+        let (logp, weight) = if self.cfg.decoupled && !current {
             let prox = self.proximal_logp(&obs, &actions)?;
             let log_w = (&prox - &behaviour)?;
             // Truncated where π_prox / π_behaviour exceeds ρ̄ by more than rounding noise.
@@ -662,12 +674,7 @@ impl Learner {
     /// computes the loss and gradient and checks them, without stepping.
     fn optimise(&mut self, d: &Prepared, times: &mut PhaseTimes, dry: bool) -> Result<UpdateStats> {
         let cfg = self.cfg.clone();
-        let (n, od, sd, ad) = (
-            self.spec.agents,
-            self.spec.obs_dim,
-            self.spec.state_dim,
-            self.spec.action_dim,
-        );
+        let n = self.spec.agents;
         // cleanrl: anneal_lr decays linearly to 0 over the planned number of updates.
         let total_updates = (cfg.total_timesteps / cfg.batch_env_steps().max(1) as u64).max(1);
         let lr = if cfg.anneal_lr {
@@ -712,63 +719,82 @@ impl Learner {
             stats.epochs = epoch + 1;
             for mb in order.chunks(mb_size) {
                 let m = mb.len();
-                let ids = Tensor::from_slice(mb, m, &dev)?;
-                let t0 = Instant::now();
-                let obs = d.obs.index_select(&ids, 0)?.reshape(m * n * od)?;
-                let state = d.state.index_select(&ids, 0)?.reshape(m * sd)?;
-                let actions = d.actions.index_select(&ids, 0)?.reshape((m * n, ad))?;
-                let old_logp = d.logp.index_select(&ids, 0)?.reshape(m * n)?;
-                let weight = match &d.weight {
-                    Some(w) => Some(w.index_select(&ids, 0)?.reshape(m * n)?),
-                    None => None,
+                // cleanrl normalises advantages per minibatch: the statistics are the whole
+                // minibatch's, whichever shard a row is computed in.
+                let adv_norm = if cfg.norm_adv && m * n > 1 {
+                    let ids = Tensor::from_slice(mb, m, &dev)?;
+                    let adv = d.adv.index_select(&ids, 0)?.flatten_all()?;
+                    let mean = adv.mean_all()?.to_scalar::<f32>()?;
+                    let std = adv
+                        .affine(1.0, -f64::from(mean))?
+                        .sqr()?
+                        .mean_all()?
+                        .sqrt()?
+                        .to_scalar::<f32>()?;
+                    Some((mean, std))
+                } else {
+                    None
                 };
-                let mut adv = d.adv.index_select(&ids, 0)?.reshape(m * n)?;
-                if cfg.norm_adv && m * n > 1 {
-                    // cleanrl normalises advantages per minibatch.
-                    let mean = adv.mean_all()?;
-                    let centered = adv.broadcast_sub(&mean)?;
-                    let std = centered.sqr()?.mean_all()?.sqrt()?;
-                    adv = centered.broadcast_div(&(std + 1e-8)?)?;
+                // Data-parallel shards of the minibatch: each computes its rows' share of the
+                // loss (every term is a mean over rows, so the shares add up to the
+                // minibatch's loss) and its gradient, on its own thread; the gradients are
+                // summed in shard order, so the result does not depend on the thread count.
+                let shards = cfg.update_shards.clamp(1, m);
+                let per = m.div_ceil(shards);
+                let parts: Vec<&[u32]> = mb.chunks(per).collect();
+                let this = &*self;
+                let outs: Vec<Result<ShardOut>> = if parts.len() == 1 {
+                    vec![this.shard_step(d, parts[0], m, adv_norm)]
+                } else {
+                    use rayon::prelude::*;
+                    this.pool()?.install(|| {
+                        parts
+                            .par_iter()
+                            .map(|p| this.shard_step(d, p, m, adv_norm))
+                            .collect()
+                    })
+                };
+                let mut grads: Option<candle_core::backprop::GradStore> = None;
+                let mut scalars = [0f32; 5];
+                let (mut approx_kl, mut old_approx_kl, mut clipfrac) = (0f32, 0f32, 0f32);
+                for (k, out) in outs.into_iter().enumerate() {
+                    let o = out?;
+                    if k == 0 {
+                        times.forward += o.forward_ms;
+                        times.ref_forward += o.ref_forward_ms;
+                        times.backward += o.backward_ms;
+                    }
+                    for (a, b) in scalars.iter_mut().zip(o.scalars) {
+                        *a += b;
+                    }
+                    approx_kl += o.approx_kl;
+                    old_approx_kl += o.old_approx_kl;
+                    clipfrac += o.clipfrac;
+                    if scalars.iter().any(|x| !x.is_finite()) {
+                        stats.refused =
+                            Some(format!("non-finite loss {scalars:?} in epoch {epoch}"));
+                        return Ok(stats);
+                    }
+                    grads = Some(match (grads, o.grads) {
+                        (None, g) => g,
+                        (Some(mut acc), g) => {
+                            for (_, v) in &self.vars {
+                                if let Some(b) = g.get(v.as_tensor()) {
+                                    let sum = match acc.remove(v.as_tensor()) {
+                                        Some(a) => (a + b)?,
+                                        None => b.clone(),
+                                    };
+                                    acc.insert(v.as_tensor(), sum);
+                                }
+                            }
+                            acc
+                        }
+                    });
                 }
-                let inputs = self.model.actor.inputs(&obs)?;
-                let dist = self.model.actor.dist(&inputs)?;
-                let new_logp = dist.log_prob(&actions)?;
-                let entropy = dist.entropy()?.mean_all()?;
-                let sur =
-                    clipped_surrogate(&new_logp, &old_logp, &adv, cfg.clip_coef, weight.as_ref())?;
-                let mut loss = (&sur.loss - (entropy.clone() * cfg.ent_coef as f64)?)?;
-                let mut vloss = Tensor::new(0f32, &dev)?;
-                if let Some(critic) = &self.model.critic {
-                    let new_v = critic.values(&obs, &state)?.reshape(m * n)?;
-                    let old_v = d.old_v.index_select(&ids, 0)?.reshape(m * n)?;
-                    let targets = d.targets.index_select(&ids, 0)?.reshape(m * n)?;
-                    vloss = value_loss(
-                        &new_v,
-                        &old_v,
-                        &targets,
-                        cfg.clip_vloss.then_some(cfg.clip_coef),
-                        (cfg.huber_delta > 0.0).then_some(cfg.huber_delta),
-                    )?;
-                    loss = (loss + (&vloss * cfg.vf_coef as f64)?)?;
-                }
-                times.forward += ms(t0);
-                let mut kl_ref = Tensor::new(0f32, &dev)?;
-                if let Some(reference) = &self.reference {
-                    let t1 = Instant::now();
-                    let rd = reference.dist(&reference.inputs(&obs)?)?;
-                    times.ref_forward += ms(t1);
-                    kl_ref = dist.kl(&rd)?.mean_all()?;
-                    loss = (loss + (&kl_ref * cfg.kl_coef as f64)?)?;
-                }
-                let t2 = Instant::now();
-                let scalars = Tensor::stack(&[&loss, &sur.loss, &vloss, &entropy, &kl_ref], 0)?
-                    .to_vec1::<f32>()?;
-                if scalars.iter().any(|x| !x.is_finite()) {
-                    stats.refused = Some(format!("non-finite loss {scalars:?} in epoch {epoch}"));
+                let Some(mut grads) = grads else {
+                    stats.refused = Some("empty minibatch".into());
                     return Ok(stats);
-                }
-                let mut grads = loss.backward()?;
-                times.backward += ms(t2);
+                };
                 let t3 = Instant::now();
                 let vars: Vec<Var> = self.vars.iter().map(|(_, v)| v.clone()).collect();
                 let norm = match clip_grad_norm(&vars, &mut grads, cfg.max_grad_norm) {
@@ -778,6 +804,11 @@ impl Learner {
                         return Ok(stats);
                     }
                     Err(e) => return Err(e),
+                };
+                let sur = SurStats {
+                    approx_kl,
+                    old_approx_kl,
+                    clipfrac,
                 };
                 if dry {
                     return Ok(stats);
@@ -812,6 +843,150 @@ impl Learner {
         }
         Ok(stats)
     }
+}
+
+impl Learner {
+    /// `f` over `items` on up to `update_shards` threads (contiguous runs of items per
+    /// thread), results in item order.
+    fn parallel_map<T: Sync, R: Send>(
+        &self,
+        items: &[T],
+        f: impl Fn(&T) -> Result<R> + Sync,
+    ) -> Result<Vec<R>> {
+        use rayon::prelude::*;
+        if self.cfg.update_shards <= 1 || items.len() <= 1 {
+            return items.iter().map(&f).collect();
+        }
+        self.pool()?.install(|| items.par_iter().map(&f).collect())
+    }
+
+    /// The update's worker threads, `update_shards` of them, started on first use and kept
+    /// (fresh threads per minibatch paid for new allocator heaps every time).
+    fn pool(&self) -> Result<&rayon::ThreadPool> {
+        if let Some(p) = self.pool.get() {
+            return Ok(p);
+        }
+        let p = rayon::ThreadPoolBuilder::new()
+            .num_threads(self.cfg.update_shards.max(1))
+            .thread_name(|i| format!("update-{i}"))
+            .build()
+            .map_err(|e| LearnerError::config(format!("starting the update threads: {e}")))?;
+        Ok(self.pool.get_or_init(|| p))
+    }
+
+    /// One shard of a minibatch: its rows' share (`rows / minibatch_rows`) of the combined
+    /// loss, and that share's gradient. `adv_norm` is the whole minibatch's advantage mean
+    /// and standard deviation.
+    fn shard_step(
+        &self,
+        d: &Prepared,
+        rows: &[u32],
+        minibatch_rows: usize,
+        adv_norm: Option<(f32, f32)>,
+    ) -> Result<ShardOut> {
+        let cfg = &self.cfg;
+        let (n, od, sd, ad) = (
+            self.spec.agents,
+            self.spec.obs_dim,
+            self.spec.state_dim,
+            self.spec.action_dim,
+        );
+        let dev = Device::Cpu;
+        let m = rows.len();
+        let share = m as f64 / minibatch_rows.max(1) as f64;
+        let ids = Tensor::from_slice(rows, m, &dev)?;
+        let t0 = Instant::now();
+        let obs = d.obs.index_select(&ids, 0)?.reshape(m * n * od)?;
+        let state = d.state.index_select(&ids, 0)?.reshape(m * sd)?;
+        let actions = d.actions.index_select(&ids, 0)?.reshape((m * n, ad))?;
+        let old_logp = d.logp.index_select(&ids, 0)?.reshape(m * n)?;
+        let weight = match &d.weight {
+            Some(w) => Some(w.index_select(&ids, 0)?.reshape(m * n)?),
+            None => None,
+        };
+        let mut adv = d.adv.index_select(&ids, 0)?.reshape(m * n)?;
+        if let Some((mean, std)) = adv_norm {
+            adv = adv.affine(
+                1.0 / (f64::from(std) + 1e-8),
+                -f64::from(mean) / (f64::from(std) + 1e-8),
+            )?;
+        }
+        let inputs = self.model.actor.inputs(&obs)?;
+        let dist = self.model.actor.dist(&inputs)?;
+        let new_logp = dist.log_prob(&actions)?;
+        let entropy = dist.entropy()?.mean_all()?;
+        let sur = clipped_surrogate(&new_logp, &old_logp, &adv, cfg.clip_coef, weight.as_ref())?;
+        let mut loss = (&sur.loss - (entropy.clone() * cfg.ent_coef as f64)?)?;
+        let mut vloss = Tensor::new(0f32, &dev)?;
+        if let Some(critic) = &self.model.critic {
+            let new_v = critic.values(&obs, &state)?.reshape(m * n)?;
+            let old_v = d.old_v.index_select(&ids, 0)?.reshape(m * n)?;
+            let targets = d.targets.index_select(&ids, 0)?.reshape(m * n)?;
+            vloss = value_loss(
+                &new_v,
+                &old_v,
+                &targets,
+                cfg.clip_vloss.then_some(cfg.clip_coef),
+                (cfg.huber_delta > 0.0).then_some(cfg.huber_delta),
+            )?;
+            loss = (loss + (&vloss * cfg.vf_coef as f64)?)?;
+        }
+        let forward_ms = ms(t0);
+        let mut kl_ref = Tensor::new(0f32, &dev)?;
+        let mut ref_forward_ms = 0.0;
+        if let Some(reference) = &self.reference {
+            let t1 = Instant::now();
+            let rd = reference.dist(&reference.inputs(&obs)?)?;
+            ref_forward_ms = ms(t1);
+            kl_ref = dist.kl(&rd)?.mean_all()?;
+            loss = (loss + (&kl_ref * cfg.kl_coef as f64)?)?;
+        }
+        let t2 = Instant::now();
+        let loss = (loss * share)?;
+        let scalars =
+            Tensor::stack(&[&loss, &sur.loss, &vloss, &entropy, &kl_ref], 0)?.to_vec1::<f32>()?;
+        let mut out = ShardOut {
+            scalars: [0.0; 5],
+            approx_kl: sur.approx_kl * share as f32,
+            old_approx_kl: sur.old_approx_kl * share as f32,
+            clipfrac: sur.clipfrac * share as f32,
+            grads: candle_core::backprop::GradStore::default(),
+            forward_ms,
+            ref_forward_ms,
+            backward_ms: 0.0,
+        };
+        // The loss is already this shard's share; the reported terms are scaled here.
+        out.scalars[0] = scalars[0];
+        for (o, x) in out.scalars.iter_mut().zip(&scalars).skip(1) {
+            *o = x * share as f32;
+        }
+        if out.scalars.iter().any(|x| !x.is_finite()) {
+            return Ok(out);
+        }
+        out.grads = loss.backward()?;
+        out.backward_ms = ms(t2);
+        Ok(out)
+    }
+}
+
+/// What one shard of a minibatch contributes: its share of the loss terms (combined loss,
+/// policy, value, entropy, KL to the reference) and of the diagnostics, and its gradient.
+struct ShardOut {
+    scalars: [f32; 5],
+    approx_kl: f32,
+    old_approx_kl: f32,
+    clipfrac: f32,
+    grads: candle_core::backprop::GradStore,
+    forward_ms: f64,
+    ref_forward_ms: f64,
+    backward_ms: f64,
+}
+
+/// A minibatch's surrogate diagnostics, summed over its shards.
+struct SurStats {
+    approx_kl: f32,
+    old_approx_kl: f32,
+    clipfrac: f32,
 }
 
 /// Value bounds a chunk must respect: what a behaviour policy on this scenario can produce,

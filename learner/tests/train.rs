@@ -502,3 +502,76 @@ fn warehouse_defaults_are_the_documented_ones() {
     );
     assert_eq!(p.max_wall_secs, 0.0);
 }
+
+/// A minibatch split into data-parallel shards gives the update a single pass gives (to f32
+/// rounding: the gradients are summed in another order), for a critic, a critic-less and a
+/// KL-regularised algorithm, with Beta and Normal actions; the same shard count is
+/// bit-for-bit reproducible.
+#[test]
+fn sharded_minibatches_give_the_single_pass_update() {
+    for (scenario, algo, extra) in [
+        ("pair-large", "mappo", "dist=beta"),
+        ("pair-large", "ippo", "dist=normal"),
+        ("pair-large", "tgrpo", "dist=beta"),
+    ] {
+        let weights = |shards: usize| -> (Vec<f32>, Vec<f32>) {
+            let c = cfg(
+                scenario,
+                algo,
+                &[
+                    "num_envs=8",
+                    "num_steps=16",
+                    extra,
+                    &format!("update_shards={shards}"),
+                ],
+            );
+            let (sc, spec) = scenario_for(&c).unwrap();
+            let mut learner = Learner::new(c.clone(), spec).unwrap();
+            let mut worker = Worker::new(&c.rollout(), sc, 0, "t").unwrap();
+            let mut link = LocalLink::default();
+            let mut losses = Vec::new();
+            for _ in 0..2 {
+                let batch = collect(&c, &learner, &mut worker, &mut link);
+                let (s, _) = learner.update(&batch).unwrap();
+                assert!(s.refused.is_none(), "{algo}: {:?}", s.refused);
+                losses.extend([s.policy_loss, s.value_loss, s.entropy, s.kl_ref, s.clipfrac]);
+                losses.extend([s.approx_kl]);
+            }
+            let mut all = Vec::new();
+            for (_, v) in boxpush_learner::model::named_vars(&learner.model.varmap, "") {
+                all.extend(
+                    v.as_tensor()
+                        .flatten_all()
+                        .unwrap()
+                        .to_vec1::<f32>()
+                        .unwrap(),
+                );
+            }
+            (all, losses)
+        };
+        let ((one, l1), (two, l2), (three, l3)) = (weights(1), weights(2), weights(3));
+        assert_eq!(
+            (two.clone(), l2.clone()),
+            weights(2),
+            "{algo}: shards must be deterministic"
+        );
+        // The reported loss terms are the minibatch's whole ones, not a shard's share.
+        for other in [&l2, &l3] {
+            for (a, b) in l1.iter().zip(other) {
+                assert!(
+                    (a - b).abs() <= 1e-4 * a.abs().max(1.0),
+                    "{algo}: {l1:?} vs {other:?}"
+                );
+            }
+        }
+        for other in [&two, &three] {
+            let worst = one
+                .iter()
+                .zip(other)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0f32, f32::max);
+            assert!(worst < 1e-4, "{algo}: sharded update differs by {worst}");
+        }
+        assert_ne!(one, vec![0.0; one.len()]);
+    }
+}

@@ -30,7 +30,7 @@ use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{PolicyError, Result};
-use crate::special::{digamma, lbeta, softplus};
+use crate::special::{beta_entropy, beta_log_density, digamma, lbeta, one_plus_softplus};
 
 /// `ln(2π) / 2`.
 const HALF_LN_2PI: f64 = 0.918_938_533_204_672_8;
@@ -229,8 +229,8 @@ impl Beta {
     /// Builds the distribution from raw head outputs: `α = 1 + softplus(h_α)`,
     /// `β = 1 + softplus(h_β)` (Chou et al. 2017 use softplus + 1 so that α, β ≥ 1).
     pub fn from_raw(h_alpha: &Tensor, h_beta: &Tensor, low: Tensor, high: Tensor) -> Result<Self> {
-        let alpha = (softplus(h_alpha)? + 1.0)?;
-        let beta = (softplus(h_beta)? + 1.0)?;
+        let alpha = one_plus_softplus(h_alpha)?;
+        let beta = one_plus_softplus(h_beta)?;
         Self::new(alpha, beta, low, high)
     }
 
@@ -277,21 +277,14 @@ impl Beta {
             .broadcast_sub(&self.low)?
             .broadcast_div(&self.scale()?)?
             .clamp(BETA_X_EPS, 1.0 - BETA_X_EPS)?;
-        let one_minus_x = (1.0 - &x)?;
-        let lp =
-            (((&self.alpha - 1.0)? * x.log()?)? + ((&self.beta - 1.0)? * one_minus_x.log()?)?)?;
-        let lp = (lp - lbeta(&self.alpha, &self.beta)?)?.sum(D::Minus1)?;
+        let lp = beta_log_density(&self.alpha, &self.beta, &x)?.sum(D::Minus1)?;
         Ok(lp.broadcast_sub(&self.log_scale_sum()?)?)
     }
 
     /// Entropy of the scaled distribution → `[M]`:
     /// `Σ_A [ln B(α,β) − (α−1)ψ(α) − (β−1)ψ(β) + (α+β−2)ψ(α+β) + ln(high − low)]`.
     pub fn entropy(&self) -> Result<Tensor> {
-        let ab = (&self.alpha + &self.beta)?;
-        let h =
-            (lbeta(&self.alpha, &self.beta)? - ((&self.alpha - 1.0)? * digamma(&self.alpha)?)?)?;
-        let h = (h - ((&self.beta - 1.0)? * digamma(&self.beta)?)?)?;
-        let h = (h + ((&ab - 2.0)? * digamma(&ab)?)?)?.sum(D::Minus1)?;
+        let h = beta_entropy(&self.alpha, &self.beta)?.sum(D::Minus1)?;
         Ok(h.broadcast_add(&self.log_scale_sum()?)?)
     }
 

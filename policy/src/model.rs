@@ -313,12 +313,65 @@ impl ObsNorm {
         })
     }
 
-    /// Normalises `[B, N, obs]`.
+    /// Normalises `[B, N, obs]` (one pass on the CPU; no gradient flows through it: the
+    /// observations are data and the statistics are not parameters).
     pub fn apply(&self, x: &Tensor) -> Result<Tensor> {
         let clip = crate::obs_norm::CLIP;
+        if x.device().is_cpu() && x.dtype() == DType::F32 {
+            return Ok(x.detach().contiguous()?.apply_op3_no_bwd(
+                &self.mean,
+                &self.inv_std,
+                &NormalizeOp { clip: clip as f32 },
+            )?);
+        }
         Ok(x.broadcast_sub(&self.mean)?
             .broadcast_mul(&self.inv_std)?
             .clamp(-clip, clip)?)
+    }
+}
+
+/// `clamp((x − mean) · inv_std, −clip, clip)` over the last axis of a contiguous f32 tensor.
+struct NormalizeOp {
+    clip: f32,
+}
+
+impl candle_core::CustomOp3 for NormalizeOp {
+    fn name(&self) -> &'static str {
+        "obs-normalize"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+        s3: &candle_core::CpuStorage,
+        l3: &candle_core::Layout,
+    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use candle_core::CpuStorage::F32;
+        let (F32(x), F32(m), F32(inv)) = (s1, s2, s3) else {
+            candle_core::bail!("obs-normalize: f32 only");
+        };
+        let (Some((a, b)), Some((c, d)), Some((e, f))) = (
+            l1.contiguous_offsets(),
+            l2.contiguous_offsets(),
+            l3.contiguous_offsets(),
+        ) else {
+            candle_core::bail!("obs-normalize: non-contiguous input");
+        };
+        let (x, m, inv) = (&x[a..b], &m[c..d], &inv[e..f]);
+        let k = m.len();
+        if k == 0 || inv.len() != k || x.len() % k != 0 || l1.dims().last() != Some(&k) {
+            candle_core::bail!("obs-normalize: {:?} against statistics of {k}", l1.dims());
+        }
+        let mut out = vec![0f32; x.len()];
+        for (dst, row) in out.chunks_exact_mut(k).zip(x.chunks_exact(k)) {
+            for (((y, v), mu), s) in dst.iter_mut().zip(row).zip(m).zip(inv) {
+                *y = ((v - mu) * s).clamp(-self.clip, self.clip);
+            }
+        }
+        Ok((F32(out), l1.shape().clone()))
     }
 }
 
@@ -659,4 +712,53 @@ pub fn restore(vars: &[(String, Var)], snap: &[Tensor]) -> Result<()> {
         v.set(s)?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    /// The fused normalisation is `clamp((x − mean) · inv_std, ±CLIP)` per feature, as the
+    /// composed broadcast ops compute it (hand values, including both clips).
+    #[test]
+    fn fused_obs_normalisation_matches_the_composed_form() {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DTYPE, &dev);
+        let norm = ObsNorm::new(&vb, 3).unwrap();
+        {
+            let data = vm.data().lock().unwrap();
+            data[OBS_NORM_MEAN]
+                .set(&Tensor::new(&[1.0f32, -2.0, 0.5], &dev).unwrap())
+                .unwrap();
+            data[OBS_NORM_INV_STD]
+                .set(&Tensor::new(&[0.5f32, 4.0, 100.0], &dev).unwrap())
+                .unwrap();
+        }
+        let x = Tensor::new(&[[[3.0f32, -1.0, 0.4]], [[-1.0, 2.0, 0.6]]], &dev).unwrap();
+        let got = norm.apply(&x).unwrap();
+        assert_eq!(got.dims(), [2, 1, 3]);
+        let got = got.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let want = [1.0f32, 4.0, -10.0, -1.0, 10.0, 10.0];
+        for (g, w) in got.iter().zip(want) {
+            assert!((g - w).abs() < 1e-5, "{got:?} vs {want:?}");
+        }
+        let composed = x
+            .broadcast_sub(&norm.mean)
+            .unwrap()
+            .broadcast_mul(&norm.inv_std)
+            .unwrap()
+            .clamp(-obs_norm_clip(), obs_norm_clip())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        assert_eq!(got, composed);
+    }
+
+    fn obs_norm_clip() -> f64 {
+        crate::obs_norm::CLIP
+    }
 }

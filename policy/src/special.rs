@@ -31,10 +31,13 @@ const SHIFT: usize = 6;
 
 /// `ln Γ(x)` for one `x > 0` (the series of [`lgamma_composed`], in f64).
 pub fn lgamma_f64(x: f64) -> f64 {
-    let mut shift = 0.0;
+    // Σ ln(x + k) as the log of one product: one `ln` instead of six (the product of six
+    // factors stays far inside f64's range for any x below 1e50).
+    let mut prod = 1.0;
     for k in 0..SHIFT {
-        shift += (x + k as f64).ln();
+        prod *= x + k as f64;
     }
+    let shift = prod.ln();
     let y = x + SHIFT as f64;
     let r = 1.0 / y;
     let r2 = r * r;
@@ -192,6 +195,242 @@ pub fn softplus(x: &Tensor) -> Result<Tensor> {
     x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()?
 }
 
+/// A contiguous CPU tensor's values as f64 (the fused ops compute in f64 whatever the dtype).
+fn host_f64(s: &CpuStorage, l: &Layout, what: &str) -> Result<Vec<f64>> {
+    let Some((a, b)) = l.contiguous_offsets() else {
+        candle_core::bail!("{what}: non-contiguous input");
+    };
+    Ok(match s {
+        CpuStorage::F32(v) => v[a..b].iter().map(|x| f64::from(*x)).collect(),
+        CpuStorage::F64(v) => v[a..b].to_vec(),
+        other => candle_core::bail!("{what}: unsupported dtype {:?}", other.dtype()),
+    })
+}
+
+/// f64 values back into storage of `like`'s dtype.
+fn storage_like(like: &CpuStorage, v: Vec<f64>) -> CpuStorage {
+    match like {
+        CpuStorage::F64(_) => CpuStorage::F64(v),
+        _ => CpuStorage::F32(v.into_iter().map(|x| x as f32).collect()),
+    }
+}
+
+/// A tensor's values as f64 (used inside backward passes of the fused ops).
+fn tensor_f64(t: &Tensor) -> Result<Vec<f64>> {
+    t.flatten_all()?
+        .to_dtype(candle_core::DType::F64)?
+        .to_vec1::<f64>()
+}
+
+fn check_same(what: &str, ls: &[&Layout]) -> Result<()> {
+    let first = ls[0].shape();
+    if ls.iter().any(|l| l.shape() != first) {
+        candle_core::bail!("{what}: operands differ in shape");
+    }
+    Ok(())
+}
+
+/// `(α−1) ln x + (β−1) ln(1−x) − ln B(α, β)` elementwise: the Beta log-density on the unit
+/// interval, in one pass. Gradients: `∂/∂α = ln x − ψ(α) + ψ(α+β)`,
+/// `∂/∂β = ln(1−x) − ψ(β) + ψ(α+β)`, `∂/∂x = (α−1)/x − (β−1)/(1−x)` (only when `x` needs one).
+struct BetaLogDensity;
+
+impl candle_core::CustomOp3 for BetaLogDensity {
+    fn name(&self) -> &'static str {
+        "beta-log-density"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        check_same(self.name(), &[l1, l2, l3])?;
+        let (a, b, x) = (
+            host_f64(s1, l1, self.name())?,
+            host_f64(s2, l2, self.name())?,
+            host_f64(s3, l3, self.name())?,
+        );
+        let out = a
+            .iter()
+            .zip(&b)
+            .zip(&x)
+            .map(|((a, b), x)| {
+                (a - 1.0) * x.ln() + (b - 1.0) * (1.0 - x).ln() - lgamma_f64(*a) - lgamma_f64(*b)
+                    + lgamma_f64(a + b)
+            })
+            .collect();
+        Ok((storage_like(s1, out), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        alpha: &Tensor,
+        beta: &Tensor,
+        x: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (a, b, xs, g) = (
+            tensor_f64(alpha)?,
+            tensor_f64(beta)?,
+            tensor_f64(x)?,
+            tensor_f64(grad)?,
+        );
+        let mut da = Vec::with_capacity(a.len());
+        let mut db = Vec::with_capacity(a.len());
+        for i in 0..a.len() {
+            let psi_ab = digamma_f64(a[i] + b[i]);
+            da.push(g[i] * (xs[i].ln() - digamma_f64(a[i]) + psi_ab));
+            db.push(g[i] * ((1.0 - xs[i]).ln() - digamma_f64(b[i]) + psi_ab));
+        }
+        let dx = if x.track_op() {
+            let v: Vec<f64> = (0..a.len())
+                .map(|i| g[i] * ((a[i] - 1.0) / xs[i] - (b[i] - 1.0) / (1.0 - xs[i])))
+                .collect();
+            Some(back(v, x)?)
+        } else {
+            None
+        };
+        Ok((Some(back(da, alpha)?), Some(back(db, beta)?), dx))
+    }
+}
+
+/// Per-dimension entropy of Beta(α, β) on the unit interval, in one pass:
+/// `ln B(α,β) − (α−1)ψ(α) − (β−1)ψ(β) + (α+β−2)ψ(α+β)`. Gradients:
+/// `∂/∂α = −(α−1)ψ₁(α) + (α+β−2)ψ₁(α+β)`, `∂/∂β = −(β−1)ψ₁(β) + (α+β−2)ψ₁(α+β)`.
+struct BetaEntropy;
+
+impl candle_core::CustomOp2 for BetaEntropy {
+    fn name(&self) -> &'static str {
+        "beta-entropy"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        check_same(self.name(), &[l1, l2])?;
+        let (a, b) = (
+            host_f64(s1, l1, self.name())?,
+            host_f64(s2, l2, self.name())?,
+        );
+        let out = a
+            .iter()
+            .zip(&b)
+            .map(|(a, b)| {
+                let ab = a + b;
+                lgamma_f64(*a) + lgamma_f64(*b)
+                    - lgamma_f64(ab)
+                    - (a - 1.0) * digamma_f64(*a)
+                    - (b - 1.0) * digamma_f64(*b)
+                    + (ab - 2.0) * digamma_f64(ab)
+            })
+            .collect();
+        Ok((storage_like(s1, out), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        alpha: &Tensor,
+        beta: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (a, b, g) = (tensor_f64(alpha)?, tensor_f64(beta)?, tensor_f64(grad)?);
+        let mut da = Vec::with_capacity(a.len());
+        let mut db = Vec::with_capacity(a.len());
+        for i in 0..a.len() {
+            let ab = a[i] + b[i];
+            let t_ab = (ab - 2.0) * trigamma_f64(ab);
+            da.push(g[i] * (t_ab - (a[i] - 1.0) * trigamma_f64(a[i])));
+            db.push(g[i] * (t_ab - (b[i] - 1.0) * trigamma_f64(b[i])));
+        }
+        Ok((Some(back(da, alpha)?), Some(back(db, beta)?)))
+    }
+}
+
+/// `1 + softplus(h)` elementwise (the Beta head's concentration map), in one pass; its
+/// gradient is the logistic sigmoid of `h`.
+struct OnePlusSoftplus;
+
+impl CustomOp1 for OnePlusSoftplus {
+    fn name(&self) -> &'static str {
+        "one-plus-softplus"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let h = host_f64(s, l, self.name())?;
+        let out = h
+            .into_iter()
+            .map(|h| 1.0 + h.max(0.0) + (-h.abs()).exp().ln_1p())
+            .collect();
+        Ok((storage_like(s, out), l.shape().clone()))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let (h, g) = (tensor_f64(arg)?, tensor_f64(grad)?);
+        let d: Vec<f64> = h
+            .iter()
+            .zip(&g)
+            .map(|(h, g)| g / (1.0 + (-h).exp()))
+            .collect();
+        Ok(Some(back(d, arg)?))
+    }
+}
+
+/// A gradient vector shaped and typed like `like`.
+fn back(v: Vec<f64>, like: &Tensor) -> Result<Tensor> {
+    Tensor::from_vec(v, like.shape(), like.device())?.to_dtype(like.dtype())
+}
+
+fn fused_ok(t: &Tensor) -> bool {
+    t.device().is_cpu() && matches!(t.dtype(), candle_core::DType::F32 | candle_core::DType::F64)
+}
+
+/// `(α−1) ln x + (β−1) ln(1−x) − ln B(α, β)` elementwise, for `α, β > 0`, `0 < x < 1` (one
+/// fused op on the CPU, composed from differentiable ops elsewhere).
+pub fn beta_log_density(alpha: &Tensor, beta: &Tensor, x: &Tensor) -> Result<Tensor> {
+    if fused_ok(alpha) {
+        alpha
+            .contiguous()?
+            .apply_op3(&beta.contiguous()?, &x.contiguous()?, BetaLogDensity)
+    } else {
+        let lp = (((alpha - 1.0)? * x.log()?)? + ((beta - 1.0)? * (1.0 - x)?.log()?)?)?;
+        lp - lbeta(alpha, beta)?
+    }
+}
+
+/// Per-dimension entropy of Beta(α, β) on the unit interval (one fused op on the CPU).
+pub fn beta_entropy(alpha: &Tensor, beta: &Tensor) -> Result<Tensor> {
+    if fused_ok(alpha) {
+        alpha
+            .contiguous()?
+            .apply_op2(&beta.contiguous()?, BetaEntropy)
+    } else {
+        let ab = (alpha + beta)?;
+        let h = (lbeta(alpha, beta)? - ((alpha - 1.0)? * digamma(alpha)?)?)?;
+        let h = (h - ((beta - 1.0)? * digamma(beta)?)?)?;
+        h + ((&ab - 2.0)? * digamma(&ab)?)?
+    }
+}
+
+/// `1 + softplus(h)` elementwise (one fused op on the CPU).
+pub fn one_plus_softplus(h: &Tensor) -> Result<Tensor> {
+    if fused_ok(h) {
+        h.contiguous()?.apply_op1(OnePlusSoftplus)
+    } else {
+        softplus(h)? + 1.0
+    }
+}
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
 mod tests {
@@ -240,6 +479,13 @@ mod tests {
                 "index {i}: got {g}, want {w}"
             );
         }
+    }
+
+    fn lbeta_composed(a: &Tensor, b: &Tensor) -> Tensor {
+        let ab = (a + b).unwrap();
+        ((lgamma_composed(a).unwrap() + lgamma_composed(b).unwrap()).unwrap()
+            - lgamma_composed(&ab).unwrap())
+        .unwrap()
     }
 
     fn as_f64(t: &Tensor) -> Vec<f64> {
@@ -315,6 +561,97 @@ mod tests {
         );
         let t: Vec<f64> = XS.iter().map(|&x| trigamma_f64(x)).collect();
         close(&t, &TRIGAMMA, 1e-10, 1e-10);
+    }
+
+    /// The fused Beta ops against the composed forms, values and gradients (f64), and
+    /// against hand values: Beta(2, 3) has density 12 x (1−x)², so at x = 0.5 the log-density
+    /// is ln 1.5; its entropy is ln B(2,3) − ψ(2) − 2ψ(3) + 3ψ(5) = −0.2349066497880.
+    #[test]
+    fn fused_beta_ops_match_composed_forms_with_gradients() {
+        let dev = Device::Cpu;
+        let a0 = [1.05f64, 2.0, 3.7, 40.0, 1.5];
+        let b0 = [1.3f64, 3.0, 1.01, 25.0, 8.0];
+        let x0 = [0.2f64, 0.5, 0.93, 0.61, 1e-6];
+        let h0 = [-30.0f64, -1.2, 0.0, 0.8, 35.0];
+        let composed_lp = |a: &Tensor, b: &Tensor, x: &Tensor| {
+            let lp = (((a - 1.0).unwrap() * x.log().unwrap()).unwrap()
+                + ((b - 1.0).unwrap() * (1.0 - x).unwrap().log().unwrap()).unwrap())
+            .unwrap();
+            (lp - lbeta_composed(a, b)).unwrap()
+        };
+        let composed_h = |a: &Tensor, b: &Tensor| {
+            let ab = (a + b).unwrap();
+            let h = (lbeta_composed(a, b)
+                - ((a - 1.0).unwrap() * digamma_composed(a).unwrap()).unwrap())
+            .unwrap();
+            let h = (h - ((b - 1.0).unwrap() * digamma_composed(b).unwrap()).unwrap()).unwrap();
+            (h + ((&ab - 2.0).unwrap() * digamma_composed(&ab).unwrap()).unwrap()).unwrap()
+        };
+        let vars = || {
+            (
+                Var::new(&a0, &dev).unwrap(),
+                Var::new(&b0, &dev).unwrap(),
+                Var::new(&x0, &dev).unwrap(),
+                Var::new(&h0, &dev).unwrap(),
+            )
+        };
+        let run = |fused: bool| -> Vec<Vec<f64>> {
+            let (a, b, x, h) = vars();
+            let (a_, b_, x_, h_) = (a.as_tensor(), b.as_tensor(), x.as_tensor(), h.as_tensor());
+            let (lp, ent, sp) = if fused {
+                (
+                    beta_log_density(a_, b_, x_).unwrap(),
+                    beta_entropy(a_, b_).unwrap(),
+                    one_plus_softplus(h_).unwrap(),
+                )
+            } else {
+                (
+                    composed_lp(a_, b_, x_),
+                    composed_h(a_, b_),
+                    (softplus(h_).unwrap() + 1.0).unwrap(),
+                )
+            };
+            // Distinct weights per output, so every gradient path is exercised.
+            let loss = ((lp.sum_all().unwrap() + (ent.sum_all().unwrap() * 0.7).unwrap()).unwrap()
+                + (sp.sum_all().unwrap() * 1.3).unwrap())
+            .unwrap();
+            let g = loss.backward().unwrap();
+            let mut out = vec![as_f64(&lp), as_f64(&ent), as_f64(&sp)];
+            for v in [&a, &b, &x, &h] {
+                out.push(as_f64(g.get(v.as_tensor()).unwrap()));
+            }
+            out
+        };
+        let (f, c) = (run(true), run(false));
+        for (k, (got, want)) in f.iter().zip(&c).enumerate() {
+            // The composed x-gradient at x = 1e-6 is ~1e4; relative tolerance covers it.
+            close(got, want, 1e-9, 1e-9 * (k as f64 + 1.0));
+        }
+        let one = |a: f64, b: f64| -> (Tensor, Tensor) {
+            (
+                Tensor::new(&[a], &dev).unwrap(),
+                Tensor::new(&[b], &dev).unwrap(),
+            )
+        };
+        let (a, b) = one(2.0, 3.0);
+        let x = Tensor::new(&[0.5f64], &dev).unwrap();
+        close(
+            &as_f64(&beta_log_density(&a, &b, &x).unwrap()),
+            &[1.5f64.ln()],
+            1e-12,
+            1e-12,
+        );
+        close(
+            &as_f64(&beta_entropy(&a, &b).unwrap()),
+            &[-0.234_906_649_788_0],
+            1e-11,
+            1e-11,
+        );
+        // f32 tensors give the same values to f32 precision.
+        let a32 = Tensor::new(&[2.0f32], &dev).unwrap();
+        let b32 = Tensor::new(&[3.0f32], &dev).unwrap();
+        let e = beta_entropy(&a32, &b32).unwrap().to_vec1::<f32>().unwrap()[0];
+        assert!((f64::from(e) + 0.234_906_649_788_0).abs() < 1e-6);
     }
 
     #[test]

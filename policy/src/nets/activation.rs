@@ -25,9 +25,9 @@ pub fn tanh_f32(x: f32) -> f32 {
     const B2: f32 = 2.268_434_6e-3;
     const B4: f32 = 1.185_347_1e-4;
     const B6: f32 = 1.198_258_4e-6;
-    if x.abs() < 4e-4 {
-        return x;
-    }
+    // Branch-free (a select at the end), so loops over slices vectorise.
+    let tiny = x.abs() < 4e-4;
+    let x0 = x;
     let x = x.clamp(-CLAMP, CLAMP);
     let x2 = x * x;
     let mut p = x2 * A13 + A11;
@@ -40,7 +40,48 @@ pub fn tanh_f32(x: f32) -> f32 {
     let mut q = x2 * B6 + B4;
     q = q * x2 + B2;
     q = q * x2 + B0;
-    p / q
+    if tiny { x0 } else { p / q }
+}
+
+/// `dy ⊙ (1 − y²)`: the gradient of `tanh` from its output `y`, in one pass.
+pub(crate) struct TanhGrad;
+
+impl candle_core::CustomOp2 for TanhGrad {
+    fn name(&self) -> &'static str {
+        "tanh-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (CpuStorage::F32(g), CpuStorage::F32(y)) = (s1, s2) else {
+            candle_core::bail!("tanh-grad: f32 only");
+        };
+        let (Some((a, b)), Some((c, d))) = (l1.contiguous_offsets(), l2.contiguous_offsets())
+        else {
+            candle_core::bail!("tanh-grad: non-contiguous input");
+        };
+        let (g, y) = (&g[a..b], &y[c..d]);
+        if g.len() != y.len() {
+            candle_core::bail!("tanh-grad: {} vs {} elements", g.len(), y.len());
+        }
+        let out: Vec<f32> = g.iter().zip(y).map(|(g, y)| g * (1.0 - y * y)).collect();
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+}
+
+/// `grad ⊙ (1 − y²)` for `y = tanh(x)` (one fused pass for contiguous f32 on the CPU).
+pub(crate) fn tanh_grad(grad: &Tensor, y: &Tensor) -> candle_core::Result<Tensor> {
+    if grad.device().is_cpu() && grad.dtype() == candle_core::DType::F32 {
+        grad.contiguous()?
+            .apply_op2_no_bwd(&y.contiguous()?, &TanhGrad)
+    } else {
+        grad.mul(&y.sqr()?.affine(-1.0, 1.0)?)
+    }
 }
 
 struct FastTanh;
@@ -70,7 +111,7 @@ impl CustomOp1 for FastTanh {
         res: &Tensor,
         grad_res: &Tensor,
     ) -> candle_core::Result<Option<Tensor>> {
-        Ok(Some(grad_res.mul(&res.sqr()?.affine(-1.0, 1.0)?)?))
+        Ok(Some(tanh_grad(grad_res, res)?))
     }
 }
 

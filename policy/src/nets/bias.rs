@@ -54,14 +54,22 @@ impl CustomOp2 for Bias {
             );
         }
         let (x, b) = (contiguous(x, l1)?, contiguous(b, l2)?);
-        let mut out = Vec::with_capacity(x.len());
+        let mut out = vec![0f32; x.len()];
         for gi in 0..g {
             let bias = &b[gi * o..(gi + 1) * o];
-            for row in x[gi * m * o..(gi + 1) * m * o].chunks_exact(o) {
+            let span = gi * m * o..(gi + 1) * m * o;
+            for (dst, row) in out[span.clone()]
+                .chunks_exact_mut(o)
+                .zip(x[span].chunks_exact(o))
+            {
                 if self.tanh {
-                    out.extend(row.iter().zip(bias).map(|(a, c)| tanh_f32(a + c)));
+                    for ((y, a), c) in dst.iter_mut().zip(row).zip(bias) {
+                        *y = tanh_f32(a + c);
+                    }
                 } else {
-                    out.extend(row.iter().zip(bias).map(|(a, c)| a + c));
+                    for ((y, a), c) in dst.iter_mut().zip(row).zip(bias) {
+                        *y = a + c;
+                    }
                 }
             }
         }
@@ -76,7 +84,7 @@ impl CustomOp2 for Bias {
         grad: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
         let dx = if self.tanh {
-            grad.mul(&res.sqr()?.affine(-1.0, 1.0)?)?
+            super::activation::tanh_grad(grad, res)?
         } else {
             grad.clone()
         };
