@@ -67,6 +67,7 @@ pub struct TrainConfig {
     pub update_epochs: usize,
     /// Data-parallel shards of each minibatch, computed on their own threads with their
     /// gradients summed in shard order (the update is the same whatever the thread count;
+    /// a minibatch gets at most one shard per 512 robot rows;
     /// 1 = one pass on the calling thread; runs recorded before this key existed read 1).
     #[serde(default = "one_shard")]
     pub update_shards: usize,
@@ -266,7 +267,9 @@ impl TrainConfig {
             if !grouped {
                 c.learning_rate = 1e-3;
             }
-            c.total_timesteps = 12_000_000;
+            // About 14 minutes of the lockstep cluster on 2 cores (≈ 25 k env-steps/s);
+            // the wall-time cap ends it first on a slower machine.
+            c.total_timesteps = 20_000_000;
             c.max_wall_secs = 840.0;
         }
         Ok(c)

@@ -739,7 +739,11 @@ impl Learner {
                 // loss (every term is a mean over rows, so the shares add up to the
                 // minibatch's loss) and its gradient, on its own thread; the gradients are
                 // summed in shard order, so the result does not depend on the thread count.
-                let shards = cfg.update_shards.clamp(1, m);
+                // Below MIN_SHARD_ROWS robot rows a shard costs more in hand-off than it
+                // saves (a 64-row minibatch ran 1.3× slower in two shards); the count is a
+                // function of the config and the minibatch size only, so it stays
+                // deterministic.
+                let shards = cfg.update_shards.clamp(1, (m * n / MIN_SHARD_ROWS).max(1));
                 let per = m.div_ceil(shards);
                 let parts: Vec<&[u32]> = mb.chunks(per).collect();
                 let this = &*self;
@@ -968,6 +972,9 @@ impl Learner {
         Ok(out)
     }
 }
+
+/// Fewest robot rows (env steps × robots) worth a shard of their own.
+const MIN_SHARD_ROWS: usize = 512;
 
 /// What one shard of a minibatch contributes: its share of the loss terms (combined loss,
 /// policy, value, entropy, KL to the reference) and of the diagnostics, and its gradient.

@@ -518,9 +518,12 @@ fn sharded_minibatches_give_the_single_pass_update() {
             let c = cfg(
                 scenario,
                 algo,
+                // 32 × 32 steps × 2 robots in 2 minibatches: 1,024 robot rows each, room
+                // for 2 shards (one per 512 rows; 3 asked for gives 2).
                 &[
-                    "num_envs=8",
-                    "num_steps=16",
+                    "num_envs=32",
+                    "num_steps=32",
+                    "num_minibatches=2",
                     extra,
                     &format!("update_shards={shards}"),
                 ],
@@ -550,6 +553,9 @@ fn sharded_minibatches_give_the_single_pass_update() {
             (all, losses)
         };
         let ((one, l1), (two, l2), (three, l3)) = (weights(1), weights(2), weights(3));
+        // Summing two shards' gradients rounds differently from one pass: bitwise-equal
+        // weights would mean the shards never ran.
+        assert_ne!(one, two, "{algo}: the sharded path did not run");
         assert_eq!(
             (two.clone(), l2.clone()),
             weights(2),
