@@ -385,6 +385,56 @@ fn a_local_cluster_trains_on_current_policy_data() {
     assert!(mean <= 0.25, "mean policy lag {mean} (lags {lags:?})");
 }
 
+/// GRPO's chunks hold whole episodes, and an episode that ends early leaves invalid slots: a
+/// batch is still one chunk from each actor (counted in rollout slots, not valid steps), so
+/// lockstep keeps the lag at 0. Counting valid steps made every such update wait for a third
+/// chunk, which the actors sent only after their lockstep timeout, a version late.
+#[test]
+fn a_grouped_cluster_with_episodes_that_end_early_stays_in_lockstep() {
+    let rows = cluster_metrics(
+        "lockstep-grpo",
+        &[
+            "--algo",
+            "grpo",
+            "--set",
+            "group_size=4",
+            "--set",
+            "env.max_steps=50",
+            // Boxes start within reach of their goals: a random policy delivers some, and
+            // those episodes end early.
+            "--set",
+            "env.goal_tolerance=1.5",
+            "--set",
+            "total_timesteps=18000",
+        ],
+    );
+    // One rollout of the 8 envs is 8 × 50 = 400 slots: an update trains at most 400 valid
+    // env steps (fewer when an episode ended early). A third chunk in a batch would push it
+    // past 400.
+    let steps: Vec<u64> = rows
+        .iter()
+        .map(|r| r["global_step"].as_u64().unwrap())
+        .collect();
+    let per_update: Vec<u64> = std::iter::once(steps[0])
+        .chain(steps.windows(2).map(|w| w[1] - w[0]))
+        .collect();
+    assert!(
+        per_update.iter().all(|s| *s <= 400),
+        "an update trained more than one rollout: {per_update:?}"
+    );
+    assert!(
+        per_update.iter().filter(|s| **s < 400).count() >= 5,
+        "too few episodes ended early for the test to mean anything: {per_update:?}"
+    );
+    let lags: Vec<f64> = rows
+        .iter()
+        .skip(1)
+        .map(|r| r["charts/policy_lag_mean"].as_f64().unwrap())
+        .collect();
+    let mean = lags.iter().sum::<f64>() / lags.len() as f64;
+    assert!(mean <= 0.25, "mean policy lag {mean} (lags {lags:?})");
+}
+
 #[test]
 fn pipelined_lockstep_trains_on_data_one_version_old() {
     // `lockstep_lag=1`: actors collect the next chunk while the learner trains on the last, so
@@ -403,6 +453,15 @@ fn pipelined_lockstep_trains_on_data_one_version_old() {
 
 /// `charts/policy_lag_mean` of every update but the first of a small local push-one cluster.
 fn cluster_lags(name: &str, extra: &[&str]) -> Vec<f64> {
+    cluster_metrics(name, extra)
+        .iter()
+        .skip(1)
+        .map(|r| r["charts/policy_lag_mean"].as_f64().unwrap())
+        .collect()
+}
+
+/// metrics.jsonl rows of a small local push-one cluster (`extra` flags appended).
+fn cluster_metrics(name: &str, extra: &[&str]) -> Vec<serde_json::Value> {
     let dir = tmp(name);
     let run = dir.join("run");
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_boxpush"))
@@ -434,8 +493,5 @@ fn cluster_lags(name: &str, extra: &[&str]) -> Vec<f64> {
     let rows = metrics(&dir);
     assert!(rows.len() >= 40, "{} updates", rows.len());
     // Each update's batch is one 4-env chunk from each actor.
-    rows.iter()
-        .skip(1)
-        .map(|r| r["charts/policy_lag_mean"].as_f64().unwrap())
-        .collect()
+    rows
 }

@@ -237,11 +237,14 @@ impl TrainConfig {
             env,
         };
         if grouped {
-            // Seed 003: critic-less GRPO wants more samples per update and a gentler step.
+            // Seed 003: critic-less GRPO wants more samples per update (groups of 8).
             c.group_size = 8;
             c.num_envs = 32;
             c.kl_coef = 0.02;
-            c.learning_rate = 3e-4;
+            // docs/results.md, "critic-less": at 3e-4 the updates stayed far inside the
+            // trust region (approx_kl ≈ 0.001, clipfrac ≈ 1 %); 1e-3 learns pair-large
+            // 1.5–2.7× better in 5 M steps (grpo 0.81–0.85, tgrpo 0.60–0.80 over two seeds).
+            c.learning_rate = 1e-3;
             c.norm_adv = false;
             // docs/results.md, "critic-less": with Normal actions the mean drifts past the
             // action bounds (the env clips, so nothing pulls it back) and tgrpo diverged; the

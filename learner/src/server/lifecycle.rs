@@ -270,7 +270,12 @@ fn core_loop(
         if batch.is_empty() {
             wait_started = Instant::now();
         }
-        steps += a.traj.env_steps();
+        // A batch is one rollout of `num_envs` envs, as inline training's: counted in rollout
+        // slots (steps × envs), not valid env steps. GRPO/TGRPO chunks hold whole episodes,
+        // and episodes that end early leave slots invalid: counting valid steps made the
+        // learner wait for a third chunk that lockstep actors only sent after their 2 s
+        // timeout (a tgrpo cluster ran at a third of inline's speed, mostly idle).
+        steps += a.traj.steps * a.traj.envs;
         batch.push(a);
         if steps < target {
             continue;
