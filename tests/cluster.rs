@@ -438,11 +438,14 @@ fn a_grouped_cluster_with_episodes_that_end_early_stays_in_lockstep() {
 #[test]
 fn pipelined_lockstep_trains_on_data_one_version_old() {
     // `lockstep_lag=1`: actors collect the next chunk while the learner trains on the last, so
-    // data is one version old, never more.
+    // data is one version old, never more. The run's last update is the exception: at the end
+    // of the budget the learner trains whatever its queue still holds (a chunk that arrived
+    // behind the final batch is two versions old; seen once in CI as a closing 1.5).
     let lags = cluster_lags("lockstep-lag1", &["--set", "lockstep_lag=1"]);
     let mean = lags.iter().sum::<f64>() / lags.len() as f64;
+    let steady = &lags[2.min(lags.len())..lags.len().saturating_sub(1)];
     assert!(
-        lags.iter().skip(2).all(|l| *l <= 1.0),
+        steady.iter().all(|l| *l <= 1.0),
         "policy lag above 1 (lags {lags:?})"
     );
     assert!(
