@@ -219,12 +219,13 @@ impl TrainConfig {
             ref_update_interval: 10,
             // docs/results.md, "critic-less": the per-step group baseline as S, weighted above
             // the episode-level T, learns pair-large 3.75× better than S = normalised rewards
-            // to go with α1 0.5, α2 1 (0.60 against 0.16 in 5 M steps).
+            // to go with α1 0.5, α2 1 (0.60 against 0.16 in 5 M steps); α2 0.25 (below)
+            // another 1.2–1.4× (0.86 / 0.90 against 0.60 / 0.80, seeds 1 / 2).
             tgrpo_alpha1: 1.0,
             grpo_to_go: false,
             lockstep_actors: true,
             lockstep_lag: 0,
-            tgrpo_alpha2: 0.5,
+            tgrpo_alpha2: 0.25,
             tgrpo_step: crate::advantage::TgrpoStep::Group,
             threads: 1,
             hierarchy: boxpush_policy::hierarchy::HierarchyConfig::default(),
