@@ -321,6 +321,10 @@ pub struct Trainer {
     records: Option<RunDir>,
     start: Instant,
     start_steps: u64,
+    /// When the first update of this process ended, and the env steps then: steady-state
+    /// SPS counts from here, so that process start-up, connecting actors and the first
+    /// (warm-up) update weigh the same on the inline and the distributed path.
+    steady_from: Option<(Instant, u64)>,
     /// Wall seconds the run had trained before this process (resume).
     wall_offset: f64,
     /// Last checkpoint written.
@@ -352,6 +356,7 @@ impl Trainer {
             window,
             records,
             start: Instant::now(),
+            steady_from: None,
             last_checkpoint: None,
             refused: 0,
             rejected_chunks: 0,
@@ -370,10 +375,14 @@ impl Trainer {
         self.wall_offset + self.start.elapsed().as_secs_f64()
     }
 
-    /// Env steps per second since this process started training.
+    /// Env steps per second of the training loop: since this process's first update ended
+    /// (before that, since it started training).
     pub fn sps(&self) -> f64 {
-        (self.learner.env_steps - self.start_steps) as f64
-            / self.start.elapsed().as_secs_f64().max(1e-9)
+        let (t, s) = match self.steady_from {
+            Some((t, s)) if self.learner.env_steps > s => (t, s),
+            _ => (self.start, self.start_steps),
+        };
+        (self.learner.env_steps - s) as f64 / t.elapsed().as_secs_f64().max(1e-9)
     }
 
     /// One update on `batch`; `rollout_ms` is how long collecting it took (for timings.jsonl).
@@ -382,6 +391,18 @@ impl Trainer {
         &mut self,
         batch: Vec<Trajectory>,
         rollout_ms: f64,
+    ) -> Result<crate::ppo::UpdateStats> {
+        self.step_then(batch, rollout_ms, |_| Ok(()))
+    }
+
+    /// [`Trainer::step`], calling `applied` with the learner as soon as an update is applied
+    /// and before the run's bookkeeping (progress, telemetry, metrics rows, checkpoints): a
+    /// server publishes the new weights there, so lockstep actors collect while it writes.
+    pub fn step_then(
+        &mut self,
+        batch: Vec<Trajectory>,
+        rollout_ms: f64,
+        mut applied: impl FnMut(&Learner) -> Result<()>,
     ) -> Result<crate::ppo::UpdateStats> {
         let mut ok = Vec::with_capacity(batch.len());
         let version = self.learner.version;
@@ -404,8 +425,12 @@ impl Trainer {
                 self.window.extend(t.episodes.iter().copied());
             }
             self.maybe_advance_stage();
+            applied(&self.learner)?;
         }
         let sps = self.sps();
+        if self.steady_from.is_none() && stats.refused.is_none() {
+            self.steady_from = Some((Instant::now(), self.learner.env_steps));
+        }
         let w = self.window.summary();
         let l = &self.learner;
         self.progress.update(l.env_steps, sps, &w, l.updates);

@@ -244,17 +244,17 @@ fn core_loop(
     let mut discarded = 0u64;
     let mut wait_started = Instant::now();
     let mut last_info = Instant::now();
-    let publish = |trainer: &Trainer, complete: bool| -> Result<()> {
-        let version = trainer.learner.version;
-        let bytes = trainer.learner.actor_weights()?;
+    let publish = |learner: &crate::ppo::Learner| -> Result<()> {
+        let version = learner.version;
+        let bytes = learner.actor_weights()?;
         if let Some(dir) = &run_dir {
             write_hwm(dir, version);
         }
         weights.send_replace(Arc::new(Published {
             version,
             bytes,
-            complete,
-            stage: trainer.learner.stage as u32,
+            complete: false,
+            stage: learner.stage as u32,
         }));
         Ok(())
     };
@@ -281,9 +281,15 @@ fn core_loop(
             continue;
         }
         let wait_ms = wait_started.elapsed().as_secs_f64() * 1e3;
-        discarded += train_robust(&mut trainer, std::mem::take(&mut batch), wait_ms, state)?;
+        // The new weights go out from inside the step, before its bookkeeping.
+        discarded += train_robust(
+            &mut trainer,
+            std::mem::take(&mut batch),
+            wait_ms,
+            state,
+            &publish,
+        )?;
         steps = 0;
-        publish(&trainer, false)?;
         if last_info.elapsed() >= Duration::from_secs(10) {
             last_info = Instant::now();
             let w = trainer.window.summary();
@@ -312,7 +318,7 @@ fn core_loop(
     if !batch.is_empty() {
         let n = batch.len();
         let wait_ms = wait_started.elapsed().as_secs_f64() * 1e3;
-        discarded += train_robust(&mut trainer, batch, wait_ms, state)?;
+        discarded += train_robust(&mut trainer, batch, wait_ms, state, &publish)?;
         tracing::info!(chunks = n, "trained the drained queue in a final update");
     }
     tracing::info!(
@@ -350,9 +356,10 @@ fn train_robust(
     batch: Vec<Admitted>,
     wait_ms: f64,
     state: &LearnerState,
+    publish: &dyn Fn(&crate::ppo::Learner) -> Result<()>,
 ) -> Result<u64> {
     let trajs: Vec<Trajectory> = batch.iter().map(|a| a.traj.clone()).collect();
-    let stats = trainer.step(trajs, wait_ms)?;
+    let stats = trainer.step_then(trajs, wait_ms, publish)?;
     if stats.refused.is_none() {
         return Ok(0);
     }
@@ -377,7 +384,7 @@ fn train_robust(
         return Ok(keep.iter().map(|t| t.env_steps() as u64).sum());
     }
     if !keep.is_empty() {
-        let stats = trainer.step(keep.clone(), wait_ms)?;
+        let stats = trainer.step_then(keep.clone(), wait_ms, publish)?;
         if stats.refused.is_some() {
             tracing::warn!("update without the bad chunks still non-finite; batch skipped");
             dropped += keep.iter().map(|t| t.env_steps() as u64).sum::<u64>();
