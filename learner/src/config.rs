@@ -271,6 +271,11 @@ impl TrainConfig {
             if !grouped {
                 c.learning_rate = 1e-3;
             }
+            // docs/results.md, "warehouse": annealed to 0 over the step budget (cleanrl's
+            // default), the 15-minute default went from 0.575 / 0.27 to 0.603 / 0.35 (boxes /
+            // full success, seed 1) and 30 minutes on seed 2 from 0.603 / 0.23 to 0.757 / 0.48;
+            // at a constant rate the curves turned noisy past ~20 M steps.
+            c.anneal_lr = true;
             // About 14 minutes of the lockstep cluster on 2 cores (≈ 25 k env-steps/s);
             // the wall-time cap ends it first on a slower machine.
             c.total_timesteps = 20_000_000;

@@ -488,6 +488,7 @@ fn warehouse_defaults_are_the_documented_ones() {
         boxpush_policy::hierarchy::HierarchyKind::Scripted
     );
     assert_eq!(c.env.reward.credit, boxpush_sim::config::Credit::Target);
+    assert!(c.anneal_lr, "the warehouse anneals its learning rate");
     assert!(
         c.max_wall_secs > 0.0 && c.max_wall_secs <= 900.0,
         "the README run fits 15 minutes"
