@@ -494,6 +494,17 @@ pub fn train_cluster(
             .kill_on_drop(true)
             .spawn()
             .context("starting the learner")?;
+        // Actors started before the learner listens log "learner unreachable" warnings that
+        // a newcomer reads as a failure: wait for its port first. A learner that exits first
+        // (a bad config) or is slow past the deadline is left to the supervision below, and
+        // the actors' retries cover the rest.
+        let deadline = std::time::Instant::now() + Duration::from_secs(60);
+        while tokio::net::TcpStream::connect(listen).await.is_err()
+            && learner.try_wait()?.is_none()
+            && std::time::Instant::now() < deadline
+        {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
         let spawn_actor = |i: usize| -> Result<Child> {
             Command::new(&exe)
                 .args(["actor", "--learner", &url, "--id", &format!("actor-{i}")])
