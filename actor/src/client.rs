@@ -55,6 +55,10 @@ impl Connect {
             })?
             .connect_timeout(Duration::from_secs(5))
             .tcp_nodelay(true)
+            // The learner's windows (learner/src/server/transport.rs): a weights message is
+            // larger than HTTP/2's default 64 kB.
+            .initial_stream_window_size(4 << 20)
+            .initial_connection_window_size(8 << 20)
             .http2_keep_alive_interval(Duration::from_secs(10))
             .keep_alive_timeout(Duration::from_secs(20));
         if self.tls_ca.is_some() || self.tls_identity.is_some() {

@@ -18,6 +18,11 @@ use super::ingest::LearnerSvc;
 use super::policy::PolicySvc;
 use crate::error::{LearnerError, Result};
 
+/// HTTP/2 flow-control window per stream (bytes a peer may send before it is read).
+pub const STREAM_WINDOW: u32 = 4 << 20;
+/// HTTP/2 flow-control window per connection.
+pub const CONNECTION_WINDOW: u32 = 8 << 20;
+
 /// Network and security settings of a server.
 #[derive(Clone, Debug, Default)]
 pub struct ServeOptions {
@@ -105,7 +110,12 @@ pub async fn serve(
     let reflection_v1alpha = reflection()
         .build_v1alpha()
         .map_err(|e| LearnerError::config(e.to_string()))?;
-    let mut builder = Server::builder();
+    // HTTP/2's default 64 kB windows made a chunk of a few hundred kB wait for a round trip of
+    // WINDOW_UPDATEs per 64 kB; bounded here so that a peer still cannot park more than a few
+    // messages' worth in a connection's buffers.
+    let mut builder = Server::builder()
+        .initial_stream_window_size(Some(STREAM_WINDOW))
+        .initial_connection_window_size(Some(CONNECTION_WINDOW));
     if let Some((cert, key)) = &opts.tls {
         let mut tls = ServerTlsConfig::new().identity(Identity::from_pem(cert, key));
         if let Some(ca) = &opts.tls_client_ca {
