@@ -239,8 +239,7 @@ fn core_loop(
     handle: &tokio::runtime::Handle,
 ) -> Result<(TrainSummary, bool, u64)> {
     let target = trainer.learner.cfg.batch_env_steps();
-    let mut batch: Vec<Admitted> = Vec::new();
-    let mut steps = 0usize;
+    let mut fill = BatchFill::new(target, trainer.learner.cfg.lockstep_actors);
     let mut discarded = 0u64;
     let mut wait_started = Instant::now();
     let mut last_info = Instant::now();
@@ -259,37 +258,36 @@ fn core_loop(
         Ok(())
     };
     while !trainer.done() {
-        let next = handle.block_on(async {
-            tokio::select! {
-                c = rx.recv() => c,
-                _ = drain.cancelled() => None,
+        if !fill.full() {
+            let was_empty = fill.is_empty();
+            let held = fill.holding();
+            let next = handle.block_on(async {
+                tokio::select! {
+                    c = rx.recv() => Some(c),
+                    _ = tokio::time::sleep(HOLD_WAIT), if held => None,
+                    _ = drain.cancelled() => Some(None),
+                }
+            });
+            match next {
+                Some(Some(a)) => {
+                    state.queue_gauge();
+                    fill.offer(a);
+                }
+                Some(None) => break,
+                // A held chunk's peer sent nothing for HOLD_WAIT (dead or slow): stop holding.
+                None => fill.release(),
             }
-        });
-        let Some(a) = next else { break };
-        state.queue_gauge();
-        if batch.is_empty() {
-            wait_started = Instant::now();
-        }
-        // A batch is one rollout of `num_envs` envs, as inline training's: counted in rollout
-        // slots (steps × envs), not valid env steps. GRPO/TGRPO chunks hold whole episodes,
-        // and episodes that end early leave slots invalid: counting valid steps made the
-        // learner wait for a third chunk that lockstep actors only sent after their 2 s
-        // timeout (a tgrpo cluster ran at a third of inline's speed, mostly idle).
-        steps += a.traj.steps * a.traj.envs;
-        batch.push(a);
-        if steps < target {
-            continue;
+            if was_empty && !fill.is_empty() {
+                wait_started = Instant::now();
+            }
+            if !fill.full() {
+                continue;
+            }
         }
         let wait_ms = wait_started.elapsed().as_secs_f64() * 1e3;
         // The new weights go out from inside the step, before its bookkeeping.
-        discarded += train_robust(
-            &mut trainer,
-            std::mem::take(&mut batch),
-            wait_ms,
-            state,
-            &publish,
-        )?;
-        steps = 0;
+        discarded += train_robust(&mut trainer, fill.take(), wait_ms, state, &publish)?;
+        wait_started = Instant::now();
         if last_info.elapsed() >= Duration::from_secs(10) {
             last_info = Instant::now();
             let w = trainer.window.summary();
@@ -312,6 +310,7 @@ fn core_loop(
     // Nothing acked may be lost: stop the queue (senders now fail, so later chunks are not
     // acked), take what is in it, and train it with the partial batch.
     rx.close();
+    let mut batch = fill.drain();
     while let Ok(a) = rx.try_recv() {
         batch.push(a);
     }
@@ -330,6 +329,109 @@ fn core_loop(
     let summary = trainer.finish_in_place()?;
     publish_final(&weights, complete);
     Ok((summary, complete, discarded))
+}
+
+/// How long a held chunk (below) waits for the other actors' chunks before it is trained
+/// anyway: a local cluster's chunks arrive within milliseconds of each other.
+const HOLD_WAIT: Duration = Duration::from_millis(500);
+
+/// Fills one batch from the ingest queue: chunks in arrival order until they hold
+/// `target` rollout slots (steps × envs, as inline training's batch). A batch is one rollout
+/// of `num_envs` envs: GRPO/TGRPO chunks hold whole episodes whose early ends leave slots
+/// invalid, and counting valid steps made every such batch wait for a third chunk.
+///
+/// With lockstep actors (each runs a share of the envs and counts updates, so its chunk j is
+/// meant for update j) a batch also takes at most one chunk per session: a second chunk from
+/// an actor whose chunk is already in the batch is held for the next one, so one actor's
+/// chunk cannot overtake another's and shift every later update by one. If nothing arrives for
+/// [`HOLD_WAIT`] while a chunk is held (a dead or slow peer) the held chunks are let in, and
+/// holding stays off until a batch again holds more than one session.
+struct BatchFill {
+    target: usize,
+    per_session: bool,
+    holding_on: bool,
+    batch: Vec<Admitted>,
+    slots: usize,
+    held: std::collections::VecDeque<Admitted>,
+}
+
+impl BatchFill {
+    fn new(target: usize, per_session: bool) -> Self {
+        Self {
+            target,
+            per_session,
+            holding_on: per_session,
+            batch: Vec::new(),
+            slots: 0,
+            held: Default::default(),
+        }
+    }
+
+    fn full(&self) -> bool {
+        self.slots >= self.target
+    }
+
+    fn is_empty(&self) -> bool {
+        self.batch.is_empty()
+    }
+
+    fn holding(&self) -> bool {
+        !self.held.is_empty()
+    }
+
+    fn offer(&mut self, a: Admitted) {
+        if self.holding_on && self.batch.iter().any(|b| b.session == a.session) {
+            self.held.push_back(a);
+        } else {
+            self.push(a);
+        }
+    }
+
+    fn push(&mut self, a: Admitted) {
+        self.slots += a.traj.steps * a.traj.envs;
+        self.batch.push(a);
+    }
+
+    /// The peers of the held chunks are silent: train what is held.
+    fn release(&mut self) {
+        self.holding_on = false;
+        while !self.full() {
+            let Some(a) = self.held.pop_front() else {
+                break;
+            };
+            self.push(a);
+        }
+    }
+
+    /// Takes the full batch and starts the next one with the held chunks (one per session).
+    fn take(&mut self) -> Vec<Admitted> {
+        let batch = std::mem::take(&mut self.batch);
+        self.slots = 0;
+        let sessions = batch
+            .iter()
+            .map(|a| a.session.as_str())
+            .collect::<std::collections::HashSet<_>>()
+            .len();
+        if self.per_session && sessions > 1 {
+            self.holding_on = true;
+        }
+        for a in std::mem::take(&mut self.held) {
+            if self.full() {
+                self.held.push_back(a);
+            } else {
+                self.offer(a);
+            }
+        }
+        batch
+    }
+
+    /// Everything not yet trained: the partial batch and the held chunks.
+    fn drain(&mut self) -> Vec<Admitted> {
+        self.slots = 0;
+        let mut all = std::mem::take(&mut self.batch);
+        all.extend(self.held.drain(..));
+        all
+    }
 }
 
 /// Marks the published weights as the run's last (when it completed), so every stream tells
@@ -423,4 +525,86 @@ pub async fn serve_checkpoint(
         max_batch,
     )?);
     serve(&net, None, policy, shutdown).await
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn chunk(session: &str, id: u64) -> Admitted {
+        Admitted {
+            session: session.into(),
+            traj: Trajectory {
+                steps: 64,
+                envs: 16,
+                policy_version: id,
+                ..Default::default()
+            },
+        }
+    }
+
+    fn ids(batch: &[Admitted]) -> Vec<(String, u64)> {
+        batch
+            .iter()
+            .map(|a| (a.session.clone(), a.traj.policy_version))
+            .collect()
+    }
+
+    #[test]
+    fn a_lockstep_batch_takes_one_chunk_per_actor() {
+        let mut f = BatchFill::new(2 * 64 * 16, true);
+        // Actor a's next chunk arrives before actor b's first: it waits for the next batch.
+        f.offer(chunk("a", 0));
+        f.offer(chunk("a", 1));
+        assert!(!f.full());
+        f.offer(chunk("b", 0));
+        assert!(f.full());
+        assert_eq!(ids(&f.take()), [("a".into(), 0), ("b".into(), 0)]);
+        assert!(!f.full() && !f.is_empty());
+        f.offer(chunk("b", 1));
+        assert_eq!(ids(&f.take()), [("a".into(), 1), ("b".into(), 1)]);
+        assert!(f.is_empty() && !f.holding());
+    }
+
+    #[test]
+    fn a_silent_peer_stops_the_holding() {
+        let mut f = BatchFill::new(2 * 64 * 16, true);
+        f.offer(chunk("a", 0));
+        f.offer(chunk("a", 1));
+        assert!(f.holding());
+        // b is dead: after HOLD_WAIT the core releases what is held.
+        f.release();
+        assert!(f.full());
+        assert_eq!(ids(&f.take()), [("a".into(), 0), ("a".into(), 1)]);
+        // A one-session batch leaves holding off: a's chunks fill batches without waiting.
+        f.offer(chunk("a", 2));
+        f.offer(chunk("a", 3));
+        assert!(f.full() && !f.holding());
+        f.take();
+        // b is back: once a batch holds both again, holding is on again.
+        f.offer(chunk("b", 4));
+        f.offer(chunk("a", 4));
+        f.take();
+        f.offer(chunk("a", 5));
+        f.offer(chunk("a", 6));
+        assert!(f.holding());
+    }
+
+    #[test]
+    fn without_lockstep_chunks_fill_in_arrival_order_and_drain_keeps_everything() {
+        let mut f = BatchFill::new(3 * 64 * 16, false);
+        f.offer(chunk("a", 0));
+        f.offer(chunk("a", 1));
+        assert!(!f.holding());
+        let mut g = BatchFill::new(2 * 64 * 16, true);
+        g.offer(chunk("a", 0));
+        g.offer(chunk("a", 1));
+        g.offer(chunk("a", 2));
+        assert_eq!(
+            g.drain().len(),
+            3,
+            "partial batch and held chunks are all trained"
+        );
+        assert_eq!(ids(&f.drain()), [("a".into(), 0), ("a".into(), 1)]);
+    }
 }
