@@ -70,8 +70,11 @@ impl Default for Limits {
 pub struct Counters {
     /// Chunks accepted into the training queue.
     pub accepted: AtomicU64,
-    /// Chunks rejected at the door.
+    /// Chunks rejected at the door (bad, stale, unknown session, ...).
     pub rejected: AtomicU64,
+    /// Chunks that arrived after the run completed (actors collect while the last update
+    /// runs): turned away, but not a fault of the peer.
+    pub after_complete: AtomicU64,
     /// Env steps accepted.
     pub steps_accepted: AtomicU64,
     /// Bytes of accepted chunks.
@@ -510,7 +513,11 @@ impl pb::learner_server::Learner for LearnerSvc {
                     }
                     Err((kind, reason)) => {
                         bad += 1;
-                        st.counters.rejected.fetch_add(1, Ordering::Relaxed);
+                        if kind == "run_complete" {
+                            st.counters.after_complete.fetch_add(1, Ordering::Relaxed);
+                        } else {
+                            st.counters.rejected.fetch_add(1, Ordering::Relaxed);
+                        }
                         metrics::counter!(telemetry::CHUNKS_REJECTED, "reason" => kind)
                             .increment(1);
                         tracing::debug!(chunk_id, actor = %actor, %reason, "chunk rejected");

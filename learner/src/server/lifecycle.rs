@@ -70,6 +70,8 @@ pub struct LearnerSummary {
     pub steps_discarded: u64,
     /// Chunks rejected at the door.
     pub chunks_rejected: u64,
+    /// Chunks that arrived after the run completed (not acked as trained, not a fault).
+    pub chunks_after_complete: u64,
     /// Whether the run reached its budget (false: stopped by a signal).
     pub complete: bool,
 }
@@ -223,6 +225,7 @@ pub async fn run_learner(
         steps_accepted: state.counters.steps_accepted.load(Ordering::Relaxed),
         steps_discarded: discarded,
         chunks_rejected: state.counters.rejected.load(Ordering::Relaxed),
+        chunks_after_complete: state.counters.after_complete.load(Ordering::Relaxed),
         complete,
     })
 }
