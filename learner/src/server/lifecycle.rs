@@ -410,12 +410,8 @@ impl BatchFill {
     fn take(&mut self) -> Vec<Admitted> {
         let batch = std::mem::take(&mut self.batch);
         self.slots = 0;
-        let sessions = batch
-            .iter()
-            .map(|a| a.session.as_str())
-            .collect::<std::collections::HashSet<_>>()
-            .len();
-        if self.per_session && sessions > 1 {
+        let several = batch.iter().any(|a| a.session != batch[0].session);
+        if self.per_session && several {
             self.holding_on = true;
         }
         for a in std::mem::take(&mut self.held) {
