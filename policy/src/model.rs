@@ -366,11 +366,7 @@ impl candle_core::CustomOp3 for NormalizeOp {
             candle_core::bail!("obs-normalize: {:?} against statistics of {k}", l1.dims());
         }
         let mut out = vec![0f32; x.len()];
-        for (dst, row) in out.chunks_exact_mut(k).zip(x.chunks_exact(k)) {
-            for (((y, v), mu), s) in dst.iter_mut().zip(row).zip(m).zip(inv) {
-                *y = ((v - mu) * s).clamp(-self.clip, self.clip);
-            }
-        }
+        crate::nets::kernels::normalize_rows(&mut out, x, m, inv, self.clip);
         Ok((F32(out), l1.shape().clone()))
     }
 }

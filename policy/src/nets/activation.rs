@@ -69,7 +69,8 @@ impl candle_core::CustomOp2 for TanhGrad {
         if g.len() != y.len() {
             candle_core::bail!("tanh-grad: {} vs {} elements", g.len(), y.len());
         }
-        let out: Vec<f32> = g.iter().zip(y).map(|(g, y)| g * (1.0 - y * y)).collect();
+        let mut out = vec![0f32; g.len()];
+        super::kernels::tanh_grad_into(&mut out, g, y);
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 }
@@ -98,7 +99,14 @@ impl CustomOp1 for FastTanh {
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         use candle_core::cpu_backend::unary_map;
         let out = match storage {
-            CpuStorage::F32(v) => CpuStorage::F32(unary_map(v, layout, tanh_f32)),
+            CpuStorage::F32(v) => CpuStorage::F32(match layout.contiguous_offsets() {
+                Some((a, b)) => {
+                    let mut out = vec![0f32; b - a];
+                    super::kernels::tanh_into(&mut out, &v[a..b]);
+                    out
+                }
+                None => unary_map(v, layout, tanh_f32),
+            }),
             CpuStorage::F64(v) => CpuStorage::F64(unary_map(v, layout, f64::tanh)),
             other => candle_core::bail!("fast-tanh: unsupported dtype {:?}", other.dtype()),
         };

@@ -1,37 +1,33 @@
-//! Bias addition (optionally fused with `tanh`) with a fast bias gradient.
+//! A whole linear layer, `act(x · W + b)`, as one op with a fast backward pass.
 //!
-//! `y = x + b` with `x` `[G, M, O]` and `b` `[G, 1, O]` is a broadcast add in candle, whose
-//! gradient for `b` is a sum over the batch axis `M`; candle 0.11 computes that with a
-//! per-element index loop (a quarter of a whole PPO update in a profile). The first fix was to
-//! ride the bias in the matmul as an extra input column of ones, which costs a copy of every
-//! layer's input and weights in both passes. These ops instead add the bias in one pass over
-//! contiguous memory and sum the gradient row by row; the `tanh` variant also saves the
-//! separate activation op: `y = tanh(x + b)`, `dx = dy ⊙ (1 − y²)`, `db = Σ_M dx`.
+//! In candle, `x · W` then a broadcast `+ b` then `tanh` is three graph nodes, each with its
+//! own output buffer, and in the backward pass every node's gradient is accumulated into a
+//! freshly zeroed buffer before it is used; candle 0.11 also sums the bias gradient over the
+//! batch axis with a per-element index loop (a quarter of a whole PPO update in a profile).
+//! This op is one node: the forward pass adds the bias and applies `tanh` in place on the
+//! matmul's output, and the backward pass computes `dz = dy ⊙ (1 − y²)`, `dW = xᵀ · dz`,
+//! `db = Σ_M dz` (row by row) and `dx = dz · Wᵀ`, the last only when `x` needs a gradient (a
+//! first layer's input is data, and candle's matmul would compute it anyway).
 
 use candle_core::backend::BackendStorage;
-use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Shape, Tensor};
-
-use super::activation::tanh_f32;
-
-fn dims3(l: &Layout) -> candle_core::Result<(usize, usize, usize)> {
-    l.shape().dims3()
-}
+use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Shape, Tensor};
 
 fn contiguous<'a>(v: &'a [f32], l: &Layout) -> candle_core::Result<&'a [f32]> {
     match l.contiguous_offsets() {
         Some((a, b)) => Ok(&v[a..b]),
-        None => candle_core::bail!("bias op: non-contiguous input"),
+        None => candle_core::bail!("linear op: non-contiguous input"),
     }
 }
 
-/// `x + b` (`tanh` of it when `tanh` is set).
-struct Bias {
+/// `x · W + b` (`tanh` of it when `tanh` is set) for `x` `[G, M, in]`, `W` `[G, in, out]`,
+/// `b` `[G, 1, out]`.
+struct Linear {
     tanh: bool,
 }
 
-impl CustomOp2 for Bias {
+impl CustomOp3 for Linear {
     fn name(&self) -> &'static str {
-        if self.tanh { "bias-tanh" } else { "bias-add" }
+        if self.tanh { "linear-tanh" } else { "linear" }
     }
 
     fn cpu_fwd(
@@ -40,56 +36,59 @@ impl CustomOp2 for Bias {
         l1: &Layout,
         s2: &CpuStorage,
         l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let (CpuStorage::F32(x), CpuStorage::F32(b)) = (s1, s2) else {
-            candle_core::bail!("{}: f32 only, got {:?}", self.name(), s1.dtype());
-        };
-        let (g, m, o) = dims3(l1)?;
-        if l2.shape().dims() != [g, 1, o] {
+        let (g, m, k) = l1.shape().dims3()?;
+        let (g2, k2, n) = l2.shape().dims3()?;
+        if g != g2 || k != k2 || l3.shape().dims() != [g, 1, n] {
             candle_core::bail!(
-                "{}: bias {:?} for input {:?}",
+                "{}: {:?} · {:?} + {:?}",
                 self.name(),
+                l1.shape(),
                 l2.shape(),
-                l1.shape()
+                l3.shape()
             );
         }
-        let (x, b) = (contiguous(x, l1)?, contiguous(b, l2)?);
-        let mut out = vec![0f32; x.len()];
+        let CpuStorage::F32(b) = s3 else {
+            candle_core::bail!("{}: f32 only, got {:?}", self.name(), s3.dtype());
+        };
+        let b = contiguous(b, l3)?;
+        let mut out = s1.matmul(s2, (g, m, n, k), l1, l2)?;
+        let CpuStorage::F32(z) = &mut out else {
+            candle_core::bail!("{}: f32 only, got {:?}", self.name(), s1.dtype());
+        };
         for gi in 0..g {
-            let bias = &b[gi * o..(gi + 1) * o];
-            let span = gi * m * o..(gi + 1) * m * o;
-            for (dst, row) in out[span.clone()]
-                .chunks_exact_mut(o)
-                .zip(x[span].chunks_exact(o))
-            {
-                if self.tanh {
-                    for ((y, a), c) in dst.iter_mut().zip(row).zip(bias) {
-                        *y = tanh_f32(a + c);
-                    }
-                } else {
-                    for ((y, a), c) in dst.iter_mut().zip(row).zip(bias) {
-                        *y = a + c;
-                    }
-                }
-            }
+            super::kernels::bias_rows(
+                &mut z[gi * m * n..(gi + 1) * m * n],
+                &b[gi * n..(gi + 1) * n],
+                self.tanh,
+            );
         }
-        Ok((CpuStorage::F32(out), l1.shape().clone()))
+        Ok((out, Shape::from((g, m, n))))
     }
 
     fn bwd(
         &self,
-        _x: &Tensor,
+        x: &Tensor,
+        w: &Tensor,
         _b: &Tensor,
         res: &Tensor,
         grad: &Tensor,
-    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
-        let dx = if self.tanh {
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let dz = if self.tanh {
             super::activation::tanh_grad(grad, res)?
         } else {
-            grad.clone()
+            grad.contiguous()?
         };
-        let db = dx.contiguous()?.apply_op1_no_bwd(&RowSum)?;
-        Ok((Some(dx), Some(db)))
+        let db = dz.apply_op1_no_bwd(&RowSum)?;
+        let dw = x.transpose(1, 2)?.matmul(&dz)?;
+        let dx = if x.track_op() {
+            Some(dz.matmul(&w.transpose(1, 2)?)?)
+        } else {
+            None
+        };
+        Ok((dx, Some(dw), Some(db)))
     }
 }
 
@@ -106,120 +105,98 @@ impl CustomOp1 for RowSum {
         let CpuStorage::F32(v) = s else {
             candle_core::bail!("row-sum: f32 only, got {:?}", s.dtype());
         };
-        let (g, m, o) = dims3(l)?;
+        let (g, m, o) = l.shape().dims3()?;
         let v = contiguous(v, l)?;
         let mut out = vec![0f32; g * o];
         for gi in 0..g {
-            let acc = &mut out[gi * o..(gi + 1) * o];
-            for row in v[gi * m * o..(gi + 1) * m * o].chunks_exact(o) {
-                for (a, x) in acc.iter_mut().zip(row) {
-                    *a += x;
-                }
-            }
+            super::kernels::row_sum_into(
+                &mut out[gi * o..(gi + 1) * o],
+                &v[gi * m * o..(gi + 1) * m * o],
+            );
         }
         Ok((CpuStorage::F32(out), Shape::from((g, 1, o))))
     }
 }
 
-fn apply(x: &Tensor, b: &Tensor, tanh: bool) -> candle_core::Result<Tensor> {
+/// `act(x · W + b)` for `x` `[G, M, in]`, `W` `[G, in, out]`, `b` `[G, 1, out]`: one op for
+/// contiguous f32 on the CPU, candle's own ops elsewhere.
+pub fn linear(x: &Tensor, w: &Tensor, b: &Tensor, tanh: bool) -> candle_core::Result<Tensor> {
     if x.device().is_cpu() && x.dtype() == candle_core::DType::F32 {
-        x.contiguous()?.apply_op2(&b.contiguous()?, Bias { tanh })
+        x.contiguous()?
+            .apply_op3(&w.contiguous()?, &b.contiguous()?, Linear { tanh })
     } else {
-        let y = x.broadcast_add(b)?;
+        let y = x.matmul(w)?.broadcast_add(b)?;
         if tanh { y.tanh() } else { Ok(y) }
     }
-}
-
-/// `x + b` for `x` `[G, M, O]`, `b` `[G, 1, O]`.
-pub fn bias_add(x: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
-    apply(x, b, false)
-}
-
-/// `tanh(x + b)` for `x` `[G, M, O]`, `b` `[G, 1, O]`.
-pub fn bias_tanh(x: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
-    apply(x, b, true)
 }
 
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
-    use candle_core::{Device, Var};
+    use candle_core::Var;
 
-    #[test]
-    fn matches_broadcast_add_and_tanh_with_gradients() {
-        let dev = Device::Cpu;
-        let x0 = crate::nets::test_randn(&[2, 5, 3], 1.0, 4);
-        let b0 = crate::nets::test_randn(&[2, 1, 3], 1.0, 5);
-        for tanh in [false, true] {
-            let (x, b) = (
-                Var::from_tensor(&x0).unwrap(),
-                Var::from_tensor(&b0).unwrap(),
-            );
-            let w = crate::nets::test_randn(&[2, 5, 3], 1.0, 6);
-            let ours = if tanh {
-                bias_tanh(x.as_tensor(), b.as_tensor()).unwrap()
-            } else {
-                bias_add(x.as_tensor(), b.as_tensor()).unwrap()
-            };
-            let g = (&ours * &w).unwrap().sum_all().unwrap().backward().unwrap();
-            let (gx, gb) = (
-                g.get(x.as_tensor())
-                    .unwrap()
-                    .flatten_all()
-                    .unwrap()
-                    .to_vec1::<f32>()
-                    .unwrap(),
-                g.get(b.as_tensor())
-                    .unwrap()
-                    .flatten_all()
-                    .unwrap()
-                    .to_vec1::<f32>()
-                    .unwrap(),
-            );
-            let (x2, b2) = (
-                Var::from_tensor(&x0).unwrap(),
-                Var::from_tensor(&b0).unwrap(),
-            );
-            let mut reference = x2.as_tensor().broadcast_add(b2.as_tensor()).unwrap();
-            if tanh {
-                reference = reference.tanh().unwrap();
-            }
-            let g2 = (&reference * &w)
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .backward()
-                .unwrap();
-            let close = |a: &[f32], b: &[f32]| {
-                assert_eq!(a.len(), b.len());
-                for (p, q) in a.iter().zip(b) {
-                    assert!((p - q).abs() < 1e-5, "{a:?} vs {b:?}");
-                }
-            };
-            close(
-                &ours.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
-                &reference.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
-            );
-            close(
-                &gx,
-                &g2.get(x2.as_tensor())
-                    .unwrap()
-                    .flatten_all()
-                    .unwrap()
-                    .to_vec1::<f32>()
-                    .unwrap(),
-            );
-            close(
-                &gb,
-                &g2.get(b2.as_tensor())
-                    .unwrap()
-                    .flatten_all()
-                    .unwrap()
-                    .to_vec1::<f32>()
-                    .unwrap(),
-            );
+    fn flat(t: &Tensor) -> Vec<f32> {
+        t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    }
+
+    fn close(a: &[f32], b: &[f32]) {
+        assert_eq!(a.len(), b.len());
+        for (p, q) in a.iter().zip(b) {
+            assert!((p - q).abs() < 1e-5, "{a:?} vs {b:?}");
         }
-        let _ = dev;
+    }
+
+    /// Output and every gradient match candle's matmul, broadcast add and tanh, for a data
+    /// input (no input gradient) and a tracked one.
+    #[test]
+    fn matches_candle_matmul_add_and_tanh_with_gradients() {
+        let x0 = crate::nets::test_randn(&[2, 5, 3], 1.0, 4);
+        let w0 = crate::nets::test_randn(&[2, 3, 4], 1.0, 7);
+        let b0 = crate::nets::test_randn(&[2, 1, 4], 1.0, 5);
+        let up = crate::nets::test_randn(&[2, 5, 4], 1.0, 6);
+        for tanh in [false, true] {
+            for data in [false, true] {
+                let run = |fused: bool| {
+                    let (x, w, b) = (
+                        Var::from_tensor(&x0).unwrap(),
+                        Var::from_tensor(&w0).unwrap(),
+                        Var::from_tensor(&b0).unwrap(),
+                    );
+                    let xin = if data {
+                        x.as_tensor().detach()
+                    } else {
+                        x.as_tensor().clone()
+                    };
+                    let y = if fused {
+                        linear(&xin, w.as_tensor(), b.as_tensor(), tanh).unwrap()
+                    } else {
+                        let z = xin
+                            .matmul(w.as_tensor())
+                            .unwrap()
+                            .broadcast_add(b.as_tensor())
+                            .unwrap();
+                        if tanh { z.tanh().unwrap() } else { z }
+                    };
+                    let g = (&y * &up).unwrap().sum_all().unwrap().backward().unwrap();
+                    let gx = g.get(x.as_tensor()).map(flat);
+                    (
+                        flat(&y),
+                        gx,
+                        flat(g.get(w.as_tensor()).unwrap()),
+                        flat(g.get(b.as_tensor()).unwrap()),
+                    )
+                };
+                let (ours, want) = (run(true), run(false));
+                close(&ours.0, &want.0);
+                close(&ours.2, &want.2);
+                close(&ours.3, &want.3);
+                match (ours.1, want.1) {
+                    (Some(a), Some(b)) => close(&a, &b),
+                    (None, None) => assert!(data),
+                    other => panic!("input gradient: {other:?} (data {data})"),
+                }
+            }
+        }
     }
 }

@@ -79,22 +79,11 @@ impl GroupedLinear {
         let GroupedLinearConfig { groups, in_dim, .. } = self.cfg;
         match x.dims() {
             &[g, _, i] if g == groups && i == in_dim => {
-                // The bias is added by a custom op with a fast gradient: candle 0.11's own
-                // broadcast add sums the bias gradient over the batch axis with a per-element
-                // div/mod loop (a quarter of a whole PPO update).
-                let x = x.contiguous()?;
-                let z = if x.track_op() || !x.device().is_cpu() {
-                    x.matmul(&self.weight)?
-                } else {
-                    // The input is data (a first layer): candle's matmul backward would
-                    // still compute its gradient, a full extra matmul per layer.
-                    x.apply_op2(&self.weight, DataMatmul)?
-                };
-                Ok(if tanh {
-                    super::bias::bias_tanh(&z, &self.bias)?
-                } else {
-                    super::bias::bias_add(&z, &self.bias)?
-                })
+                // One op for matmul, bias and activation (super::bias): candle's own three
+                // nodes cost a buffer and a zeroed gradient each, its broadcast add sums the
+                // bias gradient with a per-element div/mod loop, and its matmul backward
+                // computes the gradient of a first layer's input (data) too.
+                Ok(super::bias::linear(x, &self.weight, &self.bias, tanh)?)
             }
             &[_, i] if groups == 1 && i == in_dim => {
                 Ok(self.apply(&x.unsqueeze(0)?, tanh)?.squeeze(0)?)
@@ -120,43 +109,6 @@ impl GroupedLinear {
     /// The layer's configuration.
     pub fn config(&self) -> &GroupedLinearConfig {
         &self.cfg
-    }
-}
-
-/// `x · W` for `x` `[G, M, in]` that needs no gradient (data) and `W` `[G, in, out]`: the
-/// backward pass computes only `∂W = xᵀ · ∂y`.
-struct DataMatmul;
-
-impl candle_core::CustomOp2 for DataMatmul {
-    fn name(&self) -> &'static str {
-        "data-matmul"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &candle_core::CpuStorage,
-        l1: &candle_core::Layout,
-        s2: &candle_core::CpuStorage,
-        l2: &candle_core::Layout,
-    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        use candle_core::backend::BackendStorage;
-        let (g, m, k) = l1.shape().dims3()?;
-        let (g2, k2, n) = l2.shape().dims3()?;
-        if g != g2 || k != k2 {
-            candle_core::bail!("data-matmul: {:?} × {:?}", l1.shape(), l2.shape());
-        }
-        let out = s1.matmul(s2, (g, m, n, k), l1, l2)?;
-        Ok((out, candle_core::Shape::from((g, m, n))))
-    }
-
-    fn bwd(
-        &self,
-        x: &Tensor,
-        _w: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
-        Ok((None, Some(x.transpose(1, 2)?.matmul(grad)?)))
     }
 }
 
@@ -213,59 +165,33 @@ mod tests {
         }
     }
 
-    /// A layer on data (no gradient to its input) gives the same output and weight gradient
-    /// as candle's own matmul, and no input gradient.
+    /// The layer's forward is `x · W + b` (the op's gradients: `bias::tests`).
     #[test]
-    fn data_input_matmul_matches_candle_matmul_and_its_weight_gradient() {
+    fn forward_is_matmul_plus_bias() {
         let dev = Device::Cpu;
         let x = crate::nets::test_randn(&[2, 7, 3], 1.0, 11);
-        let w0 = crate::nets::test_randn(&[2, 3, 4], 1.0, 12);
-        let up = crate::nets::test_randn(&[2, 7, 4], 1.0, 13);
-        let w = candle_core::Var::from_tensor(&w0).unwrap();
-        let fused = x.apply_op2(w.as_tensor(), DataMatmul).unwrap();
-        let plain = x.matmul(w.as_tensor()).unwrap();
-        let diff = |a: &Tensor, b: &Tensor| -> f32 {
-            (a - b)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap()
-        };
-        assert!(diff(&fused, &plain) < 1e-6);
-        let g1 = (fused * &up)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
-        let g2 = (plain * &up)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
-        assert!(
-            diff(
-                g1.get(w.as_tensor()).unwrap(),
-                g2.get(w.as_tensor()).unwrap()
-            ) < 1e-5
-        );
-        assert!(g1.get(&x).is_none());
-        // The layer takes this path for data and candle's matmul for a tracked input.
         let vm = VarMap::new();
         let vb = VarBuilder::from_varmap(&vm, DTYPE, &dev);
         let l = GroupedLinear::new(vb.pp("lin"), cfg(2, 3, 4, 1.0)).unwrap();
+        vm.data().lock().unwrap()["lin.bias"]
+            .set(&crate::nets::test_randn(&[2, 1, 4], 1.0, 12))
+            .unwrap();
         let want = x
             .matmul(l.weight())
             .unwrap()
             .broadcast_add(l.bias())
             .unwrap();
-        assert!(diff(&l.forward(&x).unwrap(), &want) < 1e-6);
+        let err = (l.forward(&x).unwrap() - want)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(err < 1e-6, "{err}");
     }
 
     /// WᵀW (tall) or WWᵀ (wide) must be gain²·I for every group.

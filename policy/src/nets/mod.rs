@@ -11,6 +11,7 @@
 //! - [`gnn`]: [`GraphLayer`], the GPPO/HetGPPO message-passing layer.
 //! - [`entity`]: [`entity::EntityEncoder`], attention pooling over box and robot tokens.
 //! - [`activation`]: a fast differentiable `tanh` (glibc's `tanhf` dominated training time).
+//! - [`kernels`]: the custom ops' elementwise loops, dispatched to the CPU's widest SIMD.
 //!
 //! Parameter initialisation is seeded from `(seed, full parameter name)`, so a model's initial
 //! weights do not depend on the order its layers are built in, and names are stable for
@@ -20,6 +21,7 @@ pub mod activation;
 pub mod bias;
 pub mod entity;
 pub mod gnn;
+pub mod kernels;
 pub mod linear;
 pub mod mlp;
 
