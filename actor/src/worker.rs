@@ -10,7 +10,7 @@ use tokio_util::sync::CancellationToken;
 
 use boxpush_policy::RolloutConfig;
 use boxpush_policy::worker::{TrajectorySink, WeightSource, Worker};
-use boxpush_proto::convert::chunk_from_trajectory;
+use boxpush_proto::convert::chunk_from_owned;
 use boxpush_proto::{PROTOCOL_VERSION, pb};
 use boxpush_sim::Trajectory;
 
@@ -321,8 +321,9 @@ async fn session(
                 }
             }
             in_flight.sent(id);
+            let (env_steps, used) = (t.env_steps(), t.policy_version);
             if tx
-                .send(chunk_from_trajectory(&t, &reg.session, id))
+                .send(chunk_from_owned(t, &reg.session, id))
                 .await
                 .is_err()
             {
@@ -331,7 +332,7 @@ async fn session(
                 });
             }
             metrics::counter!(telemetry::CHUNKS_SENT).increment(1);
-            metrics::counter!(telemetry::ENV_STEPS).increment(t.env_steps() as u64);
+            metrics::counter!(telemetry::ENV_STEPS).increment(env_steps as u64);
             if w.lockstep() {
                 // In a local cluster each update trains one chunk from every actor, so chunk j
                 // after the first is trained by update j: for a lag of at most L, chunk j + 1
@@ -340,7 +341,6 @@ async fn session(
                 // dead or slow peer, a learner that needs more chunks) lets the next chunk
                 // start and re-bases the count on the weights at hand.
                 let lag = w.lockstep_lag();
-                let used = t.policy_version;
                 let needed = match next_needed {
                     Some(n) => n + 1,
                     None => (used + 1).saturating_sub(lag),

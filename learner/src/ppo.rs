@@ -1072,7 +1072,7 @@ pub fn check_chunk_bounded(
 ) -> std::result::Result<(), String> {
     check_chunk(s, cfg, t)?;
     let over = |name: &str, v: &[f32], lim: f32| -> std::result::Result<(), String> {
-        match v.iter().position(|x| x.abs() > lim) {
+        match boxpush_sim::trajectory::first_where(v, |x| x.abs() > lim) {
             Some(i) => Err(format!("{name}[{i}] = {} exceeds ±{lim}", v[i])),
             None => Ok(()),
         }
@@ -1089,7 +1089,7 @@ pub fn check_chunk_bounded(
     }
     let a = t.action_dim as f32;
     let (lo, hi) = (b.min_logp * a, b.max_logp * a);
-    if let Some(i) = t.logp.iter().position(|x| *x < lo || *x > hi) {
+    if let Some(i) = boxpush_sim::trajectory::first_where(&t.logp, |x| x < lo || x > hi) {
         return Err(format!(
             "logp[{i}] = {} is outside [{lo}, {hi}]: no {}-dimensional {} policy gives that log-probability",
             t.logp[i], t.action_dim, cfg.dist

@@ -6,11 +6,16 @@ use boxpush_sim::{EpisodeStats, Trajectory};
 
 use crate::pb;
 
-/// Wire chunk from a trajectory (the session and chunk id are the sender's).
+/// Wire chunk from a trajectory (the session and chunk id are the sender's); copies the arrays.
 pub fn chunk_from_trajectory(t: &Trajectory, session: &str, chunk_id: u64) -> pb::TrajectoryChunk {
+    chunk_from_owned(t.clone(), session, chunk_id)
+}
+
+/// [`chunk_from_trajectory`] that moves the arrays (a warehouse chunk holds megabytes).
+pub fn chunk_from_owned(t: Trajectory, session: &str, chunk_id: u64) -> pb::TrajectoryChunk {
     pb::TrajectoryChunk {
         session: session.to_string(),
-        actor_id: t.actor_id.clone(),
+        actor_id: t.actor_id,
         chunk_id,
         policy_version: t.policy_version,
         stage: t.stage,
@@ -21,38 +26,38 @@ pub fn chunk_from_trajectory(t: &Trajectory, session: &str, chunk_id: u64) -> pb
         state_dim: t.state_dim as u32,
         action_dim: t.action_dim as u32,
         group_size: t.group_size as u32,
-        obs: t.obs.clone(),
-        state: t.state.clone(),
-        actions: t.actions.clone(),
-        logp: t.logp.clone(),
-        rewards: t.rewards.clone(),
-        agent_rewards: t.agent_rewards.clone(),
-        terminated: t.terminated.clone(),
-        truncated: t.truncated.clone(),
-        valid: t.valid.clone(),
+        obs: t.obs,
+        state: t.state,
+        actions: t.actions,
+        logp: t.logp,
+        rewards: t.rewards,
+        agent_rewards: t.agent_rewards,
+        terminated: t.terminated,
+        truncated: t.truncated,
+        valid: t.valid,
         bootstrap: t
             .bootstrap
-            .iter()
+            .into_iter()
             .map(|b| pb::Bootstrap {
                 t: b.t,
                 env: b.env,
-                obs: b.obs.clone(),
-                state: b.state.clone(),
+                obs: b.obs,
+                state: b.state,
             })
             .collect(),
-        last_obs: t.last_obs.clone(),
-        last_state: t.last_state.clone(),
-        high: (t.high.dim > 0 || !t.high.rows.is_empty()).then(|| pb::HighLevelSteps {
+        last_obs: t.last_obs,
+        last_state: t.last_state,
+        high: (t.high.dim > 0 || !t.high.rows.is_empty()).then_some(pb::HighLevelSteps {
             dim: t.high.dim as u32,
-            rows: t.high.rows.clone(),
-            obs: t.high.obs.clone(),
-            actions: t.high.actions.clone(),
-            logp: t.high.logp.clone(),
-            last_obs: t.high.last_obs.clone(),
+            rows: t.high.rows,
+            obs: t.high.obs,
+            actions: t.high.actions,
+            logp: t.high.logp,
+            last_obs: t.high.last_obs,
         }),
         episodes: t
             .episodes
-            .iter()
+            .into_iter()
             .map(|e| pb::EpisodeSummary {
                 env: e.env as u32,
                 group: e.group as u32,

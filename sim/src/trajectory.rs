@@ -7,6 +7,20 @@ use serde::{Deserialize, Serialize};
 
 use crate::vec_env::EpisodeStats;
 
+/// Index of the first value of `v` for which `bad` holds. Chunks are megabytes of floats and
+/// are checked several times on the learner's critical path: an early-exit scan runs one
+/// element at a time, so this scans blocks with a branch-free fold (which vectorises) and
+/// looks for the index only inside a block that holds one.
+pub fn first_where(v: &[f32], bad: impl Fn(f32) -> bool + Copy) -> Option<usize> {
+    const BLOCK: usize = 512;
+    for (b, block) in v.chunks(BLOCK).enumerate() {
+        if block.iter().fold(false, |acc, &x| acc | bad(x)) {
+            return block.iter().position(|&x| bad(x)).map(|i| b * BLOCK + i);
+        }
+    }
+    None
+}
+
 /// A bootstrap observation for a step whose episode was truncated (the real next state before
 /// auto-reset, which GAE bootstraps from at truncation but not at termination).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -145,7 +159,7 @@ impl Trajectory {
             ("last_state", &self.last_state),
         ];
         for (name, v) in floats {
-            if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+            if let Some(i) = first_where(v, |x| !x.is_finite()) {
                 return Err(format!("{name}[{i}] is not finite ({})", v[i]));
             }
         }
@@ -174,7 +188,7 @@ impl Trajectory {
                 ("high.logp", &h.logp),
                 ("high.last_obs", &h.last_obs),
             ] {
-                if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+                if let Some(i) = first_where(v, |x| !x.is_finite()) {
                     return Err(format!("{name}[{i}] is not finite"));
                 }
             }
@@ -205,5 +219,24 @@ impl Trajectory {
     /// Number of valid env steps.
     pub fn env_steps(&self) -> usize {
         self.valid.iter().filter(|v| **v).count()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::first_where;
+
+    #[test]
+    fn first_where_finds_the_first_bad_value_across_blocks() {
+        let mut v = vec![0.5f32; 2000];
+        assert_eq!(first_where(&v, |x| !x.is_finite()), None);
+        v[1500] = f32::NAN;
+        v[1700] = f32::INFINITY;
+        assert_eq!(first_where(&v, |x| !x.is_finite()), Some(1500));
+        v[511] = -3.0;
+        v[512] = 7.0;
+        assert_eq!(first_where(&v, |x| x.abs() > 2.0), Some(511));
+        assert_eq!(first_where(&v, |x| x > 2.0), Some(512));
+        assert_eq!(first_where(&[], |x| x > 0.0), None);
     }
 }

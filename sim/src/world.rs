@@ -632,7 +632,7 @@ impl World {
     }
 
     /// Bit-exact fingerprint of the dynamic state (positions, velocities, angles), for determinism
-    /// checks. FNV-1a over the raw float bits.
+    /// checks. [`fnv`] over the raw float bits.
     pub fn hash_into(&self, h: &mut u64) {
         for s in self.robot_states.iter().chain(&self.box_states) {
             for v in [s.pos[0], s.pos[1], s.vel[0], s.vel[1], s.angle, s.angvel] {
@@ -645,12 +645,14 @@ impl World {
     }
 }
 
-/// One FNV-1a round over a 64-bit word.
+/// One round of an FNV-1a-style hash over a whole 64-bit word: xor, multiply by the FNV
+/// prime, then fold the high half down (the multiply only carries bits upward). Each round is
+/// a bijection of the state for a given word, so two trajectories that differ in one word
+/// always hash differently. Byte-wise FNV-1a (eight multiplies a word) was 3 % of an actor's
+/// time: every env hashes its state at every step.
 pub fn fnv(h: &mut u64, word: u64) {
-    for byte in word.to_le_bytes() {
-        *h ^= byte as u64;
-        *h = h.wrapping_mul(0x0000_0100_0000_01b3);
-    }
+    *h = (*h ^ word).wrapping_mul(0x0000_0100_0000_01b3);
+    *h ^= *h >> 32;
 }
 
 /// FNV-1a offset basis.
