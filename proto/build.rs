@@ -12,6 +12,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     tonic_prost_build::configure()
         .build_server(true)
         .build_client(true)
+        // prost's codec with a bulk path for trajectory chunks (src/codec.rs).
+        .codec_path("crate::codec::BulkCodec")
         .compile_fds(fds)?;
     println!("cargo:rerun-if-changed=boxpush");
     Ok(())

@@ -1,0 +1,312 @@
+//! The gRPC codec of every `boxpush.v1` service: prost's, with a bulk path for the large
+//! packed `float` arrays of a [`pb::TrajectoryChunk`].
+//!
+//! prost encodes and decodes a packed `repeated float` one element at a time, and its decoder
+//! grows the vector by pushes without reserving: a warehouse chunk (1.6 MB, 400 k floats) took
+//! ≈ 2 ms to decode on the learner's critical path and 3 % of an actor to encode. Here a
+//! chunk's arrays are written as one slice each and read into a vector reserved to size; the
+//! bytes on the wire are standard protobuf (each array one packed field), so any client built
+//! from the .proto reads and writes them. Every other field, and every other message, goes
+//! through prost unchanged.
+
+use std::any::{Any, TypeId};
+use std::marker::PhantomData;
+
+use prost::Message;
+use prost::bytes::{Buf, BufMut, Bytes};
+use prost::encoding::{
+    DecodeContext, WireType, decode_key, decode_varint, encode_key, encode_varint, skip_field,
+};
+use tonic::Status;
+use tonic::codec::{Codec, DecodeBuf, Decoder, EncodeBuf, Encoder};
+
+use crate::pb;
+
+/// [`tonic_prost::ProstCodec`] with the bulk path for trajectory chunks (module docs).
+#[derive(Debug, Clone)]
+pub struct BulkCodec<T, U> {
+    _pd: PhantomData<(T, U)>,
+}
+
+impl<T, U> Default for BulkCodec<T, U> {
+    fn default() -> Self {
+        Self { _pd: PhantomData }
+    }
+}
+
+impl<T, U> Codec for BulkCodec<T, U>
+where
+    T: Message + Send + 'static,
+    U: Message + Default + Send + 'static,
+{
+    type Encode = T;
+    type Decode = U;
+    type Encoder = BulkEncoder<T>;
+    type Decoder = BulkDecoder<U>;
+
+    fn encoder(&mut self) -> Self::Encoder {
+        BulkEncoder(PhantomData)
+    }
+
+    fn decoder(&mut self) -> Self::Decoder {
+        BulkDecoder(PhantomData)
+    }
+}
+
+/// Encoder half of [`BulkCodec`].
+#[derive(Debug)]
+pub struct BulkEncoder<T>(PhantomData<T>);
+
+/// Decoder half of [`BulkCodec`].
+#[derive(Debug)]
+pub struct BulkDecoder<U>(PhantomData<U>);
+
+/// `a` as a `B` when `A` and `B` are the same type, else `a` back.
+fn same<A: 'static, B: 'static>(a: A) -> Result<B, A> {
+    if TypeId::of::<A>() != TypeId::of::<B>() {
+        return Err(a);
+    }
+    let mut slot = Some(a);
+    let taken = (&mut slot as &mut dyn Any)
+        .downcast_mut::<Option<B>>()
+        .and_then(Option::take);
+    match (taken, slot) {
+        (Some(b), _) => Ok(b),
+        (None, Some(a)) => Err(a),
+        (None, None) => unreachable!("the value is in one of the two slots"),
+    }
+}
+
+impl<T: Message + 'static> Encoder for BulkEncoder<T> {
+    type Item = T;
+    type Error = Status;
+
+    fn encode(&mut self, item: T, buf: &mut EncodeBuf<'_>) -> Result<(), Status> {
+        match same::<T, pb::TrajectoryChunk>(item) {
+            Ok(chunk) => {
+                encode_chunk(chunk, buf);
+                Ok(())
+            }
+            Err(item) => item
+                .encode(buf)
+                .map_err(|e| Status::internal(format!("encoding a message: {e}"))),
+        }
+    }
+}
+
+impl<U: Message + Default + 'static> Decoder for BulkDecoder<U> {
+    type Item = U;
+    type Error = Status;
+
+    fn decode(&mut self, buf: &mut DecodeBuf<'_>) -> Result<Option<U>, Status> {
+        let decoded = if TypeId::of::<U>() == TypeId::of::<pb::TrajectoryChunk>() {
+            let bytes = buf.copy_to_bytes(buf.remaining());
+            decode_chunk(bytes).map(|c| same::<pb::TrajectoryChunk, U>(c).ok())
+        } else {
+            U::decode(buf).map(Some).map_err(|e| e.to_string())
+        };
+        decoded.map_err(|e| Status::internal(format!("decoding a message: {e}")))
+    }
+}
+
+/// The chunk's packed float arrays, by field number.
+fn arrays(c: &mut pb::TrajectoryChunk) -> [(u32, &mut Vec<f32>); 8] {
+    [
+        (12, &mut c.obs),
+        (13, &mut c.state),
+        (14, &mut c.actions),
+        (15, &mut c.logp),
+        (16, &mut c.rewards),
+        (21, &mut c.last_obs),
+        (22, &mut c.last_state),
+        (24, &mut c.agent_rewards),
+    ]
+}
+
+/// Writes `c`: prost for everything but the big arrays, then each array as one packed field
+/// (protobuf parsers accept fields in any order).
+pub fn encode_chunk(mut c: pb::TrajectoryChunk, buf: &mut impl BufMut) {
+    let big: Vec<(u32, Vec<f32>)> = arrays(&mut c)
+        .into_iter()
+        .map(|(tag, v)| (tag, std::mem::take(v)))
+        .collect();
+    // Only fails for want of space, and a BytesMut-backed buffer grows.
+    let _ = c.encode(buf);
+    for (tag, v) in big {
+        if v.is_empty() {
+            continue;
+        }
+        encode_key(tag, WireType::LengthDelimited, buf);
+        encode_varint(4 * v.len() as u64, buf);
+        put_f32s(&v, buf);
+    }
+}
+
+#[cfg(target_endian = "little")]
+fn put_f32s(v: &[f32], buf: &mut impl BufMut) {
+    buf.put_slice(bytemuck::cast_slice(v));
+}
+
+#[cfg(not(target_endian = "little"))]
+fn put_f32s(v: &[f32], buf: &mut impl BufMut) {
+    for x in v {
+        buf.put_f32_le(*x);
+    }
+}
+
+/// Reads a chunk: the big arrays' packed fields in bulk, every other field by prost. A chunk
+/// whose arrays come unpacked (legal protobuf, one key per element) is decoded by prost alone.
+pub fn decode_chunk(bytes: Bytes) -> Result<pb::TrajectoryChunk, String> {
+    let mut rest: Vec<u8> = Vec::new();
+    let mut big: [(u32, Vec<f32>); 8] = [12, 13, 14, 15, 16, 21, 22, 24].map(|t| (t, Vec::new()));
+    let mut cur: &[u8] = &bytes;
+    while cur.has_remaining() {
+        let start = bytes.len() - cur.len();
+        let (tag, wire) = decode_key(&mut cur).map_err(|e| e.to_string())?;
+        match big.iter_mut().find(|(t, _)| *t == tag) {
+            Some((_, v)) if wire == WireType::LengthDelimited => read_packed(&mut cur, v)?,
+            Some(_) => {
+                return pb::TrajectoryChunk::decode(bytes.clone()).map_err(|e| e.to_string());
+            }
+            None => {
+                skip_field(wire, tag, &mut cur, DecodeContext::default())
+                    .map_err(|e| e.to_string())?;
+                rest.extend_from_slice(&bytes[start..bytes.len() - cur.len()]);
+            }
+        }
+    }
+    let mut c = pb::TrajectoryChunk::decode(rest.as_slice()).map_err(|e| e.to_string())?;
+    for ((_, dst), (_, v)) in arrays(&mut c).into_iter().zip(big) {
+        *dst = v;
+    }
+    Ok(c)
+}
+
+fn read_packed(cur: &mut &[u8], v: &mut Vec<f32>) -> Result<(), String> {
+    let len = decode_varint(cur).map_err(|e| e.to_string())?;
+    if len > cur.len() as u64 || len % 4 != 0 {
+        return Err("a packed float field is truncated or not a whole number of floats".into());
+    }
+    let (data, tail) = cur.split_at(len as usize);
+    v.reserve(data.len() / 4);
+    v.extend(
+        data.chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])),
+    );
+    *cur = tail;
+    Ok(())
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    fn sample() -> pb::TrajectoryChunk {
+        let f = |n: usize, k: f32| (0..n).map(|i| i as f32 * k - 3.5).collect::<Vec<_>>();
+        pb::TrajectoryChunk {
+            session: "s-1".into(),
+            actor_id: "actor-7".into(),
+            chunk_id: 41,
+            policy_version: 9,
+            steps: 3,
+            envs: 2,
+            agents: 2,
+            obs_dim: 5,
+            state_dim: 4,
+            action_dim: 2,
+            group_size: 1,
+            obs: f(60, 0.25),
+            state: f(24, -1.5),
+            actions: f(24, 0.01),
+            logp: f(12, -0.3),
+            rewards: f(6, 2.0),
+            terminated: vec![false, true, false, false, false, true],
+            truncated: vec![false; 6],
+            valid: vec![true; 6],
+            bootstrap: vec![pb::Bootstrap {
+                t: 1,
+                env: 1,
+                obs: f(10, 0.5),
+                state: f(4, 0.5),
+            }],
+            last_obs: f(20, 1.0),
+            last_state: f(8, 1.0),
+            episodes: vec![pb::EpisodeSummary {
+                env: 1,
+                ret: 4.5,
+                length: 2,
+                components: vec![1.0, 2.0],
+                ..Default::default()
+            }],
+            agent_rewards: f(12, 0.5),
+            stage: 2,
+            high: Some(pb::HighLevelSteps {
+                dim: 3,
+                rows: vec![0, 2],
+                obs: f(12, 0.1),
+                actions: vec![1.0, 0.0, 2.0, 1.0],
+                logp: f(4, -0.1),
+                last_obs: f(12, 0.2),
+            }),
+        }
+    }
+
+    /// Both directions agree with prost: our bytes decode with prost, prost's with ours.
+    #[test]
+    fn chunks_round_trip_against_prost_both_ways() {
+        let c = sample();
+        let mut ours = Vec::new();
+        encode_chunk(c.clone(), &mut ours);
+        assert_eq!(pb::TrajectoryChunk::decode(ours.as_slice()).unwrap(), c);
+        assert_eq!(ours.len(), c.encoded_len());
+        let theirs = Bytes::from(c.encode_to_vec());
+        assert_eq!(decode_chunk(theirs).unwrap(), c);
+        // Empty arrays are omitted, as prost does.
+        let empty = pb::TrajectoryChunk::default();
+        let mut buf = Vec::new();
+        encode_chunk(empty.clone(), &mut buf);
+        assert!(buf.is_empty());
+        assert_eq!(decode_chunk(Bytes::new()).unwrap(), empty);
+    }
+
+    /// A packed field split in two parts concatenates; unpacked elements fall back to prost;
+    /// truncated input is an error, not a panic.
+    #[test]
+    fn split_unpacked_and_truncated_fields() {
+        let mut buf = Vec::new();
+        for part in [[1.0f32, 2.0], [3.0, 4.0]] {
+            encode_key(15, WireType::LengthDelimited, &mut buf);
+            encode_varint(8, &mut buf);
+            for x in part {
+                buf.put_f32_le(x);
+            }
+        }
+        assert_eq!(
+            decode_chunk(Bytes::from(buf.clone())).unwrap().logp,
+            [1.0, 2.0, 3.0, 4.0]
+        );
+        let mut unpacked = buf.clone();
+        encode_key(15, WireType::ThirtyTwoBit, &mut unpacked);
+        unpacked.put_f32_le(5.0);
+        assert_eq!(
+            decode_chunk(Bytes::from(unpacked)).unwrap().logp,
+            [1.0, 2.0, 3.0, 4.0, 5.0]
+        );
+        let bytes = sample().encode_to_vec();
+        for cut in [1, 7, bytes.len() / 2, bytes.len() - 1] {
+            assert!(decode_chunk(Bytes::copy_from_slice(&bytes[..cut])).is_err());
+        }
+        let mut odd = Vec::new();
+        encode_key(12, WireType::LengthDelimited, &mut odd);
+        encode_varint(3, &mut odd);
+        odd.extend_from_slice(&[0, 0, 0]);
+        assert!(decode_chunk(Bytes::from(odd)).is_err());
+    }
+
+    #[test]
+    fn the_codec_picks_the_bulk_path_for_chunks_only() {
+        assert!(same::<pb::TrajectoryChunk, pb::TrajectoryChunk>(sample()).is_ok());
+        assert!(same::<pb::Bootstrap, pb::TrajectoryChunk>(pb::Bootstrap::default()).is_err());
+    }
+}
