@@ -291,10 +291,16 @@ async fn session(
         }
         let before = w.version;
         let mut out = Outbox::default();
+        let started = std::time::Instant::now();
         let collected = tokio::task::block_in_place(|| {
             w.sync(&mut slot_src)?;
             w.collect_into(&mut out)
         });
+        tracing::debug!(
+            version = w.version,
+            ms = started.elapsed().as_secs_f64() * 1e3,
+            "rollout collected"
+        );
         if let Err(e) = collected {
             break Err(ActorError::Local {
                 msg: format!("rollout: {e}"),

@@ -26,7 +26,7 @@ use crate::loss::{clip_grad_norm, clipped_surrogate, explained_variance, value_l
 use crate::model::{Actor, Arch, Model, NetSpec, restore, snapshot};
 use crate::optim::{Adam, AdamConfig};
 use boxpush_policy::model::{OBS_NORM_INV_STD, OBS_NORM_MEAN};
-use boxpush_policy::obs_norm::{NormLayout, ObsStats};
+use boxpush_policy::obs_norm::{Moments, NormLayout, ObsStats};
 
 /// Losses and diagnostics of one update, in cleanrl's names where cleanrl has them.
 #[derive(Clone, Debug, Default, Serialize)]
@@ -238,7 +238,7 @@ impl Learner {
                 self.env_steps += data.rows_valid as u64;
                 // The statistics move after the update, so the update itself saw observations
                 // normalised exactly as the behaviour policy did.
-                self.update_obs_stats(batch)?;
+                self.merge_obs_stats(&data.moments)?;
                 if let Some(h) = self.high.as_mut() {
                     let seed = crate::nets::derive_seed(self.cfg.seed ^ 0x4819, self.updates);
                     s.high = Some(h.update(batch, &self.cfg, seed)?);
@@ -282,24 +282,30 @@ impl Learner {
         Ok((stats, times))
     }
 
-    /// Merges the valid rows of `batch` into the observation statistics and writes the new
-    /// normalisation into the actor's `obs_norm` tensors.
-    fn update_obs_stats(&mut self, batch: &[Trajectory]) -> Result<()> {
-        let (Some(stats), Some(layout)) = (self.obs_stats.as_mut(), self.norm_layout.as_ref())
-        else {
-            return Ok(());
-        };
-        let row = self.spec.agents * self.spec.obs_dim;
-        let mut next = stats.clone();
-        for t in batch {
-            let valid: Vec<f32> = t
-                .obs
-                .chunks(row)
+    /// The observation moments of a chunk's valid rows (computed in [`Learner::prepare`], one
+    /// chunk per thread, and merged after the update).
+    fn chunk_moments(&self, t: &Trajectory) -> Option<Moments> {
+        let layout = self.norm_layout.as_ref()?;
+        let (n, od) = (self.spec.agents, self.spec.obs_dim);
+        Some(Moments::of(
+            layout,
+            t.obs
+                .chunks(n * od)
                 .zip(&t.valid)
                 .filter(|(_, v)| **v)
-                .flat_map(|(o, _)| o.iter().copied())
-                .collect();
-            next.update(layout, &valid)?;
+                .flat_map(|(o, _)| o.chunks(od)),
+        ))
+    }
+
+    /// Merges the batch's observation moments, chunk by chunk in batch order, into the
+    /// statistics and writes the new normalisation into the actor's `obs_norm` tensors.
+    fn merge_obs_stats(&mut self, moments: &[Moments]) -> Result<()> {
+        let Some(stats) = self.obs_stats.as_mut() else {
+            return Ok(());
+        };
+        let mut next = stats.clone();
+        for m in moments {
+            next.merge(m)?;
         }
         if !next.is_finite() {
             tracing::warn!("observation statistics went non-finite; keeping the previous ones");
@@ -355,8 +361,14 @@ impl Learner {
         let mut valid = Vec::with_capacity(rows);
         // Chunks' advantages are independent (each evaluates the critic on its own rows):
         // they are computed on up to `update_shards` threads, in chunk order.
-        let per_chunk = self.parallel_map(batch, |t| self.advantages(t))?;
-        for (t, (a, v)) in batch.iter().zip(per_chunk) {
+        // The chunk's observation moments ride along (merged after the update).
+        let per_chunk = self.parallel_map(batch, |t| {
+            let (a, v) = self.advantages(t)?;
+            Ok((a, v, update_stats.then(|| self.chunk_moments(t)).flatten()))
+        })?;
+        let mut moments = Vec::new();
+        for (t, (a, v, m)) in batch.iter().zip(per_chunk) {
+            moments.extend(m);
             obs.extend_from_slice(&t.obs);
             state.extend_from_slice(&t.state);
             actions.extend_from_slice(&t.actions);
@@ -448,6 +460,7 @@ impl Learner {
                     .sum();
                 (lagged / steps.max(1) as f64) as f32
             },
+            moments,
             lag_max: batch
                 .iter()
                 .map(|t| self.version.saturating_sub(t.policy_version))
@@ -1138,6 +1151,8 @@ struct Prepared {
     ev: f32,
     lag_mean: f32,
     lag_max: u64,
+    /// Per chunk, the observation moments of its valid rows (empty without normalisation).
+    moments: Vec<Moments>,
     is_clipfrac: f32,
 }
 

@@ -392,7 +392,7 @@ impl Trainer {
         batch: Vec<Trajectory>,
         rollout_ms: f64,
     ) -> Result<crate::ppo::UpdateStats> {
-        self.step_then(batch, rollout_ms, |_| Ok(()))
+        self.step_then(&batch, rollout_ms, |_| Ok(()))
     }
 
     /// [`Trainer::step`], calling `applied` with the learner as soon as an update is applied
@@ -400,28 +400,40 @@ impl Trainer {
     /// server publishes the new weights there, so lockstep actors collect while it writes.
     pub fn step_then(
         &mut self,
-        batch: Vec<Trajectory>,
+        batch: &[Trajectory],
         rollout_ms: f64,
         mut applied: impl FnMut(&Learner) -> Result<()>,
     ) -> Result<crate::ppo::UpdateStats> {
-        let mut ok = Vec::with_capacity(batch.len());
         let version = self.learner.version;
+        let mut passed = Vec::with_capacity(batch.len());
         for t in batch {
-            match self.learner.check(&t) {
-                Ok(()) => ok.push(t),
-                Err(reason) => {
-                    self.rejected_chunks += 1;
-                    tracing::warn!(%reason, actor = %t.actor_id, "chunk rejected");
-                }
+            let check = self.learner.check(t);
+            if let Err(reason) = &check {
+                self.rejected_chunks += 1;
+                tracing::warn!(%reason, actor = %t.actor_id, "chunk rejected");
             }
+            passed.push(check.is_ok());
         }
+        // A chunk is megabytes: copied only when some are left out.
+        let kept: Vec<Trajectory>;
+        let ok: &[Trajectory] = if passed.iter().all(|p| *p) {
+            batch
+        } else {
+            kept = batch
+                .iter()
+                .zip(&passed)
+                .filter(|(_, p)| **p)
+                .map(|(t, _)| t.clone())
+                .collect();
+            &kept
+        };
         let t1 = Instant::now();
-        let (stats, times) = self.learner.update(&ok)?;
+        let (stats, times) = self.learner.update(ok)?;
         let update_ms = t1.elapsed().as_secs_f64() * 1e3;
         if stats.refused.is_some() {
             self.refused += 1;
         } else {
-            for t in &ok {
+            for t in ok {
                 self.window.extend(t.episodes.iter().copied());
             }
             self.maybe_advance_stage();

@@ -82,6 +82,38 @@ impl NormLayout {
     }
 }
 
+/// A batch's masked per-statistic count, sum and sum of squares (f64), computed apart from
+/// the running statistics (on another thread, chunk by chunk) and merged into them later.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Moments {
+    n: Vec<f64>,
+    sum: Vec<f64>,
+    sq: Vec<f64>,
+}
+
+impl Moments {
+    /// The moments of `rows` (each `layout.slot.len()` floats; shorter rows are skipped).
+    pub fn of<'a>(layout: &NormLayout, rows: impl IntoIterator<Item = &'a [f32]>) -> Self {
+        let (d, k) = (layout.slot.len(), layout.slots);
+        let (mut n, mut sum, mut sq) = (vec![0f64; k], vec![0f64; k], vec![0f64; k]);
+        for row in rows.into_iter().filter(|r| r.len() == d) {
+            for (i, &x) in row.iter().enumerate() {
+                let Some(s) = layout.slot[i] else { continue };
+                if let Some(m) = layout.mask[i]
+                    && row[m] < 0.5
+                {
+                    continue;
+                }
+                let x = f64::from(x);
+                n[s] += 1.0;
+                sum[s] += x;
+                sq[s] += x * x;
+            }
+        }
+        Self { n, sum, sq }
+    }
+}
+
 /// Running masked mean and variance per statistic (parallel/Chan update in f64, with a
 /// per-statistic count because masked features are seen a different number of times).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -107,45 +139,39 @@ impl ObsStats {
     /// Merges a batch of observations (rows of `layout.slot.len()` floats).
     pub fn update(&mut self, layout: &NormLayout, obs: &[f32]) -> Result<()> {
         let d = layout.slot.len();
-        if d == 0 || !obs.len().is_multiple_of(d) || self.mean.len() != layout.slots {
+        if d == 0 || !obs.len().is_multiple_of(d) {
             return Err(PolicyError::shape(
                 "observation statistics batch",
-                format!("rows of {d} floats and {} statistics", self.mean.len()),
-                format!(
-                    "{} floats, layout of {} statistics",
-                    obs.len(),
-                    layout.slots
-                ),
+                format!("rows of {d} floats"),
+                format!("{} floats", obs.len()),
             ));
         }
-        let k = layout.slots;
-        let (mut n, mut sum, mut sq) = (vec![0f64; k], vec![0f64; k], vec![0f64; k]);
-        for row in obs.chunks(d) {
-            for (i, &x) in row.iter().enumerate() {
-                let Some(s) = layout.slot[i] else { continue };
-                if let Some(m) = layout.mask[i]
-                    && row[m] < 0.5
-                {
-                    continue;
-                }
-                let x = f64::from(x);
-                n[s] += 1.0;
-                sum[s] += x;
-                sq[s] += x * x;
-            }
+        self.merge(&Moments::of(layout, obs.chunks(d)))
+    }
+
+    /// Merges a batch's [`Moments`] (Chan et al.'s parallel update): merging the moments of
+    /// batches one by one gives exactly what [`ObsStats::update`] on each gives.
+    pub fn merge(&mut self, m: &Moments) -> Result<()> {
+        let k = self.mean.len();
+        if m.n.len() != k {
+            return Err(PolicyError::shape(
+                "observation statistics batch",
+                format!("{k} statistics"),
+                format!("{}", m.n.len()),
+            ));
         }
         for s in 0..k {
-            if n[s] == 0.0 {
+            if m.n[s] == 0.0 {
                 continue;
             }
-            let b_mean = sum[s] / n[s];
-            let b_var = (sq[s] / n[s] - b_mean * b_mean).max(0.0);
-            let tot = self.count[s] + n[s];
+            let b_mean = m.sum[s] / m.n[s];
+            let b_var = (m.sq[s] / m.n[s] - b_mean * b_mean).max(0.0);
+            let tot = self.count[s] + m.n[s];
             let delta = b_mean - self.mean[s];
             let m2 = self.var[s] * self.count[s]
-                + b_var * n[s]
-                + delta * delta * self.count[s] * n[s] / tot;
-            self.mean[s] += delta * n[s] / tot;
+                + b_var * m.n[s]
+                + delta * delta * self.count[s] * m.n[s] / tot;
+            self.mean[s] += delta * m.n[s] / tot;
             self.var[s] = m2 / tot;
             self.count[s] = tot;
         }
@@ -257,5 +283,17 @@ mod tests {
             assert!((a - b).abs() < 1e-9, "{a} vs {b}");
         }
         assert!(NormLayout::new(&s, 7).is_err());
+        // Moments computed apart (another thread, in the learner) and merged in order give
+        // the updates' exact bits; a moments vector of the wrong size is refused.
+        let mut three = ObsStats::new(l.slots);
+        let parts = [
+            Moments::of(&l, obs[..24].chunks(6)),
+            Moments::of(&l, obs[24..].chunks(6)),
+        ];
+        for m in &parts {
+            three.merge(m).unwrap();
+        }
+        assert_eq!(three, two);
+        assert!(ObsStats::new(l.slots + 1).merge(&parts[0]).is_err());
     }
 }

@@ -252,6 +252,7 @@ fn core_loop(
         if let Some(dir) = &run_dir {
             write_hwm(dir, version);
         }
+        tracing::debug!(version, "weights published");
         weights.send_replace(Arc::new(Published {
             version,
             bytes,
@@ -273,6 +274,7 @@ fn core_loop(
             });
             match next {
                 Some(Some(a)) => {
+                    tracing::debug!(session = %a.session, "chunk reached the training core");
                     state.queue_gauge();
                     fill.offer(a);
                 }
@@ -288,8 +290,10 @@ fn core_loop(
             }
         }
         let wait_ms = wait_started.elapsed().as_secs_f64() * 1e3;
+        tracing::debug!(wait_ms, "batch full; updating");
         // The new weights go out from inside the step, before its bookkeeping.
         discarded += train_robust(&mut trainer, fill.take(), wait_ms, state, &publish)?;
+        tracing::debug!(update = trainer.learner.updates, "update done");
         wait_started = Instant::now();
         if last_info.elapsed() >= Duration::from_secs(10) {
             last_info = Instant::now();
@@ -459,19 +463,20 @@ fn train_robust(
     state: &LearnerState,
     publish: &dyn Fn(&crate::ppo::Learner) -> Result<()>,
 ) -> Result<u64> {
-    let trajs: Vec<Trajectory> = batch.iter().map(|a| a.traj.clone()).collect();
-    let stats = trainer.step_then(trajs, wait_ms, publish)?;
+    let (sessions, trajs): (Vec<String>, Vec<Trajectory>) =
+        batch.into_iter().map(|a| (a.session, a.traj)).unzip();
+    let stats = trainer.step_then(&trajs, wait_ms, publish)?;
     if stats.refused.is_none() {
         return Ok(0);
     }
     let mut keep = Vec::new();
     let mut dropped = 0u64;
-    for a in batch {
-        if trainer.learner.probe(&a.traj)? {
-            keep.push(a.traj);
+    for (session, traj) in sessions.iter().zip(trajs) {
+        if trainer.learner.probe(&traj)? {
+            keep.push(traj);
         } else {
-            dropped += a.traj.env_steps() as u64;
-            if let Some((actor, strikes)) = state.strike(&a.session) {
+            dropped += traj.env_steps() as u64;
+            if let Some((actor, strikes)) = state.strike(session) {
                 tracing::warn!(
                     actor = %actor,
                     strikes,
@@ -485,7 +490,7 @@ fn train_robust(
         return Ok(keep.iter().map(|t| t.env_steps() as u64).sum());
     }
     if !keep.is_empty() {
-        let stats = trainer.step_then(keep.clone(), wait_ms, publish)?;
+        let stats = trainer.step_then(&keep, wait_ms, publish)?;
         if stats.refused.is_some() {
             tracing::warn!("update without the bad chunks still non-finite; batch skipped");
             dropped += keep.iter().map(|t| t.env_steps() as u64).sum::<u64>();
