@@ -1047,6 +1047,12 @@ pub fn check_chunk(
     cfg: &TrainConfig,
     t: &Trajectory,
 ) -> std::result::Result<(), String> {
+    check_shape(s, cfg, t)?;
+    t.validate()
+}
+
+/// The part of [`check_chunk`] that compares the chunk with the run: shapes and grouping.
+fn check_shape(s: &NetSpec, cfg: &TrainConfig, t: &Trajectory) -> std::result::Result<(), String> {
     if t.agents != s.agents
         || t.obs_dim != s.obs_dim
         || t.state_dim != s.state_dim
@@ -1072,18 +1078,20 @@ pub fn check_chunk(
             t.group_size, cfg.group_size
         ));
     }
-    t.validate()
+    Ok(())
 }
 
-/// [`check_chunk`] plus the value bounds of [`ChunkBounds`] (what the learner process applies
-/// to chunks from the wire).
+/// [`check_chunk`]'s comparison with the run plus the value bounds of [`ChunkBounds`], for
+/// chunks from the wire (already validated by their conversion from the wire message).
 pub fn check_chunk_bounded(
     s: &NetSpec,
     cfg: &TrainConfig,
     b: &ChunkBounds,
     t: &Trajectory,
 ) -> std::result::Result<(), String> {
-    check_chunk(s, cfg, t)?;
+    // `t` came from `TryFrom<pb::TrajectoryChunk>`, which ran `Trajectory::validate`: a
+    // chunk is megabytes, and the learner's core checks it once more before training.
+    check_shape(s, cfg, t)?;
     let over = |name: &str, v: &[f32], lim: f32| -> std::result::Result<(), String> {
         match boxpush_sim::trajectory::first_where(v, |x| x.abs() > lim) {
             Some(i) => Err(format!("{name}[{i}] = {} exceeds ±{lim}", v[i])),
