@@ -753,7 +753,8 @@ impl Learner {
                 // minibatch's loss) and its gradient, on its own thread; the gradients are
                 // summed in shard order, so the result does not depend on the thread count.
                 // Below MIN_SHARD_ROWS robot rows a shard costs more in hand-off than it
-                // saves (a 64-row minibatch ran 1.3× slower in two shards); the count is a
+                // saves (a 64-row minibatch ran 1.3× slower in two shards; push-one's 512-row
+                // minibatches in two shards of 256 made its cluster 1.1× faster); the count is a
                 // function of the config and the minibatch size only, so it stays
                 // deterministic.
                 let shards = cfg.update_shards.clamp(1, (m * n / MIN_SHARD_ROWS).max(1));
@@ -987,7 +988,7 @@ impl Learner {
 }
 
 /// Fewest robot rows (env steps × robots) worth a shard of their own.
-const MIN_SHARD_ROWS: usize = 512;
+const MIN_SHARD_ROWS: usize = 256;
 
 /// What one shard of a minibatch contributes: its share of the loss terms (combined loss,
 /// policy, value, entropy, KL to the reference) and of the diagnostics, and its gradient.
