@@ -219,18 +219,7 @@ mod tests {
         )
     }
 
-    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
-    }
+    use crate::nets::test_max_abs_diff as max_abs_diff;
 
     fn layer(groups: usize) -> (VarMap, GraphLayer) {
         let vm = VarMap::new();

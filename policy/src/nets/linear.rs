@@ -181,16 +181,7 @@ mod tests {
             .unwrap()
             .broadcast_add(l.bias())
             .unwrap();
-        let err = (l.forward(&x).unwrap() - want)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let err = crate::nets::test_max_abs_diff(&l.forward(&x).unwrap(), &want);
         assert!(err < 1e-6, "{err}");
     }
 

@@ -65,3 +65,19 @@ pub(crate) fn test_randn(dims: &[usize], std: f32, seed: u64) -> candle_core::Te
         .collect();
     candle_core::Tensor::from_vec(v, dims.to_vec(), &candle_core::Device::Cpu).unwrap()
 }
+
+/// Largest absolute elementwise difference of two tensors of one shape (tests).
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+pub(crate) fn test_max_abs_diff(a: &candle_core::Tensor, b: &candle_core::Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
