@@ -274,7 +274,7 @@ fn core_loop(
             });
             match next {
                 Some(Some(a)) => {
-                    tracing::debug!(session = %a.session, "chunk reached the training core");
+                    tracing::debug!(actor = %a.traj.actor_id, "chunk reached the training core");
                     state.queue_gauge();
                     fill.offer(a);
                 }
