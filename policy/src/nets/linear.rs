@@ -70,7 +70,7 @@ impl GroupedLinear {
     }
 
     /// `tanh` of [`GroupedLinear::forward`], with the bias and the activation fused into one
-    /// op ([`super::bias`]).
+    /// op ([`super::linear_op`]).
     pub fn forward_tanh(&self, x: &Tensor) -> Result<Tensor> {
         self.apply(x, true)
     }
@@ -79,11 +79,11 @@ impl GroupedLinear {
         let GroupedLinearConfig { groups, in_dim, .. } = self.cfg;
         match x.dims() {
             &[g, _, i] if g == groups && i == in_dim => {
-                // One op for matmul, bias and activation (super::bias): candle's own three
+                // One op for matmul, bias and activation (super::linear_op): candle's own three
                 // nodes cost a buffer and a zeroed gradient each, its broadcast add sums the
                 // bias gradient with a per-element div/mod loop, and its matmul backward
                 // computes the gradient of a first layer's input (data) too.
-                Ok(super::bias::linear(x, &self.weight, &self.bias, tanh)?)
+                Ok(super::linear_op::linear(x, &self.weight, &self.bias, tanh)?)
             }
             &[_, i] if groups == 1 && i == in_dim => {
                 Ok(self.apply(&x.unsqueeze(0)?, tanh)?.squeeze(0)?)
@@ -165,7 +165,7 @@ mod tests {
         }
     }
 
-    /// The layer's forward is `x · W + b` (the op's gradients: `bias::tests`).
+    /// The layer's forward is `x · W + b` (the op's gradients: `linear_op::tests`).
     #[test]
     fn forward_is_matmul_plus_bias() {
         let dev = Device::Cpu;

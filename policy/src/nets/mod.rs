@@ -18,11 +18,11 @@
 //! safetensors save/load.
 
 pub mod activation;
-pub mod bias;
 pub mod entity;
 pub mod gnn;
 pub mod kernels;
 pub mod linear;
+pub mod linear_op;
 pub mod mlp;
 
 pub use gnn::{GraphLayer, GraphLayerConfig};
