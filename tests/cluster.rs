@@ -155,8 +155,9 @@ async fn happy_path_two_actors_policy_and_health() {
         "{}",
         err.message()
     );
-    let rows = metrics(&dir);
-    assert!(rows.len() >= 3);
+    // Weights are published before their update's metrics row is written (actors get them
+    // sooner), so an actor can run version 3 a moment before the third row lands.
+    wait_until(30, "three metrics rows", || metrics(&dir).len() >= 3);
     // Data from a policy more than max_policy_lag (4) versions old is rejected as stale.
     wait_until(60, "version 6", || applied_version(&a0.log_text()) >= 6);
     let mut client = LearnerClient::new(ch.clone());
