@@ -365,8 +365,7 @@ impl candle_core::CustomOp3 for NormalizeOp {
         if k == 0 || inv.len() != k || x.len() % k != 0 || l1.dims().last() != Some(&k) {
             candle_core::bail!("obs-normalize: {:?} against statistics of {k}", l1.dims());
         }
-        let mut out = vec![0f32; x.len()];
-        crate::nets::kernels::normalize_rows(&mut out, x, m, inv, self.clip);
+        let out = crate::nets::kernels::normalize_rows(x, m, inv, self.clip);
         Ok((F32(out), l1.shape().clone()))
     }
 }

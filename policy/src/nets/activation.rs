@@ -69,9 +69,10 @@ impl candle_core::CustomOp2 for TanhGrad {
         if g.len() != y.len() {
             candle_core::bail!("tanh-grad: {} vs {} elements", g.len(), y.len());
         }
-        let mut out = vec![0f32; g.len()];
-        super::kernels::tanh_grad_into(&mut out, g, y);
-        Ok((CpuStorage::F32(out), l1.shape().clone()))
+        Ok((
+            CpuStorage::F32(super::kernels::tanh_grad(g, y)),
+            l1.shape().clone(),
+        ))
     }
 }
 
@@ -100,11 +101,7 @@ impl CustomOp1 for FastTanh {
         use candle_core::cpu_backend::unary_map;
         let out = match storage {
             CpuStorage::F32(v) => CpuStorage::F32(match layout.contiguous_offsets() {
-                Some((a, b)) => {
-                    let mut out = vec![0f32; b - a];
-                    super::kernels::tanh_into(&mut out, &v[a..b]);
-                    out
-                }
+                Some((a, b)) => super::kernels::tanh(&v[a..b]),
                 None => unary_map(v, layout, tanh_f32),
             }),
             CpuStorage::F64(v) => CpuStorage::F64(unary_map(v, layout, f64::tanh)),

@@ -7,6 +7,8 @@
 //! (`multiversion`). The maths is the same in every version: plain multiplies and adds in the
 //! same order, no fused multiply-add, so every version gives bit-identical results.
 
+use std::mem::MaybeUninit;
+
 use multiversion::multiversion;
 
 use super::activation::tanh_f32;
@@ -40,31 +42,60 @@ pub fn row_sum_into(acc: &mut [f32], v: &[f32]) {
     }
 }
 
-/// `out = g ⊙ (1 − y²)`.
+/// `g ⊙ (1 − y²)`, as a new vector (`g` and `y` have the same length).
 #[multiversion(targets = "simd")]
-pub fn tanh_grad_into(out: &mut [f32], g: &[f32], y: &[f32]) {
-    for ((o, g), y) in out.iter_mut().zip(g).zip(y) {
-        *o = g * (1.0 - y * y);
-    }
-}
-
-/// `out = tanh(x)`.
-#[multiversion(targets = "simd")]
-pub fn tanh_into(out: &mut [f32], x: &[f32]) {
-    for (o, x) in out.iter_mut().zip(x) {
-        *o = tanh_f32(*x);
-    }
-}
-
-/// `out[r] = clamp((x[r] − mean) · inv_std, −clip, clip)` for each row of `mean.len()` values.
-#[multiversion(targets = "simd")]
-pub fn normalize_rows(out: &mut [f32], x: &[f32], mean: &[f32], inv_std: &[f32], clip: f32) {
-    let k = mean.len();
-    for (dst, row) in out.chunks_exact_mut(k).zip(x.chunks_exact(k)) {
-        for (((y, v), mu), s) in dst.iter_mut().zip(row).zip(mean).zip(inv_std) {
-            *y = ((v - mu) * s).clamp(-clip, clip);
+pub fn tanh_grad(g: &[f32], y: &[f32]) -> Vec<f32> {
+    assert_eq!(g.len(), y.len(), "tanh-grad lengths");
+    filled(g.len(), |out| {
+        for ((o, g), y) in out.iter_mut().zip(g).zip(y) {
+            o.write(g * (1.0 - y * y));
         }
-    }
+    })
+}
+
+/// `tanh(x)`, as a new vector.
+#[multiversion(targets = "simd")]
+pub fn tanh(x: &[f32]) -> Vec<f32> {
+    filled(x.len(), |out| {
+        for (o, x) in out.iter_mut().zip(x) {
+            o.write(tanh_f32(*x));
+        }
+    })
+}
+
+/// `clamp((x[r] − mean) · inv_std, −clip, clip)` for each row `r` of `mean.len()` values, as a
+/// new vector (`x` holds whole rows).
+#[multiversion(targets = "simd")]
+pub fn normalize_rows(x: &[f32], mean: &[f32], inv_std: &[f32], clip: f32) -> Vec<f32> {
+    let k = mean.len();
+    assert!(
+        k > 0 && x.len().is_multiple_of(k) && inv_std.len() == k,
+        "normalize shapes"
+    );
+    filled(x.len(), |out| {
+        for (dst, row) in out.chunks_exact_mut(k).zip(x.chunks_exact(k)) {
+            for (((y, v), mu), s) in dst.iter_mut().zip(row).zip(mean).zip(inv_std) {
+                y.write(((v - mu) * s).clamp(-clip, clip));
+            }
+        }
+    })
+}
+
+/// A vector of `n` values written by `fill`, without zero-filling it first (an output buffer
+/// that is about to be overwritten; candle's own ops zero-fill theirs, and that memset was
+/// 3.5 % of a warehouse learner's CPU for these kernels alone).
+///
+/// `fill` receives exactly `n` slots and must write every one of them: each caller above
+/// zips the slots with an input of the same length, or with whole rows of one, which it
+/// asserts first.
+#[inline(always)]
+#[allow(unsafe_code)]
+fn filled(n: usize, fill: impl FnOnce(&mut [MaybeUninit<f32>])) -> Vec<f32> {
+    let mut v = Vec::with_capacity(n);
+    fill(&mut v.spare_capacity_mut()[..n]);
+    // SAFETY: `fill` wrote all `n` slots (see above), and the capacity is at least `n`.
+    unsafe { v.set_len(n) };
+    v
 }
 
 #[cfg(test)]
@@ -98,18 +129,17 @@ mod tests {
             }
             assert_eq!(a.to_bits(), want.to_bits());
         }
-        let mut out = vec![0f32; n];
-        tanh_grad_into(&mut out, &x, &b.repeat(7));
+        let out = tanh_grad(&x, &b.repeat(7));
         for i in 0..n {
             let y = b[i % 67];
             assert_eq!(out[i].to_bits(), (x[i] * (1.0 - y * y)).to_bits());
         }
-        tanh_into(&mut out, &x);
+        let out = tanh(&x);
         for i in 0..n {
             assert_eq!(out[i].to_bits(), tanh_f32(x[i]).to_bits());
         }
         let inv: Vec<f32> = b.iter().map(|v| 1.0 + v.abs()).collect();
-        normalize_rows(&mut out, &x, &b, &inv, 5.0);
+        let out = normalize_rows(&x, &b, &inv, 5.0);
         for i in 0..n {
             let want = ((x[i] - b[i % 67]) * inv[i % 67]).clamp(-5.0, 5.0);
             assert_eq!(out[i].to_bits(), want.to_bits());

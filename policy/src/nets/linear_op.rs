@@ -8,15 +8,124 @@
 //! matmul's output, and the backward pass computes `dz = dy ⊙ (1 − y²)`, `dW = xᵀ · dz`,
 //! `db = Σ_M dz` (row by row) and `dx = dz · Wᵀ`, the last only when `x` needs a gradient (a
 //! first layer's input is data, and candle's matmul would compute it anyway).
+//!
+//! All three products go through [`matmul`]: the same gemm call that candle's CPU matmul
+//! makes, with the same strides and threads (so the same bits), into an output buffer that
+//! is not zero-filled first. gemm writes every element of a destination it is told not to
+//! read; candle zero-fills it anyway, and that memset was 4.7 % of a warehouse learner's CPU.
 
 use candle_core::backend::BackendStorage;
-use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Shape, Tensor};
 
 fn contiguous<'a>(v: &'a [f32], l: &Layout) -> candle_core::Result<&'a [f32]> {
     match l.contiguous_offsets() {
         Some((a, b)) => Ok(&v[a..b]),
         None => candle_core::bail!("linear op: non-contiguous input"),
     }
+}
+
+/// `lhs · rhs` for `lhs` `[G, M, K]` and `rhs` `[G, K, N]` with any strides (a transposed
+/// view included) into a new contiguous `[G, M, N]`, exactly as candle 0.11's CPU matmul calls
+/// gemm (per group, `alpha = 0`, `beta = 1`, rayon threads when candle would use them), but
+/// without zero-filling the output first.
+#[allow(unsafe_code)]
+fn matmul(
+    lhs: &[f32],
+    ll: &Layout,
+    rhs: &[f32],
+    rl: &Layout,
+) -> candle_core::Result<(Vec<f32>, Shape)> {
+    let (g, m, k) = ll.shape().dims3()?;
+    let (g2, k2, n) = rl.shape().dims3()?;
+    if g != g2 || k != k2 {
+        candle_core::bail!("matmul: {:?} · {:?}", ll.shape(), rl.shape());
+    }
+    let (ls, rs) = (ll.stride(), rl.stride());
+    // The last element each operand's strides reach, so every read below is in bounds.
+    let reach = |dims: [usize; 3], st: &[usize], start: usize| {
+        start
+            + dims
+                .iter()
+                .zip(st)
+                .map(|(d, s)| d.saturating_sub(1) * s)
+                .sum::<usize>()
+    };
+    if g * m * k > 0 && reach([g, m, k], ls, ll.start_offset()) >= lhs.len()
+        || g * k * n > 0 && reach([g, k, n], rs, rl.start_offset()) >= rhs.len()
+    {
+        candle_core::bail!("matmul: a layout reaches past its storage");
+    }
+    let parallelism = match candle_core::utils::get_num_threads() {
+        t if t > 1 => gemm::Parallelism::Rayon(t),
+        _ => gemm::Parallelism::None,
+    };
+    let len = g * m * n;
+    let mut out: Vec<f32> = Vec::with_capacity(len);
+    let dst = out.spare_capacity_mut().as_mut_ptr().cast::<f32>();
+    for gi in 0..g {
+        // SAFETY: the operands' strided extents were checked against their storage above;
+        // group `gi` writes its own `m × n` block of the `len` reserved slots. With
+        // `read_dst = false` gemm never reads the destination, and when `k = 0` it writes
+        // zeros, so every slot is written.
+        unsafe {
+            gemm::gemm(
+                m,
+                n,
+                k,
+                dst.add(gi * m * n),
+                1,
+                n as isize,
+                false,
+                lhs.as_ptr().add(ll.start_offset() + gi * ls[0]),
+                ls[2] as isize,
+                ls[1] as isize,
+                rhs.as_ptr().add(rl.start_offset() + gi * rs[0]),
+                rs[2] as isize,
+                rs[1] as isize,
+                0.0,
+                1.0,
+                false,
+                false,
+                false,
+                parallelism,
+            );
+        }
+    }
+    // SAFETY: every one of the `len` slots was written above.
+    unsafe { out.set_len(len) };
+    Ok((out, Shape::from((g, m, n))))
+}
+
+fn f32s<'a>(s: &'a CpuStorage, what: &str) -> candle_core::Result<&'a [f32]> {
+    match s {
+        CpuStorage::F32(v) => Ok(v),
+        other => candle_core::bail!("{what}: f32 only, got {:?}", other.dtype()),
+    }
+}
+
+/// [`matmul`] as a graph op without a gradient (it is only used inside a backward pass).
+struct MatMul;
+
+impl CustomOp2 for MatMul {
+    fn name(&self) -> &'static str {
+        "matmul-unfilled"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (v, shape) = matmul(f32s(s1, "matmul")?, l1, f32s(s2, "matmul")?, l2)?;
+        Ok((CpuStorage::F32(v), shape))
+    }
+}
+
+/// `a · b` for 3-D f32 tensors on the CPU, strided views included.
+fn matmul_no_grad(a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
+    a.apply_op2_no_bwd(b, &MatMul)
 }
 
 /// `x · W + b` (`tanh` of it when `tanh` is set) for `x` `[G, M, in]`, `W` `[G, in, out]`,
@@ -50,14 +159,8 @@ impl CustomOp3 for Linear {
                 l3.shape()
             );
         }
-        let CpuStorage::F32(b) = s3 else {
-            candle_core::bail!("{}: f32 only, got {:?}", self.name(), s3.dtype());
-        };
-        let b = contiguous(b, l3)?;
-        let mut out = s1.matmul(s2, (g, m, n, k), l1, l2)?;
-        let CpuStorage::F32(z) = &mut out else {
-            candle_core::bail!("{}: f32 only, got {:?}", self.name(), s1.dtype());
-        };
+        let b = contiguous(f32s(s3, self.name())?, l3)?;
+        let (mut z, shape) = matmul(f32s(s1, self.name())?, l1, f32s(s2, self.name())?, l2)?;
         for gi in 0..g {
             super::kernels::bias_rows(
                 &mut z[gi * m * n..(gi + 1) * m * n],
@@ -65,7 +168,7 @@ impl CustomOp3 for Linear {
                 self.tanh,
             );
         }
-        Ok((out, Shape::from((g, m, n))))
+        Ok((CpuStorage::F32(z), shape))
     }
 
     fn bwd(
@@ -82,9 +185,9 @@ impl CustomOp3 for Linear {
             grad.contiguous()?
         };
         let db = dz.apply_op1_no_bwd(&RowSum)?;
-        let dw = x.transpose(1, 2)?.matmul(&dz)?;
+        let dw = matmul_no_grad(&x.transpose(1, 2)?, &dz)?;
         let dx = if x.track_op() {
-            Some(dz.matmul(&w.transpose(1, 2)?)?)
+            Some(matmul_no_grad(&dz, &w.transpose(1, 2)?)?)
         } else {
             None
         };
@@ -144,6 +247,30 @@ mod tests {
         assert_eq!(a.len(), b.len());
         for (p, q) in a.iter().zip(b) {
             assert!((p - q).abs() < 1e-5, "{a:?} vs {b:?}");
+        }
+    }
+
+    /// The unfilled matmul gives candle's exact bits, for plain and transposed operands and
+    /// for a larger shape that takes gemm's blocked path.
+    #[test]
+    fn matmul_gives_candles_bits_for_plain_and_transposed_views() {
+        for (g, m, k, n) in [(2, 5, 3, 4), (1, 300, 67, 70), (3, 1, 1, 1)] {
+            let a = crate::nets::test_randn(&[g, m, k], 1.0, 11);
+            let b = crate::nets::test_randn(&[g, k, n], 1.0, 12);
+            let at = crate::nets::test_randn(&[g, k, m], 1.0, 13);
+            let bt = crate::nets::test_randn(&[g, n, k], 1.0, 14);
+            let cases = [
+                (a.clone(), b.clone()),
+                (at.transpose(1, 2).unwrap(), b.clone()),
+                (a.clone(), bt.transpose(1, 2).unwrap()),
+                (at.transpose(1, 2).unwrap(), bt.transpose(1, 2).unwrap()),
+            ];
+            for (x, y) in cases {
+                let ours = flat(&matmul_no_grad(&x, &y).unwrap());
+                let want = flat(&x.matmul(&y).unwrap());
+                let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&ours), bits(&want), "{g}x{m}x{k}x{n}");
+            }
         }
     }
 
