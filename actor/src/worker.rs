@@ -18,8 +18,34 @@ use crate::ActorError;
 use crate::client::{Backoff, Connect};
 use crate::telemetry::{self, InFlight};
 
-/// The longest an actor in lockstep waits for the update its chunk feeds.
+/// The shortest time an actor in lockstep waits for the update its chunk feeds before it
+/// gives up on the count (see [`Patience`]).
 const LOCKSTEP_WAIT: Duration = Duration::from_secs(2);
+
+/// How long a lockstep actor waits for the weights its count says come next.
+///
+/// A timeout means the count may be wrong (a learner that needs more chunks per update than
+/// the count assumes, a dead peer), so the actor starts its next chunk and re-bases the count
+/// on the weights at hand. But a learner that is merely slow (a busy machine) also times out,
+/// and re-basing then puts the actor one version off for good. So the wait adapts to how
+/// long updates actually take here: at least [`LOCKSTEP_WAIT`], and at least four times the
+/// slowest recent wait that the learner did answer (that memory decays by a tenth per chunk).
+#[derive(Debug, Default)]
+struct Patience {
+    slowest: Duration,
+}
+
+impl Patience {
+    /// The wait to allow for the next chunk.
+    fn limit(&self) -> Duration {
+        LOCKSTEP_WAIT.max(self.slowest * 4)
+    }
+
+    /// Records a wait that ended with the awaited weights after `waited`.
+    fn answered(&mut self, waited: Duration) {
+        self.slowest = waited.max(self.slowest.mul_f64(0.9));
+    }
+}
 
 /// Settings of one actor process.
 #[derive(Clone, Debug)]
@@ -276,6 +302,7 @@ async fn session(
     let mut slot_src = slot.clone();
     // Lockstep: the weights version the next chunk must wait for, counted from the first.
     let mut next_needed: Option<u64> = None;
+    let mut patience = Patience::default();
     let first_id = chunk_ids.load(Ordering::Relaxed);
     let result = loop {
         if complete.load(Ordering::Relaxed) {
@@ -344,8 +371,9 @@ async fn session(
                 // after the first is trained by update j: for a lag of at most L, chunk j + 1
                 // may start once the weights count j + 1 − L updates past the first chunk's.
                 // Never less than the weights trained on this chunk when L = 0. A timeout (a
-                // dead or slow peer, a learner that needs more chunks) lets the next chunk
-                // start and re-bases the count on the weights at hand.
+                // dead peer, a learner that needs more chunks) lets the next chunk start and
+                // re-bases the count on the weights at hand; how long that takes adapts to the
+                // learner's pace ([`Patience`]), so a slow learner is not mistaken for one.
                 let lag = w.lockstep_lag();
                 let needed = match next_needed {
                     Some(n) => n + 1,
@@ -356,10 +384,21 @@ async fn session(
                 } else {
                     needed
                 };
-                let in_step = matches!(
-                    tokio::time::timeout(LOCKSTEP_WAIT, ver_rx.wait_for(|v| *v >= needed)).await,
-                    Ok(Ok(_))
-                );
+                let waiting = std::time::Instant::now();
+                let waited =
+                    tokio::time::timeout(patience.limit(), ver_rx.wait_for(|v| *v >= needed))
+                        .await
+                        .map(|r| r.map(drop));
+                let in_step = matches!(waited, Ok(Ok(())));
+                if in_step {
+                    patience.answered(waiting.elapsed());
+                } else if waited.is_err() {
+                    tracing::debug!(
+                        needed,
+                        at_hand = *ver_rx.borrow(),
+                        "lockstep wait timed out; re-basing the count"
+                    );
+                }
                 next_needed = Some(if in_step { needed } else { *ver_rx.borrow() });
             }
         }
@@ -378,4 +417,33 @@ async fn session(
         acker.abort();
     }
     result
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The wait is never under the floor, grows with a slow learner, and forgets it slowly.
+    #[test]
+    fn patience_follows_the_slowest_answered_wait_and_decays() {
+        let mut p = Patience::default();
+        assert_eq!(p.limit(), LOCKSTEP_WAIT);
+        p.answered(Duration::from_millis(40));
+        assert_eq!(p.limit(), LOCKSTEP_WAIT);
+        // A busy machine: updates answered after 1.5 s allow 6 s before re-basing.
+        p.answered(Duration::from_millis(1500));
+        assert_eq!(p.limit(), Duration::from_millis(6000));
+        // Fast answers again: the memory decays by a tenth per chunk, back to the floor.
+        for _ in 0..3 {
+            p.answered(Duration::from_millis(40));
+        }
+        assert_eq!(
+            p.limit(),
+            Duration::from_secs_f64(1.5 * 0.9f64.powi(3) * 4.0)
+        );
+        for _ in 0..20 {
+            p.answered(Duration::from_millis(40));
+        }
+        assert_eq!(p.limit(), LOCKSTEP_WAIT);
+    }
 }
