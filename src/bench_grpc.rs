@@ -1,6 +1,7 @@
 //! `boxpush bench grpc`: learner ingest from 1/2/4 pushing clients and `Act` latency with
-//! 1/8/32 concurrent clients, with and without server-side batching. Servers are real child
-//! processes on 127.0.0.1; clients are real gRPC clients in this process.
+//! 1/8/32 concurrent clients, with and without server-side batching, beside the gRPC stack's
+//! own latency at 32 clients (`act_floor_32`: `GetPolicyInfo`, no forward pass). Servers are
+//! real child processes on 127.0.0.1; clients are real gRPC clients in this process.
 
 use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
@@ -162,6 +163,7 @@ pub async fn run(scenario: &str, seconds: f64) -> Result<serde_json::Value> {
         env.obs.clone()
     };
     let mut act = Vec::new();
+    let mut floor = None;
     for max_batch in [1usize, 256] {
         let p = port()?;
         let _srv = spawn(&[
@@ -175,34 +177,8 @@ pub async fn run(scenario: &str, seconds: f64) -> Result<serde_json::Value> {
         ])?;
         let c = connect(&format!("http://127.0.0.1:{p}")).await?;
         for clients in [1usize, 8, 32] {
-            let deadline = Instant::now() + Duration::from_secs_f64(seconds / 2.0);
-            let mut tasks = Vec::new();
-            for _ in 0..clients {
-                let (c, obs) = (c.clone(), obs.clone());
-                tasks.push(tokio::spawn(async move {
-                    let mut client = c.policy().await?;
-                    let mut lat = Vec::new();
-                    while Instant::now() < deadline {
-                        let t = Instant::now();
-                        client
-                            .act(pb::ActRequest {
-                                obs: obs.clone(),
-                                num_envs: 1,
-                                deterministic: true,
-                                seed: 0,
-                                plans: vec![],
-                            })
-                            .await?;
-                        lat.push(t.elapsed().as_secs_f64() * 1e6);
-                    }
-                    Ok::<Vec<f64>, anyhow::Error>(lat)
-                }));
-            }
             let start = Instant::now();
-            let mut all = Vec::new();
-            for t in tasks {
-                all.extend(t.await??);
-            }
+            let all = closed_loop(&c, clients, seconds / 2.0, Rpc::Act(obs.clone())).await?;
             let secs = start.elapsed().as_secs_f64();
             let qps = all.len() as f64 / secs;
             let mut row = percentiles(all);
@@ -210,6 +186,9 @@ pub async fn run(scenario: &str, seconds: f64) -> Result<serde_json::Value> {
             row["clients"] = json!(clients);
             row["qps"] = json!(qps);
             act.push(row);
+        }
+        if max_batch == 1 {
+            floor = Some(stack_floor(&c, seconds / 2.0).await?);
         }
     }
     let _ = std::fs::remove_dir_all(&dir);
@@ -220,8 +199,70 @@ pub async fn run(scenario: &str, seconds: f64) -> Result<serde_json::Value> {
         "control": control,
         "ingest": ingest,
         "act": act,
+        "act_floor_32": floor,
     }))
     .context("bench grpc")
+}
+
+/// A call the latency clients repeat.
+#[derive(Clone)]
+enum Rpc {
+    /// `Act` on one env's observation.
+    Act(Vec<f32>),
+    /// `GetPolicyInfo`.
+    Info,
+}
+
+/// `clients` closed-loop clients, each on its own connection, calling `rpc` back to back for
+/// `seconds`; every call's latency in µs.
+async fn closed_loop(c: &Connect, clients: usize, seconds: f64, rpc: Rpc) -> Result<Vec<f64>> {
+    let deadline = Instant::now() + Duration::from_secs_f64(seconds);
+    let one = move |c: Connect, rpc: Rpc| async move {
+        let mut client = c.policy().await?;
+        let mut lat = Vec::new();
+        while Instant::now() < deadline {
+            let t = Instant::now();
+            match &rpc {
+                Rpc::Act(obs) => {
+                    client
+                        .act(pb::ActRequest {
+                            obs: obs.clone(),
+                            num_envs: 1,
+                            deterministic: true,
+                            seed: 0,
+                            plans: vec![],
+                        })
+                        .await?;
+                }
+                Rpc::Info => {
+                    client.get_policy_info(pb::PolicyInfoRequest {}).await?;
+                }
+            }
+            lat.push(t.elapsed().as_secs_f64() * 1e6);
+        }
+        Ok::<Vec<f64>, anyhow::Error>(lat)
+    };
+    let tasks: Vec<_> = (0..clients)
+        .map(|_| tokio::spawn(one(c.clone(), rpc.clone())))
+        .collect();
+    let mut all = Vec::new();
+    for t in tasks {
+        all.extend(t.await??);
+    }
+    Ok(all)
+}
+
+/// The gRPC stack's own latency at 32 concurrent clients on this machine: `GetPolicyInfo`,
+/// which runs no forward pass, timed exactly as `Act` is. `Act`'s p99 cannot go below it.
+async fn stack_floor(c: &Connect, seconds: f64) -> Result<serde_json::Value> {
+    let start = Instant::now();
+    let all = closed_loop(c, 32, seconds, Rpc::Info).await?;
+    let qps = all.len() as f64 / start.elapsed().as_secs_f64();
+    let mut row = percentiles(all);
+    row["rpc"] = json!("GetPolicyInfo");
+    row["clients"] = json!(32);
+    row["qps"] = json!(qps);
+    Ok(row)
 }
 
 /// A learner on a free loopback port with an endless budget (plus `extra` flags), and its port.
