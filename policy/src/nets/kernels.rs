@@ -7,8 +7,6 @@
 //! (`multiversion`). The maths is the same in every version: plain multiplies and adds in the
 //! same order, no fused multiply-add, so every version gives bit-identical results.
 
-use std::mem::MaybeUninit;
-
 use multiversion::multiversion;
 
 use super::activation::tanh_f32;
@@ -42,60 +40,44 @@ pub fn row_sum_into(acc: &mut [f32], v: &[f32]) {
     }
 }
 
-/// `g ⊙ (1 − y²)`, as a new vector (`g` and `y` have the same length).
+/// `g ⊙ (1 − y²)`, as a new vector (`g` and `y` have the same length). Collecting an exact-size
+/// iterator writes each slot once: no zero-fill first (candle's own ops zero-fill their
+/// outputs, and that `memset` was 2.3 % of a warehouse learner's CPU for this kernel alone).
 #[multiversion(targets = "simd")]
 pub fn tanh_grad(g: &[f32], y: &[f32]) -> Vec<f32> {
     assert_eq!(g.len(), y.len(), "tanh-grad lengths");
-    filled(g.len(), |out| {
-        for ((o, g), y) in out.iter_mut().zip(g).zip(y) {
-            o.write(g * (1.0 - y * y));
-        }
-    })
+    g.iter().zip(y).map(|(g, y)| g * (1.0 - y * y)).collect()
 }
 
 /// `tanh(x)`, as a new vector.
 #[multiversion(targets = "simd")]
 pub fn tanh(x: &[f32]) -> Vec<f32> {
-    filled(x.len(), |out| {
-        for (o, x) in out.iter_mut().zip(x) {
-            o.write(tanh_f32(*x));
-        }
-    })
+    x.iter().map(|x| tanh_f32(*x)).collect()
 }
 
 /// `clamp((x[r] − mean) · inv_std, −clip, clip)` for each row `r` of `mean.len()` values, as a
-/// new vector (`x` holds whole rows).
+/// new vector (`x` holds whole rows), written into unfilled memory: rows have no exact-size
+/// iterator to collect.
 #[multiversion(targets = "simd")]
+#[allow(unsafe_code)]
 pub fn normalize_rows(x: &[f32], mean: &[f32], inv_std: &[f32], clip: f32) -> Vec<f32> {
     let k = mean.len();
     assert!(
         k > 0 && x.len().is_multiple_of(k) && inv_std.len() == k,
         "normalize shapes"
     );
-    filled(x.len(), |out| {
-        for (dst, row) in out.chunks_exact_mut(k).zip(x.chunks_exact(k)) {
-            for (((y, v), mu), s) in dst.iter_mut().zip(row).zip(mean).zip(inv_std) {
-                y.write(((v - mu) * s).clamp(-clip, clip));
-            }
+    let mut out = Vec::with_capacity(x.len());
+    let slots = &mut out.spare_capacity_mut()[..x.len()];
+    for (dst, row) in slots.chunks_exact_mut(k).zip(x.chunks_exact(k)) {
+        for (((y, v), mu), s) in dst.iter_mut().zip(row).zip(mean).zip(inv_std) {
+            y.write(((v - mu) * s).clamp(-clip, clip));
         }
-    })
-}
-
-/// A vector of `n` values written by `fill`, without zero-filling it first (an output buffer
-/// that is about to be overwritten; candle's own ops zero-fill theirs, and that memset was
-/// 3.5 % of a warehouse learner's CPU for these kernels alone).
-///
-/// `fill` receives exactly `n` slots and must write every one of them: each caller above
-/// zips the slots with an input of the same length, or with whole rows of one, which it
-/// asserts first.
-#[inline(always)]
-#[allow(unsafe_code)]
-fn filled(n: usize, fill: impl FnOnce(&mut [MaybeUninit<f32>])) -> Vec<f32> {
-    let mut v = Vec::with_capacity(n);
-    fill(&mut v.spare_capacity_mut()[..n]);
-    // SAFETY: `fill` wrote all `n` slots (see above), and the capacity is at least `n`.
-    unsafe { v.set_len(n) };
-    v
+    }
+    // SAFETY: `x.len()` is a multiple of `k` (asserted), so the rows of `k` slots cover all
+    // `x.len()` of them, and each row's zip writes all `k` (`row`, `mean` and `inv_std` each
+    // have `k` values).
+    unsafe { out.set_len(x.len()) };
+    out
 }
 
 #[cfg(test)]
