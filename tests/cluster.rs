@@ -437,6 +437,33 @@ fn a_grouped_cluster_with_episodes_that_end_early_stays_in_lockstep() {
 }
 
 #[test]
+fn a_local_cluster_replays_its_seed() {
+    // Two runs of the same command train the same model: each actor's envs are seeded by the
+    // run seed and its actor id, and a lockstep batch is in actor order, whichever chunk
+    // arrived first. Everything but timing must match, row by row.
+    let timing = |k: &str| k.contains("SPS") || k.starts_with("time/") || k.contains("lag");
+    let strip = |rows: Vec<serde_json::Value>| -> Vec<Vec<(String, serde_json::Value)>> {
+        rows.into_iter()
+            .map(|r| {
+                r.as_object()
+                    .unwrap()
+                    .iter()
+                    .filter(|(k, _)| !timing(k))
+                    .map(|(k, v)| (k.clone(), v.clone()))
+                    .collect()
+            })
+            .collect()
+    };
+    let a = strip(cluster_metrics("replay-a", &[]));
+    let b = strip(cluster_metrics("replay-b", &[]));
+    assert!(a.len() >= 40, "{} updates", a.len());
+    assert_eq!(a.len(), b.len());
+    for (i, (x, y)) in a.iter().zip(&b).enumerate() {
+        assert_eq!(x, y, "update {i} differs between two runs of one seed");
+    }
+}
+
+#[test]
 fn pipelined_lockstep_trains_on_data_one_version_old() {
     // `lockstep_lag=1`: actors collect the next chunk while the learner trains on the last, so
     // data is one version old, never more. The run's last update is the exception: at the end

@@ -22,6 +22,18 @@ use crate::telemetry::{self, InFlight};
 /// gives up on the count (see [`Patience`]).
 const LOCKSTEP_WAIT: Duration = Duration::from_secs(2);
 
+/// The lockstep wait before the learner has answered one (see [`Patience`]).
+const LOCKSTEP_FIRST_WAIT: Duration = Duration::from_secs(10);
+
+/// Which envs an actor runs (its worker's seed offset): the run's seed plus this, derived
+/// from the actor id, so the actors of a local cluster (`actor-0`, `actor-1`, …) run the same
+/// envs every time and the run replays its seed. (A random id per process here made every
+/// cluster run different.) A standalone actor's default id carries a random nonce, so two of
+/// those differ too.
+fn env_index(actor_id: &str) -> u64 {
+    boxpush_policy::nets::name_hash(actor_id) % 1_000_000
+}
+
 /// How long a lockstep actor waits for the weights its count says come next.
 ///
 /// A timeout means the count may be wrong (a learner that needs more chunks per update than
@@ -30,19 +42,27 @@ const LOCKSTEP_WAIT: Duration = Duration::from_secs(2);
 /// and re-basing then puts the actor one version off for good. So the wait adapts to how
 /// long updates actually take here: at least [`LOCKSTEP_WAIT`], and at least four times the
 /// slowest recent wait that the learner did answer (that memory decays by a tenth per chunk).
+///
+/// Until the learner has answered once, the wait is [`LOCKSTEP_FIRST_WAIT`]: the first
+/// update needs every actor's first chunk, and actor processes start at their own pace.
 #[derive(Debug, Default)]
 struct Patience {
     slowest: Duration,
+    answered: bool,
 }
 
 impl Patience {
     /// The wait to allow for the next chunk.
     fn limit(&self) -> Duration {
+        if !self.answered {
+            return LOCKSTEP_FIRST_WAIT;
+        }
         LOCKSTEP_WAIT.max(self.slowest * 4)
     }
 
     /// Records a wait that ended with the awaited weights after `waited`.
     fn answered(&mut self, waited: Duration) {
+        self.answered = true;
         self.slowest = waited.max(self.slowest.mul_f64(0.9));
     }
 }
@@ -192,9 +212,7 @@ async fn session(
             cfg.threads = t;
         }
         let (scenario, _) = cfg.scenario()?;
-        let index = uuid::Uuid::parse_str(run_id)
-            .map(|u| u.as_u64_pair().0 % 1_000_000)
-            .unwrap_or(0);
+        let index = env_index(&opts.actor_id);
         let mut w = Worker::new(&cfg, scenario, index, &opts.actor_id)?;
         w.set_stop_flag(stop.clone());
         *worker = Some((reg.actor_config_json.clone(), w));
@@ -423,11 +441,20 @@ async fn session(
 mod tests {
     use super::*;
 
-    /// The wait is never under the floor, grows with a slow learner, and forgets it slowly.
+    /// A local cluster's actor ids give every actor its own envs.
+    #[test]
+    fn local_actor_ids_seed_distinct_envs() {
+        let idx: std::collections::HashSet<u64> =
+            (0..256).map(|i| env_index(&format!("actor-{i}"))).collect();
+        assert_eq!(idx.len(), 256);
+    }
+
+    /// The first wait is long (actors start at their own pace); after it the wait is never under
+    /// the floor, grows with a slow learner, and forgets it slowly.
     #[test]
     fn patience_follows_the_slowest_answered_wait_and_decays() {
         let mut p = Patience::default();
-        assert_eq!(p.limit(), LOCKSTEP_WAIT);
+        assert_eq!(p.limit(), LOCKSTEP_FIRST_WAIT);
         p.answered(Duration::from_millis(40));
         assert_eq!(p.limit(), LOCKSTEP_WAIT);
         // A busy machine: updates answered after 1.5 s allow 6 s before re-basing.

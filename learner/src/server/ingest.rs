@@ -150,6 +150,8 @@ impl Sessions {
 pub struct Admitted {
     /// Session token (for strikes).
     pub session: String,
+    /// The actor id the chunk names: the order of a batch's chunks (see `BatchFill::take`).
+    pub actor: String,
     /// The chunk.
     pub traj: Trajectory,
 }
@@ -478,7 +480,11 @@ impl pb::learner_server::Learner for LearnerSvc {
                 let ack = match st.admit(chunk) {
                     Ok(t) => {
                         let steps = t.env_steps() as u64;
-                        let admitted = Admitted { session, traj: t };
+                        let admitted = Admitted {
+                            session,
+                            actor: actor.clone(),
+                            traj: t,
+                        };
                         if st.chunks.send(admitted).await.is_err() {
                             metrics::counter!(telemetry::CHUNKS_REJECTED, "reason" => "queue_closed").increment(1);
                             // The core stopped taking chunks (shutdown or end of run): this one

@@ -411,8 +411,13 @@ impl BatchFill {
     }
 
     /// Takes the full batch and starts the next one with the held chunks (one per session).
+    ///
+    /// The batch is in actor order, not arrival order (a stable sort, so one actor's chunks
+    /// keep theirs): which of two lockstep actors' chunks lands first is a matter of
+    /// scheduling, and it decides the batch's row order and so every minibatch.
     fn take(&mut self) -> Vec<Admitted> {
-        let batch = std::mem::take(&mut self.batch);
+        let mut batch = std::mem::take(&mut self.batch);
+        batch.sort_by(|a, b| a.actor.cmp(&b.actor));
         self.slots = 0;
         let several = batch.iter().any(|a| a.session != batch[0].session);
         if self.per_session && several {
@@ -433,6 +438,7 @@ impl BatchFill {
         self.slots = 0;
         let mut all = std::mem::take(&mut self.batch);
         all.extend(self.held.drain(..));
+        all.sort_by(|a, b| a.actor.cmp(&b.actor));
         all
     }
 }
@@ -538,6 +544,7 @@ mod tests {
     fn chunk(session: &str, id: u64) -> Admitted {
         Admitted {
             session: session.into(),
+            actor: session.into(),
             traj: Trajectory {
                 steps: 64,
                 envs: 16,
@@ -568,6 +575,10 @@ mod tests {
         f.offer(chunk("b", 1));
         assert_eq!(ids(&f.take()), [("a".into(), 1), ("b".into(), 1)]);
         assert!(f.is_empty() && !f.holding());
+        // Whichever arrives first, the batch is in actor order.
+        f.offer(chunk("b", 2));
+        f.offer(chunk("a", 2));
+        assert_eq!(ids(&f.take()), [("a".into(), 2), ("b".into(), 2)]);
     }
 
     #[test]
@@ -595,8 +606,9 @@ mod tests {
     }
 
     #[test]
-    fn without_lockstep_chunks_fill_in_arrival_order_and_drain_keeps_everything() {
-        let mut f = BatchFill::new(3 * 64 * 16, false);
+    fn without_lockstep_an_actors_chunks_keep_arrival_order_and_drain_keeps_everything() {
+        let mut f = BatchFill::new(4 * 64 * 16, false);
+        f.offer(chunk("b", 0));
         f.offer(chunk("a", 0));
         f.offer(chunk("a", 1));
         assert!(!f.holding());
@@ -609,6 +621,9 @@ mod tests {
             3,
             "partial batch and held chunks are all trained"
         );
-        assert_eq!(ids(&f.drain()), [("a".into(), 0), ("a".into(), 1)]);
+        assert_eq!(
+            ids(&f.drain()),
+            [("a".into(), 0), ("a".into(), 1), ("b".into(), 0)]
+        );
     }
 }
