@@ -150,8 +150,6 @@ impl Sessions {
 pub struct Admitted {
     /// Session token (for strikes).
     pub session: String,
-    /// The actor id the chunk names: the order of a batch's chunks (see `BatchFill::take`).
-    pub actor: String,
     /// The chunk.
     pub traj: Trajectory,
 }
@@ -480,11 +478,7 @@ impl pb::learner_server::Learner for LearnerSvc {
                 let ack = match st.admit(chunk) {
                     Ok(t) => {
                         let steps = t.env_steps() as u64;
-                        let admitted = Admitted {
-                            session,
-                            actor: actor.clone(),
-                            traj: t,
-                        };
+                        let admitted = Admitted { session, traj: t };
                         if st.chunks.send(admitted).await.is_err() {
                             metrics::counter!(telemetry::CHUNKS_REJECTED, "reason" => "queue_closed").increment(1);
                             // The core stopped taking chunks (shutdown or end of run): this one

@@ -417,7 +417,7 @@ impl BatchFill {
     /// scheduling, and it decides the batch's row order and so every minibatch.
     fn take(&mut self) -> Vec<Admitted> {
         let mut batch = std::mem::take(&mut self.batch);
-        batch.sort_by(|a, b| a.actor.cmp(&b.actor));
+        batch.sort_by(|a, b| a.traj.actor_id.cmp(&b.traj.actor_id));
         self.slots = 0;
         let several = batch.iter().any(|a| a.session != batch[0].session);
         if self.per_session && several {
@@ -438,7 +438,7 @@ impl BatchFill {
         self.slots = 0;
         let mut all = std::mem::take(&mut self.batch);
         all.extend(self.held.drain(..));
-        all.sort_by(|a, b| a.actor.cmp(&b.actor));
+        all.sort_by(|a, b| a.traj.actor_id.cmp(&b.traj.actor_id));
         all
     }
 }
@@ -544,8 +544,8 @@ mod tests {
     fn chunk(session: &str, id: u64) -> Admitted {
         Admitted {
             session: session.into(),
-            actor: session.into(),
             traj: Trajectory {
+                actor_id: session.into(),
                 steps: 64,
                 envs: 16,
                 policy_version: id,
