@@ -440,7 +440,9 @@ fn a_grouped_cluster_with_episodes_that_end_early_stays_in_lockstep() {
 fn a_local_cluster_replays_its_seed() {
     // Two runs of the same command train the same model: each actor's envs are seeded by the
     // run seed and its actor id, and a lockstep batch is in actor order, whichever chunk
-    // arrived first. Everything but timing must match, row by row.
+    // arrived first. Everything but timing must match, row by row, up to the end of the
+    // budget: there the learner trains whatever its queue still holds, which is timing (one
+    // run in four under the other cluster tests' load had one update more).
     let timing = |k: &str| k.contains("SPS") || k.starts_with("time/") || k.contains("lag");
     let strip = |rows: Vec<serde_json::Value>| -> Vec<Vec<(String, serde_json::Value)>> {
         rows.into_iter()
@@ -457,8 +459,14 @@ fn a_local_cluster_replays_its_seed() {
     let a = strip(cluster_metrics("replay-a", &[]));
     let b = strip(cluster_metrics("replay-b", &[]));
     assert!(a.len() >= 40, "{} updates", a.len());
-    assert_eq!(a.len(), b.len());
-    for (i, (x, y)) in a.iter().zip(&b).enumerate() {
+    assert!(
+        a.len().abs_diff(b.len()) <= 1,
+        "{} against {} updates",
+        a.len(),
+        b.len()
+    );
+    let replayed = a.len().min(b.len()) - 1;
+    for (i, (x, y)) in a.iter().zip(&b).take(replayed).enumerate() {
         assert_eq!(x, y, "update {i} differs between two runs of one seed");
     }
 }
