@@ -4,8 +4,13 @@
 //!
 //! A decision is taken for all robots of an env at once (at an episode's start, after a
 //! delivery, when a box is lost from view, and every `decide_every` steps) and holds until
-//! the next one: each is an *option* whose reward is the discounted team reward it collected
-//! ([`semi_mdp_gae`]). The high level has its own local critic (on its observation), its own
+//! the next one: each is an *option* whose reward is the discounted task reward it collected
+//! ([`semi_mdp_gae`]): the team reward without the low level's shaping terms
+//! (`hierarchy.high_reward = task`; `team` keeps them). The approach shaping re-bases when a
+//! robot's box changes, so a high level paid with it learned to switch boxes for the reward
+//! (docs/results.md). A lone choice of a large box brings a partner
+//! (`hierarchy.pair_large`, [`Hierarchy::pair_up`]); the partner's overridden choice is masked
+//! out of the surrogate. The high level has its own local critic (on its observation), its own
 //! Adam, and value normalisation; its update uses the clipped surrogate, value loss, entropy
 //! bonus, gradient clipping and decoupled-PPO importance weights of the low level's update
 //! (`crate::loss`), on the decisions of the same batch.
@@ -17,7 +22,7 @@ use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use boxpush_policy::hierarchy::Hierarchy;
+use boxpush_policy::hierarchy::{Hierarchy, HighReward};
 use boxpush_policy::model::{
     HL_ACTOR, HighLevelActor, NetSpec, Trunk, high_level_arch, high_level_spec, named_vars,
 };
@@ -51,6 +56,8 @@ pub struct HighStats {
     pub option_len: f32,
     /// Fraction of choices that were "none".
     pub none_frac: f32,
+    /// Fraction of choices overridden to complete a pair (`hierarchy.pair_large`).
+    pub forced_frac: f32,
 }
 
 /// The high level's networks, optimiser and statistics.
@@ -130,6 +137,8 @@ impl HighLearner {
         let mut logp_all = Vec::new();
         let mut adv_all = Vec::new();
         let mut ret_all = Vec::new();
+        // 1 where the robot's own draw took effect, 0 where it was forced (no policy gradient).
+        let mut free_all = Vec::new();
         let mut option_steps = 0usize;
         for t in batch {
             let h = &t.high;
@@ -148,6 +157,11 @@ impl HighLearner {
                     .to_vec1::<f32>()?,
             )?;
             let e_n = t.envs;
+            // The task reward where the chunk carries it and the config asks for it.
+            let reward = match cfg.hierarchy.high_reward {
+                HighReward::Task if h.rewards.len() == t.rewards.len() => &h.rewards,
+                _ => &t.rewards,
+            };
             let mut adv = vec![0f32; d * n];
             let mut ret = vec![0f32; d * n];
             for env in 0..e_n {
@@ -158,7 +172,7 @@ impl HighLearner {
                     continue;
                 }
                 let steps: Vec<usize> = ks.iter().map(|&k| h.rows[k] as usize / e_n).collect();
-                let rewards: Vec<f32> = (0..t.steps).map(|s| t.rewards[s * e_n + env]).collect();
+                let rewards: Vec<f32> = (0..t.steps).map(|s| reward[s * e_n + env]).collect();
                 let done: Vec<bool> = (0..t.steps)
                     .map(|s| t.terminated[s * e_n + env] || t.truncated[s * e_n + env])
                     .collect();
@@ -183,6 +197,11 @@ impl HighLearner {
             obs_all.extend_from_slice(&h.obs);
             act_all.extend_from_slice(&h.actions);
             logp_all.extend_from_slice(&h.logp);
+            if h.forced.is_empty() {
+                free_all.extend(std::iter::repeat_n(1f32, d * n));
+            } else {
+                free_all.extend(h.forced.iter().map(|&f| if f { 0f32 } else { 1.0 }));
+            }
             adv_all.extend(adv);
             ret_all.extend(ret);
         }
@@ -197,6 +216,8 @@ impl HighLearner {
         stats.option_len = option_steps as f32 / rows as f32;
         stats.none_frac = act_all.iter().filter(|a| **a as usize == self.none).count() as f32
             / act_all.len() as f32;
+        stats.forced_frac =
+            free_all.iter().filter(|f| **f == 0.0).count() as f32 / free_all.len() as f32;
         if ret_all.iter().chain(&adv_all).any(|x| !x.is_finite()) {
             tracing::warn!("high-level advantages are not finite; update skipped");
             return Ok(stats);
@@ -218,9 +239,11 @@ impl HighLearner {
                 .detach()
                 .reshape((rows, n))?
         };
-        let weight = (&prox - &behaviour)?
+        let free = Tensor::from_vec(free_all, (rows, n), &dev)?;
+        let weight = ((&prox - &behaviour)?
             .exp()?
-            .clamp(0.0, f64::from(cfg.is_clip))?;
+            .clamp(0.0, f64::from(cfg.is_clip))?
+            * free)?;
         let adv = Tensor::from_vec(adv_all, (rows, n), &dev)?;
         let targets = Tensor::from_vec(targets, (rows, n), &dev)?;
         let old_v = Tensor::from_vec(old_v, (rows, n), &dev)?;

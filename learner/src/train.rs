@@ -122,7 +122,7 @@ pub fn metrics_row(
         w.components,
     );
     let high = stats.high.clone().unwrap_or_default();
-    json!({
+    let mut row = json!({
         "high/decisions": high.decisions,
         "high/entropy": high.entropy,
         "high/policy_loss": high.policy_loss,
@@ -164,7 +164,10 @@ pub fn metrics_row(
         "charts/policy_lag_mean": stats.policy_lag_mean,
         "charts/policy_lag_max": stats.policy_lag_max,
         "refused": stats.refused,
-    })
+    });
+    // Beside the rest: one more key in the macro above passes serde_json's recursion limit.
+    row["high/forced_frac"] = json!(high.forced_frac);
+    row
 }
 
 /// A progress display: a bar on a terminal, plain lines otherwise.

@@ -457,6 +457,8 @@ fn the_learned_hierarchy_trains_its_high_level_and_evaluates_as_one_policy() {
     for k in ["high/entropy", "high/policy_loss", "high/value_loss"] {
         assert!(last[k].as_f64().unwrap().is_finite(), "{k}: {last}");
     }
+    let forced = last["high/forced_frac"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&forced), "{last}");
     let r = evaluate(&dir, 2, true, 0, 2, &[]).unwrap();
     assert_eq!(r.episodes, 2);
     assert!(r.boxes_delivered_frac.is_finite());

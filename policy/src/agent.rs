@@ -11,7 +11,7 @@ use boxpush_sim::EnvSpec;
 use rand::Rng;
 
 use crate::error::{PolicyError, Result};
-use crate::hierarchy::{Hierarchy, HierarchyConfig, HierarchyKind, Plan};
+use crate::hierarchy::{Hierarchy, HierarchyConfig, HierarchyKind, Plan, TeamView};
 use crate::model::{Actor, HighLevelActor, NetSpec};
 
 /// The network spec the low-level actor is built for: the scenario's observation, or the
@@ -67,6 +67,9 @@ pub struct Decision {
     pub actions: Vec<f32>,
     /// Their log-probs `[N]`.
     pub logp: Vec<f32>,
+    /// `[N]`: choices overridden to complete a pair on a large box
+    /// ([`Hierarchy::pair_up`]); they carry no policy gradient.
+    pub forced: Vec<bool>,
 }
 
 /// Everything one step of acting produced.
@@ -227,19 +230,14 @@ impl Agent {
                     let (choices, logp) = high.act(&obs, rng, deterministic)?;
                     let n = self.agents;
                     for (k, &e) in due.iter().enumerate() {
-                        let a: Vec<i32> = choices[k * n..(k + 1) * n]
-                            .iter()
-                            .map(|&c| {
-                                let c = c as usize;
-                                if c < h.boxes() { c as i32 } else { -1 }
-                            })
-                            .collect();
+                        let (a, forced) = resolve(h, &views[e], &choices[k * n..(k + 1) * n]);
                         h.commit(&views[e], &mut plans[e], a);
                         decisions.push(Decision {
                             env: e,
                             obs: obs[k * hd..(k + 1) * hd].to_vec(),
                             actions: choices[k * n..(k + 1) * n].to_vec(),
                             logp: logp[k * n..(k + 1) * n].to_vec(),
+                            forced,
                         });
                     }
                 }
@@ -273,15 +271,7 @@ impl Agent {
                     // The mode: the RNG is not drawn from.
                     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
                     let (c, _) = high.act(&obs, &mut rng, true)?;
-                    c.iter()
-                        .map(|&c| {
-                            if (c as usize) < h.boxes() {
-                                c as i32
-                            } else {
-                                -1
-                            }
-                        })
-                        .collect()
+                    resolve(h, &view, &c).0
                 }
             };
             h.commit(&view, &mut p, a);
@@ -311,4 +301,23 @@ impl Agent {
             targets,
         ))
     }
+}
+
+/// The assignment a learned decision makes: each robot's choice (box index, or the number of
+/// boxes for none), with large boxes' pairs completed when `pair_large` is on. Returns it and
+/// which choices were overridden.
+fn resolve(h: &Hierarchy, view: &TeamView, choices: &[f32]) -> (Vec<i32>, Vec<bool>) {
+    let mut a: Vec<i32> = choices
+        .iter()
+        .map(|&c| {
+            let c = c as usize;
+            if c < h.boxes() { c as i32 } else { -1 }
+        })
+        .collect();
+    let forced = if h.config().pair_large {
+        h.pair_up(view, &mut a)
+    } else {
+        vec![false; a.len()]
+    };
+    (a, forced)
 }

@@ -106,6 +106,33 @@ pub struct HierarchyConfig {
     /// (one robot each, a skill learned much sooner) go first and pairs form once they are
     /// done.
     pub large_penalty: f32,
+    /// Learned: a choice of a large box that no other robot made also brings a partner (the
+    /// nearest robot not on a large box, idle ones first), so that one robot's decision can
+    /// take on a box that needs two. The partner's own choice is overridden and recorded as
+    /// forced, and carries no policy gradient. `false`: every robot's choice stands alone.
+    #[serde(default = "yes")]
+    pub pair_large: bool,
+    /// Learned: the reward of the high level's options.
+    #[serde(default)]
+    pub high_reward: HighReward,
+}
+
+/// What the learned high level's options are rewarded with.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HighReward {
+    /// The team's task reward: box progress, cooperation, deliveries and time, without the low
+    /// level's shaping (explore, approach). The approach shaping re-bases when a robot's box
+    /// changes, so a high level paid with it learns to switch boxes for the reward.
+    #[default]
+    Task,
+    /// The team reward with every shaping term (the behaviour before 2026-12-15's seventh
+    /// session).
+    Team,
+}
+
+fn yes() -> bool {
+    true
 }
 
 impl Default for HierarchyConfig {
@@ -117,6 +144,8 @@ impl Default for HierarchyConfig {
             goal_weight: 0.5,
             blocked_penalty: 2.0,
             large_penalty: 0.0,
+            pair_large: true,
+            high_reward: HighReward::Task,
         }
     }
 }
@@ -390,6 +419,39 @@ impl Hierarchy {
         plan.assignment = assignment;
         plan.age = 0;
         plan.delivered = view.delivered;
+    }
+
+    /// Completes the pairs of a learned decision (`pair_large`): for each large box (in box
+    /// order) that exactly one robot chose, the nearest robot not on a large box, robots with
+    /// no box first, is put on it too. Returns, per robot, whether its choice was overridden.
+    pub fn pair_up(&self, view: &TeamView, assignment: &mut [i32]) -> Vec<bool> {
+        let mut forced = vec![false; assignment.len()];
+        let is_large = |b: i32| {
+            usize::try_from(b)
+                .ok()
+                .and_then(|b| view.boxes.get(b).copied().flatten())
+                .is_some_and(|v| v.large)
+        };
+        for b in 0..self.boxes {
+            let Some(v) = view.boxes[b].filter(|v| v.large) else {
+                continue;
+            };
+            if assignment.iter().filter(|&&a| a == b as i32).count() != 1 {
+                continue;
+            }
+            let partner = (0..assignment.len())
+                .filter(|&j| !is_large(assignment[j]))
+                .min_by(|&i, &j| {
+                    let key = |k: usize| (assignment[k] >= 0, dist(view.robots[k], v.pos));
+                    let (a, c) = (key(i), key(j));
+                    a.0.cmp(&c.0).then(a.1.total_cmp(&c.1))
+                });
+            if let Some(j) = partner {
+                assignment[j] = b as i32;
+                forced[j] = true;
+            }
+        }
+        forced
     }
 
     /// Advances `plan` by one step: decides with the scripted assigner when a decision is due
@@ -788,6 +850,56 @@ mod tests {
             ..h
         };
         assert_eq!(h3.scripted_assign(&view, &[]), vec![0, 1, 1]);
+    }
+
+    #[test]
+    fn a_lone_choice_of_a_large_box_brings_the_nearest_free_partner() {
+        let (h, _) = layer("pair-large");
+        let bx = |pos: [f32; 2], large: bool| {
+            Some(BoxView {
+                pos,
+                vel: [0.0; 2],
+                goal: [pos[0], pos[1] + 1.0],
+                orient: [1.0, 0.0],
+                large,
+            })
+        };
+        // Robots 0-3; box 0 small, boxes 1 and 2 large.
+        let view = TeamView {
+            robots: vec![[0.0, 0.0], [3.0, 0.0], [1.0, 0.0], [3.2, 0.0]],
+            boxes: vec![
+                bx([0.5, 0.5], false),
+                bx([3.0, 1.0], true),
+                bx([0.0, 3.0], true),
+            ],
+            delivered: 0,
+            episode_start: false,
+        };
+        let h4 = Hierarchy {
+            agents: 4,
+            boxes: 3,
+            ..h
+        };
+        // Robot 1 alone on large box 1: robot 2 has no box, so it is taken before robot 3,
+        // which is nearer but on a small box.
+        let mut a = vec![0, 1, -1, 0];
+        assert_eq!(h4.pair_up(&view, &mut a), vec![false, false, true, false]);
+        assert_eq!(a, vec![0, 1, 1, 0]);
+        // Nobody idle: the nearest robot on a small box (robot 3) joins.
+        let mut a = vec![0, 1, 0, 0];
+        assert_eq!(h4.pair_up(&view, &mut a), vec![false, false, false, true]);
+        assert_eq!(a, vec![0, 1, 0, 1]);
+        // Two robots on each large box already: nothing changes, and robots on a large box are
+        // never taken for another one.
+        let mut a = vec![2, 1, 2, 1];
+        assert_eq!(h4.pair_up(&view, &mut a), vec![false; 4]);
+        let mut a = vec![2, 1, 1, 1];
+        assert_eq!(h4.pair_up(&view, &mut a), vec![false; 4]);
+        assert_eq!(
+            a,
+            vec![2, 1, 1, 1],
+            "box 2's lone robot finds no free partner"
+        );
     }
 
     #[test]

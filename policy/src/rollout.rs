@@ -139,6 +139,7 @@ impl Collector {
                 t.high.obs.extend_from_slice(&d.obs);
                 t.high.actions.extend_from_slice(&d.actions);
                 t.high.logp.extend_from_slice(&d.logp);
+                t.high.forced.extend_from_slice(&d.forced);
             }
             let (obs, actions, logp) = (st.obs, st.actions, st.logp);
             t.obs.extend_from_slice(&obs);
@@ -146,6 +147,14 @@ impl Collector {
             t.actions.extend_from_slice(&actions);
             t.logp.extend_from_slice(&logp);
             t.rewards.extend_from_slice(&self.env.reward);
+            if t.high.dim > 0 {
+                t.high.rewards.extend(
+                    self.env
+                        .components
+                        .iter()
+                        .map(boxpush_sim::scenario::task_reward),
+                );
+            }
             t.agent_rewards.extend_from_slice(&self.env.agent_reward);
             t.terminated.extend_from_slice(&self.env.terminated);
             t.truncated.extend_from_slice(&self.env.truncated);

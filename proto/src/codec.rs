@@ -248,6 +248,8 @@ mod tests {
                 actions: vec![1.0, 0.0, 2.0, 1.0],
                 logp: f(4, -0.1),
                 last_obs: f(12, 0.2),
+                forced: vec![false, true, false, false],
+                rewards: f(6, 0.3),
             }),
         }
     }

@@ -54,6 +54,8 @@ pub fn chunk_from_owned(t: Trajectory, session: &str, chunk_id: u64) -> pb::Traj
             actions: t.high.actions,
             logp: t.high.logp,
             last_obs: t.high.last_obs,
+            forced: t.high.forced,
+            rewards: t.high.rewards,
         }),
         episodes: t
             .episodes
@@ -115,6 +117,8 @@ impl TryFrom<pb::TrajectoryChunk> for Trajectory {
                     actions: h.actions,
                     logp: h.logp,
                     last_obs: h.last_obs,
+                    forced: h.forced,
+                    rewards: h.rewards,
                 })
                 .unwrap_or_default(),
             group_size: c.group_size as usize,
@@ -196,6 +200,8 @@ mod tests {
                 actions: vec![1.0],
                 logp: vec![-0.7],
                 last_obs: vec![0.25],
+                forced: vec![true],
+                rewards: Vec::new(),
             },
         };
         let c = chunk_from_trajectory(&t, "s", 9);

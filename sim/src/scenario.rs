@@ -16,6 +16,36 @@ pub const REWARD_COMPONENTS: [&str; NUM_COMPONENTS] =
 /// Number of reward components.
 pub const NUM_COMPONENTS: usize = 6;
 
+/// Which components are shaping for the pushing skill (explore, approach) rather than the
+/// task (box progress, cooperation, deliveries, time).
+pub const SHAPING_COMPONENTS: [bool; NUM_COMPONENTS] = [false, false, false, true, true, false];
+
+/// The task reward of one step: its components without the shaping terms. What a learned
+/// high level is trained on, since the approach shaping re-bases when a robot's box changes
+/// and so pays again for every switch of box.
+pub fn task_reward(components: &[f32; NUM_COMPONENTS]) -> f32 {
+    components
+        .iter()
+        .zip(SHAPING_COMPONENTS)
+        .filter(|(_, shaping)| !shaping)
+        .map(|(c, _)| c)
+        .sum()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_task_reward_leaves_out_explore_and_approach() {
+        // dist 1, coop 0.5, goal 5, explore 0.25, approach 2, time −0.01.
+        let c = [1.0, 0.5, 5.0, 0.25, 2.0, -0.01];
+        assert!((task_reward(&c) - 6.49).abs() < 1e-6);
+        assert_eq!(REWARD_COMPONENTS[3], "explore");
+        assert_eq!(REWARD_COMPONENTS[4], "approach");
+    }
+}
+
 /// One named, contiguous block of an observation or state vector.
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]
 pub struct Segment {

@@ -108,6 +108,15 @@ pub struct HighLevelSteps {
     /// `[E, N, dim]`: the high-level observation after the last step (to bootstrap the
     /// options still running when the chunk ends).
     pub last_obs: Vec<f32>,
+    /// `[D, N]`, or empty for none: choices that were made for the robot (a partner put on a
+    /// large box that one other robot chose), not sampled; they carry no policy gradient.
+    #[serde(default)]
+    pub forced: Vec<bool>,
+    /// `[T, E]`, or empty: the task reward of every step
+    /// ([`crate::scenario::task_reward`]), which the high level is trained on; empty falls
+    /// back to the team reward.
+    #[serde(default)]
+    pub rewards: Vec<f32>,
 }
 
 impl Trajectory {
@@ -177,6 +186,20 @@ impl Trajectory {
                     return Err(format!("{name} has {got} values, expected {want}"));
                 }
             }
+            if !h.rewards.is_empty() && h.rewards.len() != t * e {
+                return Err(format!(
+                    "high.rewards has {} values, expected 0 or {}",
+                    h.rewards.len(),
+                    t * e
+                ));
+            }
+            if !h.forced.is_empty() && h.forced.len() != d * n {
+                return Err(format!(
+                    "high.forced has {} values, expected 0 or {}",
+                    h.forced.len(),
+                    d * n
+                ));
+            }
             if h.rows.windows(2).any(|w| w[0] >= w[1])
                 || h.rows.last().is_some_and(|r| *r as usize >= t * e)
             {
@@ -187,6 +210,7 @@ impl Trajectory {
                 ("high.actions", &h.actions),
                 ("high.logp", &h.logp),
                 ("high.last_obs", &h.last_obs),
+                ("high.rewards", &h.rewards),
             ] {
                 if let Some(i) = first_where(v, |x| !x.is_finite()) {
                     return Err(format!("{name}[{i}] is not finite"));
