@@ -115,6 +115,19 @@ async fn a_thousand_hostile_chunks_cannot_stop_or_corrupt_training() {
                 c.agent_rewards[0] = -999.0;
                 c.logp[0] = -1999.0;
             }
+            // A learned high level's choice that is no box (push-one has 1 box: choices 0, 1).
+            _ if i % 20 == 9 => {
+                c.high = Some(pb::HighLevelSteps {
+                    dim: 1,
+                    rows: vec![0],
+                    obs: vec![0.0],
+                    actions: vec![99.0],
+                    logp: vec![-0.5],
+                    last_obs: vec![0.0],
+                    forced: vec![],
+                    rewards: vec![],
+                })
+            }
             _ => c.last_obs[0] = 999.0,
         }
         chunks.push(c);
@@ -126,18 +139,31 @@ async fn a_thousand_hostile_chunks_cannot_stop_or_corrupt_training() {
         .into_inner();
     let mut n = 0;
     let mut rejected = 0;
+    let mut high_refused = 0;
     while let Some(a) = acks.message().await.unwrap() {
         n += 1;
         if !a.accepted {
             rejected += 1;
             assert!(!a.reason.is_empty());
+            high_refused += usize::from(a.reason.contains("high.actions"));
         }
+        // The out-of-range high-level choices are never trained (once the session has its
+        // strikes, they are refused with the rest of its chunks).
+        assert!(
+            !(a.chunk_id % 20 == 9 && a.accepted),
+            "chunk {} with a high-level choice of 99 was accepted",
+            a.chunk_id
+        );
         if n == 1000 {
             break;
         }
     }
     assert_eq!(n, 1000);
-    assert!(rejected >= 800, "{rejected} rejected");
+    assert!(rejected >= 850, "{rejected} rejected");
+    assert!(
+        high_refused > 0,
+        "no chunk was refused for its high-level choice"
+    );
     // Training goes on with the honest actor, the weights stay finite, health still serves.
     let rows = metrics(&dir).len();
     wait_until(60, "training to continue", || {

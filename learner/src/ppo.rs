@@ -1130,6 +1130,25 @@ pub fn check_chunk_bounded(
             ));
         }
     }
+    let h = &t.high;
+    over("high.obs", &h.obs, b.max_abs_obs)?;
+    over("high.last_obs", &h.last_obs, b.max_abs_obs)?;
+    over("high.rewards", &h.rewards, b.max_abs_reward)?;
+    let choices = (cfg.env.small_boxes + cfg.env.large_boxes + 1) as f32;
+    if let Some(i) = boxpush_sim::trajectory::first_where(&h.actions, |x| {
+        x < 0.0 || x >= choices || x.fract() != 0.0
+    }) {
+        return Err(format!(
+            "high.actions[{i}] = {} is not one of the {choices} choices (a box index, or the number of boxes for none)",
+            h.actions[i]
+        ));
+    }
+    if let Some(i) = boxpush_sim::trajectory::first_where(&h.logp, |x| x > 1e-4 || x < b.min_logp) {
+        return Err(format!(
+            "high.logp[{i}] = {} is outside [{}, 0]: a categorical choice has probability at most 1",
+            h.logp[i], b.min_logp
+        ));
+    }
     for e in &t.episodes {
         if !e.ret.is_finite()
             || e.ret.abs() > b.max_abs_reward * e.length.max(1) as f32
