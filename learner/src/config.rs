@@ -259,6 +259,10 @@ impl TrainConfig {
         if scenario == "pair-large" && !grouped {
             // The budget docs/results.md reports pair-large at (mappo: 1.00 deterministic).
             c.total_timesteps = 3_000_000;
+            // docs/results.md, "No regression": without an entropy bonus the Normal's std
+            // collapsed (entropy below 0) before the pair learned to push, and runs stalled at
+            // 0.3-0.5 success; at 0.01 the cluster evaluates at 0.97-0.98 on seeds 1-3.
+            c.ent_coef = 0.01;
         }
         if scenario.starts_with("warehouse") {
             // docs/results.md, "warehouse": the scripted box assignment with an egocentric

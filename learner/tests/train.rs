@@ -504,6 +504,11 @@ fn warehouse_defaults_are_the_documented_ones() {
         boxpush_policy::hierarchy::HierarchyKind::None
     );
     assert_eq!(p.max_wall_secs, 0.0);
+    // pair-large's critic presets carry the entropy bonus that keeps their std from collapsing
+    // (docs/results.md, "No regression"); the grouped ones keep their own settings.
+    assert_eq!(cfg("pair-large", "mappo", &[]).ent_coef, 0.01);
+    assert_eq!(cfg("pair-large", "grpo", &[]).ent_coef, 0.0);
+    assert_eq!(cfg("push-one", "ippo", &[]).ent_coef, 0.0);
 }
 
 /// A minibatch split into data-parallel shards gives the update a single pass gives (to f32
