@@ -439,13 +439,11 @@ impl Hierarchy {
             if assignment.iter().filter(|&&a| a == b as i32).count() != 1 {
                 continue;
             }
+            // Robots with no box first, then the nearest.
+            let key = |k: usize| (assignment[k] >= 0, dist(view.robots[k], v.pos));
             let partner = (0..assignment.len())
                 .filter(|&j| !is_large(assignment[j]))
-                .min_by(|&i, &j| {
-                    let key = |k: usize| (assignment[k] >= 0, dist(view.robots[k], v.pos));
-                    let (a, c) = (key(i), key(j));
-                    a.0.cmp(&c.0).then(a.1.total_cmp(&c.1))
-                });
+                .min_by(|&i, &j| key(i).0.cmp(&key(j).0).then(key(i).1.total_cmp(&key(j).1)));
             if let Some(j) = partner {
                 assignment[j] = b as i32;
                 forced[j] = true;

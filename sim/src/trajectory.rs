@@ -186,19 +186,14 @@ impl Trajectory {
                     return Err(format!("{name} has {got} values, expected {want}"));
                 }
             }
-            if !h.rewards.is_empty() && h.rewards.len() != t * e {
-                return Err(format!(
-                    "high.rewards has {} values, expected 0 or {}",
-                    h.rewards.len(),
-                    t * e
-                ));
-            }
-            if !h.forced.is_empty() && h.forced.len() != d * n {
-                return Err(format!(
-                    "high.forced has {} values, expected 0 or {}",
-                    h.forced.len(),
-                    d * n
-                ));
+            // Optional arrays: empty, or their full shape.
+            for (name, got, want) in [
+                ("high.rewards", h.rewards.len(), t * e),
+                ("high.forced", h.forced.len(), d * n),
+            ] {
+                if got != 0 && got != want {
+                    return Err(format!("{name} has {got} values, expected 0 or {want}"));
+                }
             }
             if h.rows.windows(2).any(|w| w[0] >= w[1])
                 || h.rows.last().is_some_and(|r| *r as usize >= t * e)
