@@ -196,6 +196,17 @@ impl Learner {
         Ok(safetensors::tensor::serialize(tensors, None)?)
     }
 
+    /// The Normal policy's per-dimension std (`exp` of its state-independent `actor.log_std`),
+    /// or `None` for a Beta policy. Ingest bounds a chunk's actions by the std of the version
+    /// that produced them.
+    pub fn action_std(&self) -> Result<Option<Vec<f32>>> {
+        let vars = crate::model::named_vars(&self.model.varmap, "actor.log_std");
+        match vars.into_iter().find(|(k, _)| k == "actor.log_std") {
+            Some((_, v)) => Ok(Some(v.as_tensor().exp()?.to_dtype(DType::F32)?.to_vec1()?)),
+            None => Ok(None),
+        }
+    }
+
     /// Rebuilds the frozen reference policy from the current actor (KL term of GRPO/TGRPO).
     /// It is built on plain tensors, so no gradient is tracked through it.
     pub fn refresh_reference(&mut self) -> Result<()> {
@@ -1025,8 +1036,14 @@ pub struct ChunkBounds {
     /// See `min_logp`.
     pub max_logp: f32,
     /// Normal actions are sampled unbounded and clipped by the env: they may leave the action
-    /// box by at most this much. Beta actions must stay inside it (up to 1e-3).
+    /// box by at most `action_slack + action_sigmas × σ`, where σ is the std of the policy
+    /// version that produced the chunk (the policy's mean may drift past the box by up to
+    /// `action_slack`, and a sample lies within `action_sigmas` stds of its mean). Beta
+    /// actions must stay inside the box (up to 1e-3).
     pub action_slack: f32,
+    /// See `action_slack`: 8 stds, so an honest sample is refused with probability about
+    /// 1e-15 per dimension.
+    pub action_sigmas: f32,
 }
 
 impl Default for ChunkBounds {
@@ -1037,6 +1054,7 @@ impl Default for ChunkBounds {
             min_logp: -1e3,
             max_logp: 20.0,
             action_slack: 10.0,
+            action_sigmas: 8.0,
         }
     }
 }
@@ -1084,10 +1102,14 @@ fn check_shape(s: &NetSpec, cfg: &TrainConfig, t: &Trajectory) -> std::result::R
 
 /// [`check_chunk`]'s comparison with the run plus the value bounds of [`ChunkBounds`], for
 /// chunks from the wire (already validated by their conversion from the wire message).
+///
+/// `action_std` is the per-dimension std of the Normal policy version that produced the chunk
+/// (`None` when unknown or for a Beta policy: the fixed slack alone applies).
 pub fn check_chunk_bounded(
     s: &NetSpec,
     cfg: &TrainConfig,
     b: &ChunkBounds,
+    action_std: Option<&[f32]>,
     t: &Trajectory,
 ) -> std::result::Result<(), String> {
     // `t` came from `TryFrom<pb::TrajectoryChunk>`, which ran `Trajectory::validate`: a
@@ -1117,16 +1139,29 @@ pub fn check_chunk_bounded(
             t.logp[i], t.action_dim, cfg.dist
         ));
     }
-    let slack = match cfg.dist {
-        crate::dist::DistKind::Normal => b.action_slack,
-        crate::dist::DistKind::Beta => 1e-3,
-    };
+    let slack: Vec<f32> = (0..s.action_dim)
+        .map(|d| match cfg.dist {
+            crate::dist::DistKind::Normal => {
+                b.action_slack + b.action_sigmas * action_std.and_then(|v| v.get(d)).unwrap_or(&0.0)
+            }
+            crate::dist::DistKind::Beta => 1e-3,
+        })
+        .collect();
     for (k, x) in t.actions.iter().enumerate() {
         let d = k % s.action_dim;
-        if *x < s.low[d] - slack || *x > s.high[d] + slack {
+        if *x < s.low[d] - slack[d] || *x > s.high[d] + slack[d] {
             return Err(format!(
-                "actions[{k}] = {x} is outside [{}, {}] by more than {slack}",
-                s.low[d], s.high[d]
+                "actions[{k}] = {x} is outside [{}, {}] by more than {}{}",
+                s.low[d],
+                s.high[d],
+                slack[d],
+                match (cfg.dist, action_std.and_then(|v| v.get(d))) {
+                    (crate::dist::DistKind::Normal, Some(sd)) => format!(
+                        " ({} + {} stds of policy version {}, std {sd})",
+                        b.action_slack, b.action_sigmas, t.policy_version
+                    ),
+                    _ => String::new(),
+                }
             ));
         }
     }

@@ -237,6 +237,58 @@ fn bad_chunks_are_rejected_with_a_reason() {
     assert!(learner.check(&dims).unwrap_err().contains("shape mismatch"));
 }
 
+/// A wide honest Normal policy's actions pass ingest's bounds (they scale with the std of
+/// the version that sampled them); the same action under a narrow policy, or one far past
+/// any std, is refused; a Beta policy's actions must stay in the box.
+#[test]
+fn action_bounds_follow_the_behaviour_policys_std() {
+    use boxpush_learner::ppo::{ChunkBounds, check_chunk_bounded};
+    let c = cfg("pair-large", "ippo", &["num_envs=2", "num_steps=4"]);
+    let (scenario, spec) = scenario_for(&c).unwrap();
+    let learner = Learner::new(c.clone(), spec.clone()).unwrap();
+    // The initial std is exp(init_log_std) per dimension.
+    let std = learner.action_std().unwrap().unwrap();
+    assert_eq!(std.len(), spec.action_dim);
+    for s in &std {
+        assert!((s - (-0.5f32).exp()).abs() < 1e-6, "{s}");
+    }
+    let mut worker = Worker::new(&c.rollout(), scenario, 0, "t").unwrap();
+    let mut link = LocalLink::default();
+    let mut t = collect(&c, &learner, &mut worker, &mut link).remove(0);
+    let b = ChunkBounds::default();
+    assert!(check_chunk_bounded(&spec, &c, &b, Some(&std), &t).is_ok());
+    // −11.36: what a transport policy of std 2 sampled (refused by the old fixed ±10).
+    t.actions[0] = -11.36;
+    // Refused under std 0.01: the bound is 1 + 10 + 8·0.01 = 11.08 (by hand).
+    assert_eq!((spec.low[0], spec.high[0]), (-1.0, 1.0));
+    let narrow = vec![0.01; spec.action_dim];
+    let e = check_chunk_bounded(&spec, &c, &b, Some(&narrow), &t).unwrap_err();
+    assert!(e.contains("stds of policy version"), "{e}");
+    assert!(e.contains("std 0.01"), "{e}");
+    // Accepted under std 0.05: 1 + 10 + 8·0.05 = 11.4.
+    let five = vec![0.05; spec.action_dim];
+    assert!(check_chunk_bounded(&spec, &c, &b, Some(&five), &t).is_ok());
+    let wide = vec![2.0; spec.action_dim];
+    assert!(check_chunk_bounded(&spec, &c, &b, Some(&wide), &t).is_ok());
+    t.actions[0] = -1e6;
+    assert!(check_chunk_bounded(&spec, &c, &b, Some(&wide), &t).is_err());
+    // Without a known std the fixed slack alone applies.
+    t.actions[0] = -11.5;
+    assert!(check_chunk_bounded(&spec, &c, &b, None, &t).is_err());
+    t.actions[0] = -10.9;
+    assert!(check_chunk_bounded(&spec, &c, &b, None, &t).is_ok());
+    // Beta: inside the box up to 1e-3, whatever std is passed.
+    let beta = cfg(
+        "pair-large",
+        "ippo",
+        &["num_envs=2", "num_steps=4", "dist=beta"],
+    );
+    t.actions[0] = spec.low[0] - 0.01;
+    assert!(check_chunk_bounded(&spec, &beta, &b, Some(&wide), &t).is_err());
+    let beta_learner = Learner::new(beta, spec).unwrap();
+    assert!(beta_learner.action_std().unwrap().is_none());
+}
+
 #[test]
 fn every_algorithm_and_distribution_runs_an_update() {
     for algo in ALL_ALGOS {

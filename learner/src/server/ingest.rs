@@ -161,6 +161,9 @@ pub struct LearnerState {
     limits: Limits,
     weights: watch::Receiver<WeightsMsg>,
     sessions: Mutex<Sessions>,
+    /// The Normal policy's std per published version, for the versions still within
+    /// `max_policy_lag` (oldest first): a chunk's actions are bounded by its own version's std.
+    stds: Mutex<std::collections::VecDeque<(u64, Vec<f32>)>>,
     chunks: mpsc::Sender<Admitted>,
     /// Cancelled when the learner stops; long-lived streams end on it, so graceful shutdown
     /// does not wait forever for actors' `WatchWeights` streams.
@@ -185,6 +188,7 @@ impl LearnerState {
             limits,
             weights,
             sessions: Mutex::new(Sessions::default()),
+            stds: Mutex::new(Default::default()),
             chunks,
             stop,
             counters: Counters::default(),
@@ -201,6 +205,30 @@ impl LearnerState {
 
     fn stage(&self) -> u32 {
         self.weights.borrow().stage
+    }
+
+    /// Records the std of the Normal policy published as `version` (call it for every
+    /// published version; versions past `max_policy_lag` are forgotten).
+    pub fn note_policy_std(&self, version: u64, std: Vec<f32>) {
+        let mut q = self.stds.lock().unwrap_or_else(|p| p.into_inner());
+        q.retain(|(v, _)| *v != version);
+        q.push_back((version, std));
+        while q.len() as u64 > self.limits.max_policy_lag + 1 {
+            q.pop_front();
+        }
+    }
+
+    /// The std of policy `version`: its own if recorded, else the widest recorded (a version
+    /// from before a restart), else `None` (a Beta policy, or none recorded yet).
+    fn policy_std(&self, version: u64) -> Option<Vec<f32>> {
+        let q = self.stds.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some((_, s)) = q.iter().find(|(v, _)| *v == version) {
+            return Some(s.clone());
+        }
+        q.iter()
+            .map(|(_, s)| s)
+            .cloned()
+            .reduce(|a, b| a.iter().zip(&b).map(|(x, y)| x.max(*y)).collect())
     }
 
     fn sessions(&self) -> std::sync::MutexGuard<'_, Sessions> {
@@ -315,8 +343,15 @@ impl LearnerState {
                 ),
             ));
         }
-        check_chunk_bounded(&self.spec, &self.cfg, &self.limits.bounds, &t)
-            .map_err(|e| ("bounds", e))?;
+        let std = self.policy_std(t.policy_version);
+        check_chunk_bounded(
+            &self.spec,
+            &self.cfg,
+            &self.limits.bounds,
+            std.as_deref(),
+            &t,
+        )
+        .map_err(|e| ("bounds", e))?;
         if let Some(s) = self.sessions().by_token.get_mut(&token) {
             s.version = s.version.max(t.policy_version);
         }

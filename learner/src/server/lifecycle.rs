@@ -143,6 +143,9 @@ pub async fn run_learner(
         ctx,
         stop.clone(),
     );
+    if let Some(std) = trainer.learner.action_std()? {
+        state.note_policy_std(trainer.learner.version, std);
+    }
     let policy = PolicySvc::new(PolicyState::new(
         &cfg,
         env,
@@ -251,6 +254,9 @@ fn core_loop(
         let bytes = learner.actor_weights()?;
         if let Some(dir) = &run_dir {
             write_hwm(dir, version);
+        }
+        if let Some(std) = learner.action_std()? {
+            state.note_policy_std(version, std);
         }
         tracing::debug!(version, "weights published");
         weights.send_replace(Arc::new(Published {
