@@ -256,13 +256,15 @@ impl TrainConfig {
             // episode-level one (`grpo_to_go=false`, seed 003's form).
             c.grpo_to_go = true;
         }
-        if scenario == "pair-large" && !grouped {
-            // The budget docs/results.md reports pair-large at (mappo: 1.00 deterministic).
-            c.total_timesteps = 3_000_000;
-            // docs/results.md, "No regression": without an entropy bonus the Normal's std
-            // collapsed (entropy below 0) before the pair learned to push, and runs stalled at
-            // 0.3-0.5 success; at 0.01 the cluster evaluates at 0.97-0.98 on seeds 1-3.
+        if (scenario == "pair-large" || scenario == "transport") && !grouped {
+            // docs/results.md, "No regression": on pair-large without an entropy bonus the
+            // Normal's std collapsed (entropy below 0) before the pair learned to push, and
+            // runs stalled at 0.3-0.5 success; at 0.01 the cluster evaluates at 0.94-0.98 on
+            // seeds 1-6. "Transport": with no bonus mappo delivered nothing in 3 M steps on
+            // three seeds; at 0.01 it delivers 0.47 / 0.00 / 0.22 (seeds 1-3).
             c.ent_coef = 0.01;
+            // The budget docs/results.md reports both at (pair-large mappo: 1.00 deterministic).
+            c.total_timesteps = 3_000_000;
         }
         if scenario.starts_with("warehouse") {
             // docs/results.md, "warehouse": the scripted box assignment with an egocentric
