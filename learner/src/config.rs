@@ -114,6 +114,9 @@ pub struct TrainConfig {
     pub agent_id: bool,
     /// Initial log-std of the Normal policy (state-independent parameter).
     pub init_log_std: f32,
+    /// Cap on the Normal policy's log-std (20, the default, never binds).
+    #[serde(default = "boxpush_policy::model::default_max_log_std")]
+    pub max_log_std: f32,
     /// Graph layer message and output width.
     pub gnn_dim: usize,
     /// Communication radius of the graph layer in metres (0 = all robots connected).
@@ -212,6 +215,7 @@ impl TrainConfig {
             hidden: vec![64, 64],
             agent_id: false,
             init_log_std: -0.5,
+            max_log_std: boxpush_policy::model::default_max_log_std(),
             gnn_dim: 32,
             comm_radius: 0.0,
             group_size: 1,
@@ -378,6 +382,15 @@ impl TrainConfig {
                 self.learning_rate
             ));
         }
+        let cap_ok = self.max_log_std.is_finite()
+            && self.max_log_std <= 20.0
+            && self.init_log_std <= self.max_log_std;
+        if !cap_ok {
+            return bad(format!(
+                "max_log_std must be a number in [init_log_std, 20] (init_log_std = {}), got {}",
+                self.init_log_std, self.max_log_std
+            ));
+        }
         if !(0.0..=1.0).contains(&self.gamma) || !(0.0..=1.0).contains(&self.gae_lambda) {
             return bad("gamma and gae_lambda must be in [0, 1]".into());
         }
@@ -463,6 +476,7 @@ impl TrainConfig {
             comm_radius: (self.comm_radius > 0.0).then_some(self.comm_radius),
             dist: self.dist,
             init_log_std: self.init_log_std,
+            max_log_std: self.max_log_std,
             seed: self.seed,
         }
     }

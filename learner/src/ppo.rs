@@ -202,9 +202,30 @@ impl Learner {
     pub fn action_std(&self) -> Result<Option<Vec<f32>>> {
         let vars = crate::model::named_vars(&self.model.varmap, "actor.log_std");
         match vars.into_iter().find(|(k, _)| k == "actor.log_std") {
-            Some((_, v)) => Ok(Some(v.as_tensor().exp()?.to_dtype(DType::F32)?.to_vec1()?)),
+            Some((_, v)) => Ok(Some(
+                boxpush_policy::model::capped_log_std(v.as_tensor(), self.cfg.max_log_std)?
+                    .exp()?
+                    .to_dtype(DType::F32)?
+                    .to_vec1()?,
+            )),
             None => Ok(None),
         }
+    }
+
+    /// Projects the Normal's log-std parameter back under `max_log_std` after a step: the
+    /// forward pass caps it too, but a parameter left above the cap would get no gradient and
+    /// hold the std at the cap for good. A no-op at the default cap (20), which never binds.
+    fn project_log_std(&self) -> Result<()> {
+        let max = self.cfg.max_log_std;
+        if max >= boxpush_policy::model::default_max_log_std() {
+            return Ok(());
+        }
+        for (k, v) in crate::model::named_vars(&self.model.varmap, "actor.log_std") {
+            if k == "actor.log_std" {
+                v.set(&v.as_tensor().minimum(max as f64)?)?;
+            }
+        }
+        Ok(())
     }
 
     /// Rebuilds the frozen reference policy from the current actor (KL term of GRPO/TGRPO).
@@ -843,6 +864,7 @@ impl Learner {
                     return Ok(stats);
                 }
                 self.opt.step(&grads)?;
+                self.project_log_std()?;
                 times.optimizer_step += ms(t3);
                 stats.policy_loss += scalars[1];
                 stats.value_loss += scalars[2];

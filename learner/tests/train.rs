@@ -289,6 +289,66 @@ fn action_bounds_follow_the_behaviour_policys_std() {
     assert!(beta_learner.action_std().unwrap().is_none());
 }
 
+/// `max_log_std` caps the Normal's log-std wherever the policy uses it: sampling, log-probs,
+/// entropy and the std ingest bounds actions by; a config outside [init_log_std, 20] is refused.
+#[test]
+fn the_log_std_cap_binds_wherever_the_policy_uses_it() {
+    use candle_core::{Device, Tensor};
+    let c = cfg("pair-large", "ippo", &["max_log_std=0.0"]);
+    let (_, spec) = scenario_for(&c).unwrap();
+    let learner = Learner::new(c.clone(), spec.clone()).unwrap();
+    let var = boxpush_learner::model::named_vars(&learner.model.varmap, "actor.log_std")
+        .remove(0)
+        .1;
+    // The parameter grows past the cap (as an entropy bonus makes it do)...
+    var.set(&Tensor::new(&[3.0f32, -2.0], &Device::Cpu).unwrap())
+        .unwrap();
+    // ...the policy's std stays at e^0 = 1 in the capped dimension.
+    let std = learner.action_std().unwrap().unwrap();
+    assert!((std[0] - 1.0).abs() < 1e-6 && (std[1] - (-2.0f32).exp()).abs() < 1e-6);
+    let obs = Tensor::zeros(
+        spec.agents * spec.obs_dim,
+        candle_core::DType::F32,
+        &Device::Cpu,
+    )
+    .unwrap();
+    let actor = &learner.model.actor;
+    let d = actor.dist(&actor.inputs(&obs).unwrap()).unwrap();
+    // Entropy of N(μ, diag(1, e^-2)) by hand: Σ (½ + ½ ln 2π + log σ) = 2.8379 − 2.
+    let h: Vec<f32> = d.entropy().unwrap().to_vec1().unwrap();
+    assert_eq!(h.len(), spec.agents);
+    for x in &h {
+        assert!(
+            (x - (2.0 * (0.5 + 0.918_938_5) - 2.0)).abs() < 1e-4,
+            "{h:?}"
+        );
+    }
+    // An update projects the parameter back under the cap (left above it, it would get no
+    // gradient and pin the std at the cap for good); entries below it move freely.
+    let mut learner = learner;
+    let (scenario, _) = scenario_for(&c).unwrap();
+    let mut worker = Worker::new(&c.rollout(), scenario, 0, "t").unwrap();
+    let mut link = LocalLink::default();
+    let batch = collect(&c, &learner, &mut worker, &mut link);
+    let (stats, _) = learner.update(&batch).unwrap();
+    assert!(stats.refused.is_none(), "{stats:?}");
+    let ls: Vec<f32> = var.as_tensor().to_vec1().unwrap();
+    assert!(ls[0] <= 0.0 && ls[0] > -0.1, "{ls:?}");
+    assert!((ls[1] + 2.0).abs() < 0.1 && ls[1] != -2.0, "{ls:?}");
+    // Out-of-range caps are refused when the config is loaded.
+    for bad in ["max_log_std=-1.0", "max_log_std=21.0"] {
+        let set = vec![bad.to_string()];
+        let e = boxpush_learner::config::TrainConfig::resolve(
+            Some("pair-large"),
+            Some("ippo"),
+            None,
+            &set,
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("max_log_std"), "{e}");
+    }
+}
+
 #[test]
 fn every_algorithm_and_distribution_runs_an_update() {
     for algo in ALL_ALGOS {

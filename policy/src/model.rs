@@ -133,8 +133,17 @@ pub struct Arch {
     pub dist: DistKind,
     /// Initial log-std (Normal).
     pub init_log_std: f32,
+    /// Cap on the Normal's log-std in every use (sampling, log-probs, entropy). The default,
+    /// 20, never binds.
+    #[serde(default = "default_max_log_std")]
+    pub max_log_std: f32,
     /// Initialisation seed.
     pub seed: u64,
+}
+
+/// [`Arch::max_log_std`]'s default: a cap that never binds (σ ≤ e²⁰).
+pub fn default_max_log_std() -> f32 {
+    20.0
 }
 
 impl Arch {
@@ -418,6 +427,7 @@ impl Inputs {
 pub struct Actor {
     trunk: Trunk,
     log_std: Option<Tensor>,
+    max_log_std: f32,
     dist: DistKind,
     low: Tensor,
     high: Tensor,
@@ -455,6 +465,7 @@ impl Actor {
         Ok(Self {
             trunk,
             log_std,
+            max_log_std: arch.max_log_std,
             dist: arch.dist,
             low: Tensor::new(spec.low.as_slice(), &dev)?,
             high: Tensor::new(spec.high.as_slice(), &dev)?,
@@ -481,13 +492,11 @@ impl Actor {
             .forward(&inp.x, inp.id.as_ref(), &inp.pos, &inp.vel)?;
         let (b, n, f) = head.dims3()?;
         let head = head.reshape((b * n, f))?;
-        ActionDist::from_head(
-            self.dist,
-            &head,
-            self.log_std.as_ref(),
-            &self.low,
-            &self.high,
-        )
+        let log_std = match &self.log_std {
+            Some(ls) => Some(capped_log_std(ls, self.max_log_std)?),
+            None => None,
+        };
+        ActionDist::from_head(self.dist, &head, log_std.as_ref(), &self.low, &self.high)
     }
 
     /// Acts on flat observations `[B·N·obs_dim]`: returns actions `[B·N·A]` and their
@@ -514,6 +523,12 @@ impl Actor {
     pub fn spec(&self) -> &NetSpec {
         &self.spec
     }
+}
+
+/// The Normal's log-std as the policy uses it: the parameter, capped at `max` (a cap at or
+/// above every entry returns the parameter itself, so the default changes no bit).
+pub fn capped_log_std(log_std: &Tensor, max: f32) -> Result<Tensor> {
+    Ok(log_std.minimum(max as f64)?)
 }
 
 /// Variable prefix of the learned high level's policy (next to `actor.*`, travelling with it).
