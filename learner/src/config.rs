@@ -265,7 +265,7 @@ impl TrainConfig {
             // Normal's std collapsed (entropy below 0) before the pair learned to push, and
             // runs stalled at 0.3-0.5 success; at 0.01 the cluster evaluates at 0.94-0.98 on
             // seeds 1-6. "Transport": with no bonus mappo delivered nothing in 3 M steps on
-            // three seeds; at 0.01 it delivers 0.47 / 0.00 / 0.22 (seeds 1-3).
+            // two seeds; at 0.01 it delivers 0.47 / 0.00 / 0.22 / 0.02 / 0.20 (seeds 1-5).
             c.ent_coef = 0.01;
             // The budget docs/results.md reports both at (pair-large mappo: 1.00 deterministic).
             c.total_timesteps = 3_000_000;
