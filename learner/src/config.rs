@@ -265,10 +265,16 @@ impl TrainConfig {
             // Normal's std collapsed (entropy below 0) before the pair learned to push, and
             // runs stalled at 0.3-0.5 success; at 0.01 the cluster evaluates at 0.94-0.98 on
             // seeds 1-6. "Transport": with no bonus mappo delivered nothing in 3 M steps on
-            // two seeds; at 0.01 it delivers 0.47 / 0.00 / 0.22 / 0.02 / 0.20 (seeds 1-5).
+            // two seeds; at 0.01 it delivers 0.47 / 0.00 / 0.22 / 0.02 / 0.20 (seeds 1-5) in
+            // 3 M steps, and 0.32 / 0.42 / 0.30 / 0.29 / 0.28 in 6 M.
             c.ent_coef = 0.01;
-            // The budget docs/results.md reports both at (pair-large mappo: 1.00 deterministic).
-            c.total_timesteps = 3_000_000;
+            // The budgets docs/results.md reports them at (pair-large mappo: 1.00
+            // deterministic; transport: about 2 minutes of the cluster).
+            c.total_timesteps = if scenario == "transport" {
+                6_000_000
+            } else {
+                3_000_000
+            };
         }
         if scenario.starts_with("warehouse") {
             // docs/results.md, "warehouse": the scripted box assignment with an egocentric
