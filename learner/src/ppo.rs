@@ -200,9 +200,8 @@ impl Learner {
     /// or `None` for a Beta policy. Ingest bounds a chunk's actions by the std of the version
     /// that produced them.
     pub fn action_std(&self) -> Result<Option<Vec<f32>>> {
-        let vars = crate::model::named_vars(&self.model.varmap, "actor.log_std");
-        match vars.into_iter().find(|(k, _)| k == "actor.log_std") {
-            Some((_, v)) => Ok(Some(
+        match self.log_std_var() {
+            Some(v) => Ok(Some(
                 boxpush_policy::model::capped_log_std(v.as_tensor(), self.cfg.max_log_std)?
                     .exp()?
                     .to_dtype(DType::F32)?
@@ -210,6 +209,13 @@ impl Learner {
             )),
             None => Ok(None),
         }
+    }
+
+    /// The Normal policy's state-independent log-std parameter (`None` for a Beta policy).
+    fn log_std_var(&self) -> Option<Var> {
+        let data = self.model.varmap.data().lock();
+        let data = data.unwrap_or_else(|p| p.into_inner());
+        data.get("actor.log_std").cloned()
     }
 
     /// Projects the Normal's log-std parameter back under `max_log_std` after a step: the
@@ -220,10 +226,8 @@ impl Learner {
         if max >= boxpush_policy::model::default_max_log_std() {
             return Ok(());
         }
-        for (k, v) in crate::model::named_vars(&self.model.varmap, "actor.log_std") {
-            if k == "actor.log_std" {
-                v.set(&v.as_tensor().minimum(max as f64)?)?;
-            }
+        if let Some(v) = self.log_std_var() {
+            v.set(&boxpush_policy::model::capped_log_std(v.as_tensor(), max)?)?;
         }
         Ok(())
     }
