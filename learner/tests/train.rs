@@ -618,8 +618,8 @@ fn warehouse_defaults_are_the_documented_ones() {
     assert_eq!(p.max_wall_secs, 0.0);
     // pair-large's and transport's critic presets carry the entropy bonus that keeps their
     // std from collapsing (docs/results.md, "No regression", "Transport"), with budgets of
-    // 3 M and 6 M steps; the grouped ones keep their own settings.
-    for (s, steps) in [("pair-large", 3_000_000), ("transport", 6_000_000)] {
+    // 5 M and 6 M steps; the grouped ones keep their own settings.
+    for (s, steps) in [("pair-large", 5_000_000), ("transport", 6_000_000)] {
         let c = cfg(s, "mappo", &[]);
         assert_eq!((c.ent_coef, c.total_timesteps), (0.01, steps), "{s}");
         assert_eq!(cfg(s, "grpo", &[]).ent_coef, 0.0, "{s}");
