@@ -157,10 +157,18 @@ impl HighLearner {
                     .to_vec1::<f32>()?,
             )?;
             let e_n = t.envs;
-            // The task reward where the chunk carries it and the config asks for it.
+            // A chunk with decisions carries the task reward whenever the config asks for it
+            // (`check_chunk` refuses one that does not).
             let reward = match cfg.hierarchy.high_reward {
                 HighReward::Task if h.rewards.len() == t.rewards.len() => &h.rewards,
-                _ => &t.rewards,
+                HighReward::Task => {
+                    return Err(LearnerError::shape(
+                        "high.rewards (hierarchy.high_reward = task)",
+                        t.rewards.len(),
+                        h.rewards.len(),
+                    ));
+                }
+                HighReward::Team => &t.rewards,
             };
             let mut adv = vec![0f32; d * n];
             let mut ret = vec![0f32; d * n];

@@ -1123,6 +1123,19 @@ fn check_shape(s: &NetSpec, cfg: &TrainConfig, t: &Trajectory) -> std::result::R
             t.group_size, cfg.group_size
         ));
     }
+    use boxpush_policy::hierarchy::{HierarchyKind, HighReward};
+    if cfg.hierarchy.kind == HierarchyKind::Learned
+        && cfg.hierarchy.high_reward == HighReward::Task
+        && !t.high.rows.is_empty()
+        && t.high.rewards.is_empty()
+    {
+        return Err(
+            "high.rewards is empty: this run trains its high level on the task reward \
+             (hierarchy.high_reward = task), which every chunk with high-level decisions must \
+             carry (an actor built before the task reward sends none)"
+                .into(),
+        );
+    }
     Ok(())
 }
 

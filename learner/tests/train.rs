@@ -237,6 +237,35 @@ fn bad_chunks_are_rejected_with_a_reason() {
     assert!(learner.check(&dims).unwrap_err().contains("shape mismatch"));
 }
 
+/// A learned high level trained on the task reward refuses a chunk whose decisions carry none
+/// (it used to fall back to the team reward without a word); a run paid with the team reward
+/// does not need it, and the update trains on such a chunk.
+#[test]
+fn a_learned_high_levels_chunk_must_carry_the_reward_it_trains_on() {
+    let set = ["num_envs=2", "num_steps=8", "hierarchy.kind=learned"];
+    let c = cfg("warehouse", "ippo", &set);
+    let (scenario, spec) = scenario_for(&c).unwrap();
+    let learner = Learner::new(c.clone(), spec.clone()).unwrap();
+    let mut worker = Worker::new(&c.rollout(), scenario, 0, "t").unwrap();
+    let mut link = LocalLink::default();
+    let good = collect(&c, &learner, &mut worker, &mut link).remove(0);
+    assert!(!good.high.rows.is_empty(), "the chunk holds decisions");
+    assert_eq!(good.high.rewards.len(), good.rewards.len());
+    assert!(learner.check(&good).is_ok());
+    let mut none = good.clone();
+    none.high.rewards.clear();
+    let e = learner.check(&none).unwrap_err();
+    assert!(e.contains("high.rewards") && e.contains("task"), "{e}");
+    let team = cfg(
+        "warehouse",
+        "ippo",
+        &[set[0], set[1], set[2], "hierarchy.high_reward=team"],
+    );
+    let mut team_learner = Learner::new(team, spec).unwrap();
+    assert!(team_learner.check(&none).is_ok());
+    team_learner.update(&[none]).unwrap();
+}
+
 /// A wide honest Normal policy's actions pass ingest's bounds (they scale with the std of
 /// the version that sampled them); the same action under a narrow policy, or one far past
 /// any std, is refused; a Beta policy's actions must stay in the box.

@@ -113,8 +113,8 @@ pub struct HighLevelSteps {
     #[serde(default)]
     pub forced: Vec<bool>,
     /// `[T, E]`, or empty: the task reward of every step
-    /// ([`crate::scenario::task_reward`]), which the high level is trained on; empty falls
-    /// back to the team reward.
+    /// ([`crate::scenario::task_reward`]), which the high level is trained on. A learner
+    /// paid the task reward refuses a chunk with decisions and none of these.
     #[serde(default)]
     pub rewards: Vec<f32>,
 }
