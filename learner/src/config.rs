@@ -268,8 +268,8 @@ impl TrainConfig {
             // two seeds; at 0.01 it delivers 0.47 / 0.00 / 0.22 / 0.02 / 0.20 (seeds 1-5) in
             // 3 M steps, and 0.32 / 0.42 / 0.30 / 0.29 / 0.28 in 6 M.
             c.ent_coef = 0.01;
-            // The budgets docs/results.md reports them at, about 1.5 and 2.5 minutes of the
-            // cluster. pair-large mappo at 3 M steps gave 0.94-0.98 on cluster seeds 1-6 and
+            // The budgets docs/results.md reports them at: pair-large about 1.5 minutes of
+            // the cluster, transport about 2.5. pair-large mappo at 3 M steps gave 0.94-0.98 on cluster seeds 1-6 and
             // 0.94-0.96 inline (seeds 1-3); at 5 M, 0.96-1.00 and 0.97-1.00 ("No regression").
             c.total_timesteps = if scenario == "transport" {
                 6_000_000

@@ -25,6 +25,7 @@ use crate::error::{LearnerError, Result};
 use crate::loss::{clip_grad_norm, clipped_surrogate, explained_variance, value_loss};
 use crate::model::{Actor, Arch, Model, NetSpec, restore, snapshot};
 use crate::optim::{Adam, AdamConfig};
+use boxpush_policy::hierarchy::{HierarchyKind, HighReward};
 use boxpush_policy::model::{OBS_NORM_INV_STD, OBS_NORM_MEAN};
 use boxpush_policy::obs_norm::{Moments, NormLayout, ObsStats};
 
@@ -1123,7 +1124,6 @@ fn check_shape(s: &NetSpec, cfg: &TrainConfig, t: &Trajectory) -> std::result::R
             t.group_size, cfg.group_size
         ));
     }
-    use boxpush_policy::hierarchy::{HierarchyKind, HighReward};
     if cfg.hierarchy.kind == HierarchyKind::Learned
         && cfg.hierarchy.high_reward == HighReward::Task
         && !t.high.rows.is_empty()
