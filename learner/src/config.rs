@@ -348,8 +348,10 @@ impl TrainConfig {
         // The CLI flags pin the scenario and algorithm names chosen above.
         tree["scenario"] = Value::String(scenario);
         tree["algo"] = Value::String(algo.name().into());
-        let cfg: Self = serde_json::from_value(tree)
+        let mut cfg: Self = serde_json::from_value(tree)
             .map_err(|e| LearnerError::config(format!("config: {e}")))?;
+        // The run's config.json records the period it used, whatever later defaults become.
+        cfg.hierarchy.decide_every = Some(cfg.hierarchy.decide_every());
         cfg.validate()?;
         Ok(cfg)
     }
@@ -400,6 +402,9 @@ impl TrainConfig {
         }
         if !(0.0..=1.0).contains(&self.gamma) || !(0.0..=1.0).contains(&self.gae_lambda) {
             return bad("gamma and gae_lambda must be in [0, 1]".into());
+        }
+        if self.hierarchy.decide_every() == 0 {
+            return bad("hierarchy.decide_every must be at least 1".into());
         }
         if self.hierarchy.kind == boxpush_policy::hierarchy::HierarchyKind::Learned
             && self.algo.parts().grouped
@@ -609,8 +614,10 @@ impl TrainConfig {
             }
             tree = probe;
         }
-        let cfg: Self = serde_json::from_value(tree)
+        let mut cfg: Self = serde_json::from_value(tree)
             .map_err(|e| LearnerError::config(format!("config: {e}")))?;
+        // The run's config.json records the period it used, whatever later defaults become.
+        cfg.hierarchy.decide_every = Some(cfg.hierarchy.decide_every());
         cfg.validate()?;
         Ok(cfg)
     }

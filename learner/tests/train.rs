@@ -632,6 +632,24 @@ fn warehouse_defaults_are_the_documented_ones() {
     );
     assert_eq!(c.env.reward.credit, boxpush_sim::config::Credit::Target);
     assert!(c.anneal_lr, "the warehouse anneals its learning rate");
+    // Each kind of high level re-decides at its own period unless told otherwise, and the
+    // resolved config records the number (docs/results.md, "decision period").
+    assert_eq!(c.hierarchy.decide_every, Some(25));
+    let l = cfg("warehouse", "ippo", &["hierarchy.kind=learned"]);
+    assert_eq!(l.hierarchy.decide_every, Some(100));
+    let k = cfg(
+        "warehouse",
+        "ippo",
+        &["hierarchy.kind=learned", "hierarchy.decide_every=25"],
+    );
+    assert_eq!(k.hierarchy.decide_every, Some(25));
+    let zero = TrainConfig::resolve(
+        Some("warehouse"),
+        Some("ippo"),
+        None,
+        &["hierarchy.decide_every=0".into()],
+    );
+    assert!(zero.unwrap_err().to_string().contains("decide_every"));
     assert!(
         c.max_wall_secs > 0.0 && c.max_wall_secs <= 900.0,
         "the README run fits 15 minutes"

@@ -92,7 +92,10 @@ pub struct HierarchyConfig {
     /// Which layer.
     pub kind: HierarchyKind,
     /// Re-decide at least every this many steps (deliveries and lost boxes also trigger).
-    pub decide_every: u32,
+    /// Unset: the kind's own period ([`HierarchyConfig::decide_every`]); a resolved training
+    /// config always records the number it used.
+    #[serde(default)]
+    pub decide_every: Option<u32>,
     /// Scripted: metres of cost saved by keeping a robot on its current box (hysteresis).
     pub keep_bonus: f32,
     /// Scripted: weight of a box's distance to its goal in the cost of working on it, so that
@@ -135,11 +138,29 @@ fn yes() -> bool {
     true
 }
 
+/// The scripted layer's re-decision period: its keep bonus already holds a robot on its box,
+/// so frequent re-decisions cost it little.
+pub const SCRIPTED_DECIDE_EVERY: u32 = 25;
+/// The learned layer's: it has no hysteresis, and with a decision every 25 steps each robot
+/// re-drew its box 16 times an episode, breaking up the pairs a large box needs
+/// (docs/results.md, "The learned high level's decision period").
+pub const LEARNED_DECIDE_EVERY: u32 = 100;
+
+impl HierarchyConfig {
+    /// Steps between periodic decisions: `decide_every` where set, else the kind's period.
+    pub fn decide_every(&self) -> u32 {
+        self.decide_every.unwrap_or(match self.kind {
+            HierarchyKind::Learned => LEARNED_DECIDE_EVERY,
+            _ => SCRIPTED_DECIDE_EVERY,
+        })
+    }
+}
+
 impl Default for HierarchyConfig {
     fn default() -> Self {
         Self {
             kind: HierarchyKind::None,
-            decide_every: 25,
+            decide_every: None,
             keep_bonus: 0.5,
             goal_weight: 0.5,
             blocked_penalty: 2.0,
@@ -243,7 +264,7 @@ impl Hierarchy {
         if cfg.kind == HierarchyKind::None {
             return Ok(None);
         }
-        if cfg.decide_every == 0 {
+        if cfg.decide_every() == 0 {
             return Err(PolicyError::config(
                 "hierarchy.decide_every must be at least 1",
             ));
@@ -407,7 +428,7 @@ impl Hierarchy {
         plan.assignment.len() != self.agents
             || view.episode_start
             || view.delivered != plan.delivered
-            || plan.age >= self.cfg.decide_every
+            || plan.age >= self.cfg.decide_every()
             || plan
                 .targets()
                 .iter()
