@@ -269,8 +269,9 @@ impl TrainConfig {
             // 3 M steps, and 0.32 / 0.42 / 0.30 / 0.29 / 0.28 in 6 M.
             c.ent_coef = 0.01;
             // The budgets docs/results.md reports them at: pair-large about 1.5 minutes of
-            // the cluster, transport about 2.5. pair-large mappo at 3 M steps gave 0.94-0.98 on cluster seeds 1-6 and
-            // 0.94-0.96 inline (seeds 1-3); at 5 M, 0.96-1.00 and 0.97-1.00 ("No regression").
+            // the cluster, transport about 2.5. pair-large mappo at 3 M steps gave 0.93-1.00
+            // on cluster seeds 1-6, two of them below 0.95; at 5 M, 0.96-1.00, and 0.97-1.00
+            // inline on seeds 1-3 ("No regression").
             c.total_timesteps = if scenario == "transport" {
                 6_000_000
             } else {
