@@ -349,6 +349,11 @@ impl TrainConfig {
         // The CLI flags pin the scenario and algorithm names chosen above.
         tree["scenario"] = Value::String(scenario);
         tree["algo"] = Value::String(algo.name().into());
+        Self::from_tree(tree)
+    }
+
+    /// The config a merged key tree describes, with its defaults made explicit, validated.
+    fn from_tree(tree: Value) -> Result<Self> {
         let mut cfg: Self = serde_json::from_value(tree)
             .map_err(|e| LearnerError::config(format!("config: {e}")))?;
         // The run's config.json records the period it used, whatever later defaults become.
@@ -615,12 +620,7 @@ impl TrainConfig {
             }
             tree = probe;
         }
-        let mut cfg: Self = serde_json::from_value(tree)
-            .map_err(|e| LearnerError::config(format!("config: {e}")))?;
-        // The run's config.json records the period it used, whatever later defaults become.
-        cfg.hierarchy.decide_every = Some(cfg.hierarchy.decide_every());
-        cfg.validate()?;
-        Ok(cfg)
+        Self::from_tree(tree)
     }
 }
 
