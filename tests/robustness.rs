@@ -126,6 +126,7 @@ async fn a_thousand_hostile_chunks_cannot_stop_or_corrupt_training() {
                     last_obs: vec![0.0],
                     forced: vec![],
                     rewards: vec![],
+                    teacher: vec![],
                 })
             }
             _ => c.last_obs[0] = 999.0,

@@ -412,6 +412,23 @@ impl TrainConfig {
         if self.hierarchy.decide_every() == 0 {
             return bad("hierarchy.decide_every must be at least 1".into());
         }
+        let h = &self.hierarchy;
+        let teacher_ok = h.teacher_coef.is_finite()
+            && h.teacher_coef >= 0.0
+            && h.teacher_frac.is_finite()
+            && h.teacher_frac > 0.0;
+        if !teacher_ok {
+            return bad(format!(
+                "hierarchy.teacher_coef must be a number ≥ 0 and hierarchy.teacher_frac a number > 0, got {} and {}",
+                h.teacher_coef, h.teacher_frac
+            ));
+        }
+        if h.teacher_coef > 0.0 && h.kind != boxpush_policy::hierarchy::HierarchyKind::Learned {
+            return bad(format!(
+                "hierarchy.teacher_coef trains a learned high level toward the scripted one; this run's hierarchy is {}",
+                h.kind
+            ));
+        }
         if self.hierarchy.kind == boxpush_policy::hierarchy::HierarchyKind::Learned
             && self.algo.parts().grouped
         {

@@ -58,6 +58,13 @@ pub struct HighStats {
     pub none_frac: f32,
     /// Fraction of choices overridden to complete a pair (`hierarchy.pair_large`).
     pub forced_frac: f32,
+    /// The imitation weight this update used (`hierarchy.teacher_coef`, decayed).
+    pub teacher_coef: f32,
+    /// Mean cross-entropy of the policy to the scripted assigner's choices (0 without a
+    /// teacher).
+    pub teacher_ce: f32,
+    /// Fraction of the sampled (not forced) choices that matched the scripted assigner's.
+    pub teacher_agree: f32,
 }
 
 /// The high level's networks, optimiser and statistics.
@@ -127,6 +134,7 @@ impl HighLearner {
         batch: &[Trajectory],
         cfg: &TrainConfig,
         seed: u64,
+        teacher_coef: f32,
     ) -> Result<HighStats> {
         let n = self.spec.agents;
         let hd = self.spec.obs_dim;
@@ -139,6 +147,9 @@ impl HighLearner {
         let mut ret_all = Vec::new();
         // 1 where the robot's own draw took effect, 0 where it was forced (no policy gradient).
         let mut free_all = Vec::new();
+        // The scripted assigner's choices, where the chunks carry them (all or none do when a
+        // teacher is on: `check_shape`).
+        let mut teacher_all = Vec::new();
         let mut option_steps = 0usize;
         for t in batch {
             let h = &t.high;
@@ -210,6 +221,7 @@ impl HighLearner {
             } else {
                 free_all.extend(h.forced.iter().map(|&f| if f { 0f32 } else { 1.0 }));
             }
+            teacher_all.extend_from_slice(&h.teacher);
             adv_all.extend(adv);
             ret_all.extend(ret);
         }
@@ -226,6 +238,21 @@ impl HighLearner {
             / act_all.len() as f32;
         stats.forced_frac =
             free_all.iter().filter(|f| **f == 0.0).count() as f32 / free_all.len() as f32;
+        let teacher = if teacher_coef > 0.0 && teacher_all.len() == act_all.len() {
+            let (agree, free) = act_all
+                .iter()
+                .zip(&teacher_all)
+                .zip(&free_all)
+                .filter(|(_, f)| **f > 0.0)
+                .fold((0usize, 0usize), |(a, n), ((x, t), _)| {
+                    (a + usize::from(x == t), n + 1)
+                });
+            stats.teacher_agree = agree as f32 / free.max(1) as f32;
+            stats.teacher_coef = teacher_coef;
+            Some(Tensor::from_vec(teacher_all, (rows, n), &dev)?)
+        } else {
+            None
+        };
         if ret_all.iter().chain(&adv_all).any(|x| !x.is_finite()) {
             tracing::warn!("high-level advantages are not finite; update skipped");
             return Ok(stats);
@@ -290,10 +317,20 @@ impl HighLearner {
                     None,
                     None,
                 )?;
-                let loss = ((&sur.loss - (&entropy * f64::from(cfg.hierarchy_ent_coef))?)?
+                let mut loss = ((&sur.loss - (&entropy * f64::from(cfg.hierarchy_ent_coef))?)?
                     + (&vl * f64::from(cfg.vf_coef))?)?;
+                // Kickstarting: the cross-entropy to the scripted choice, every robot's.
+                let ce = match &teacher {
+                    Some(t) => {
+                        let t = t.index_select(&ix, 0)?.reshape((m * n, 1))?;
+                        let ce = dist.log_prob(&t)?.mean_all()?.neg()?;
+                        loss = (loss + (&ce * f64::from(teacher_coef))?)?;
+                        ce
+                    }
+                    None => Tensor::zeros((), DType::F32, &dev)?,
+                };
                 let scalars =
-                    Tensor::stack(&[&loss, &sur.loss, &vl, &entropy], 0)?.to_vec1::<f32>()?;
+                    Tensor::stack(&[&loss, &sur.loss, &vl, &entropy, &ce], 0)?.to_vec1::<f32>()?;
                 if scalars.iter().any(|x| !x.is_finite()) {
                     crate::model::restore(&self.vars, &weights_before)?;
                     self.opt
@@ -317,6 +354,7 @@ impl HighLearner {
                 stats.policy_loss += scalars[1];
                 stats.value_loss += scalars[2];
                 stats.entropy += scalars[3];
+                stats.teacher_ce += scalars[4];
                 stats.approx_kl += sur.approx_kl;
                 stats.clipfrac += sur.clipfrac;
                 count += 1.0;
@@ -326,6 +364,7 @@ impl HighLearner {
             &mut stats.policy_loss,
             &mut stats.value_loss,
             &mut stats.entropy,
+            &mut stats.teacher_ce,
             &mut stats.approx_kl,
             &mut stats.clipfrac,
         ] {

@@ -278,7 +278,11 @@ impl Learner {
                 self.merge_obs_stats(&data.moments)?;
                 if let Some(h) = self.high.as_mut() {
                     let seed = crate::nets::derive_seed(self.cfg.seed ^ 0x4819, self.updates);
-                    s.high = Some(h.update(batch, &self.cfg, seed)?);
+                    let teacher = self
+                        .cfg
+                        .hierarchy
+                        .teacher_coef_at(self.env_steps, self.cfg.total_timesteps);
+                    s.high = Some(h.update(batch, &self.cfg, seed, teacher)?);
                 }
                 if self.reference.is_some()
                     && self
@@ -1136,6 +1140,14 @@ fn check_shape(s: &NetSpec, cfg: &TrainConfig, t: &Trajectory) -> std::result::R
                 .into(),
         );
     }
+    if cfg.hierarchy.teacher_coef > 0.0 && !t.high.rows.is_empty() && t.high.teacher.is_empty() {
+        return Err(
+            "high.teacher is empty: this run trains its high level toward the scripted one \
+             (hierarchy.teacher_coef > 0), which every chunk with high-level decisions must \
+             carry"
+                .into(),
+        );
+    }
     Ok(())
 }
 
@@ -1209,13 +1221,27 @@ pub fn check_chunk_bounded(
     over("high.last_obs", &h.last_obs, b.max_abs_obs)?;
     over("high.rewards", &h.rewards, b.max_abs_reward)?;
     let choices = (cfg.env.small_boxes + cfg.env.large_boxes + 1) as f32;
-    if let Some(i) = boxpush_sim::trajectory::first_where(&h.actions, |x| {
-        x < 0.0 || x >= choices || x.fract() != 0.0
-    }) {
-        return Err(format!(
-            "high.actions[{i}] = {} is not one of the {choices} choices (a box index, or the number of boxes for none)",
-            h.actions[i]
-        ));
+    let boxes = cfg.env.small_boxes + cfg.env.large_boxes;
+    let own = h
+        .dim
+        .saturating_sub(boxes * boxpush_policy::hierarchy::HL_PER_BOX);
+    for (name, v) in [("high.actions", &h.actions), ("high.teacher", &h.teacher)] {
+        for (i, &x) in v.iter().enumerate() {
+            if x < 0.0 || x >= choices || x.fract() != 0.0 {
+                return Err(format!(
+                    "{name}[{i}] = {x} is not one of the {choices} choices (a box index, or the number of boxes for none)",
+                ));
+            }
+            // A box must be choosable (its flag in the decision's observation): the policy
+            // masks the others out, and their log-probability is not a number to train on.
+            let b = x as usize;
+            let flag = own + b * boxpush_policy::hierarchy::HL_PER_BOX;
+            if b < boxes && h.obs.get(i * h.dim + flag).is_some_and(|&f| f < 0.5) {
+                return Err(format!(
+                    "{name}[{i}] = {x} picks a box its decision's observation marks as not choosable"
+                ));
+            }
+        }
     }
     if let Some(i) = boxpush_sim::trajectory::first_where(&h.logp, |x| x > 1e-4 || x < b.min_logp) {
         return Err(format!(

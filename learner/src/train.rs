@@ -167,6 +167,9 @@ pub fn metrics_row(
     });
     // Beside the rest: one more key in the macro above passes serde_json's recursion limit.
     row["high/forced_frac"] = json!(high.forced_frac);
+    row["high/teacher_coef"] = json!(high.teacher_coef);
+    row["high/teacher_ce"] = json!(high.teacher_ce);
+    row["high/teacher_agree"] = json!(high.teacher_agree);
     row
 }
 

@@ -266,6 +266,98 @@ fn a_learned_high_levels_chunk_must_carry_the_reward_it_trains_on() {
     team_learner.update(&[none]).unwrap();
 }
 
+/// With a teacher (`hierarchy.teacher_coef`), every decision carries the scripted assigner's
+/// choices; a chunk without them, or with a teacher choice that is no choice or a box the
+/// decision could not pick, is refused; and the imitation term pulls the high level toward the
+/// teacher: on a batch whose task reward is 0 everywhere, updates raise the policy's
+/// probability of the teacher's choices and lower the cross-entropy the stats report.
+#[test]
+fn a_teacher_is_carried_checked_and_imitated() {
+    use boxpush_learner::ppo::{ChunkBounds, check_chunk_bounded};
+    let set = [
+        "num_envs=2",
+        "num_steps=64",
+        "hierarchy.kind=learned",
+        "hierarchy.decide_every=4",
+        "hierarchy.teacher_coef=1",
+        "update_epochs=4",
+    ];
+    let c = cfg("warehouse", "ippo", &set);
+    let (scenario, spec) = scenario_for(&c).unwrap();
+    let mut learner = Learner::new(c.clone(), spec.clone()).unwrap();
+    let mut worker = Worker::new(&c.rollout(), scenario, 0, "t").unwrap();
+    let mut link = LocalLink::default();
+    let good = collect(&c, &learner, &mut worker, &mut link).remove(0);
+    let h = &good.high;
+    assert!(!h.rows.is_empty(), "the chunk holds decisions");
+    assert_eq!(h.teacher.len(), h.actions.len());
+    assert!(learner.check(&good).is_ok());
+    let b = ChunkBounds::default();
+    assert!(check_chunk_bounded(&spec, &c, &b, None, &good).is_ok());
+    let mut none = good.clone();
+    none.high.teacher.clear();
+    let e = learner.check(&none).unwrap_err();
+    assert!(
+        e.contains("high.teacher") && e.contains("teacher_coef"),
+        "{e}"
+    );
+    let mut far = good.clone();
+    far.high.teacher[0] = 99.0;
+    let e = check_chunk_bounded(&spec, &c, &b, None, &far).unwrap_err();
+    assert!(e.contains("high.teacher[0]"), "{e}");
+    // A box the first decision's observation marks as not choosable.
+    let boxes = c.env.small_boxes + c.env.large_boxes;
+    let own = h.dim - boxes * boxpush_policy::hierarchy::HL_PER_BOX;
+    let mut hidden = good.clone();
+    hidden.high.obs[own] = 0.0;
+    hidden.high.teacher[0] = 0.0;
+    let e = check_chunk_bounded(&spec, &c, &b, None, &hidden).unwrap_err();
+    assert!(e.contains("not choosable"), "{e}");
+    // Imitation alone: no task reward, so the surrogate has nothing to say.
+    let mut quiet = good.clone();
+    quiet.high.rewards.iter_mut().for_each(|r| *r = 0.0);
+    let prob = |l: &Learner| {
+        let high = l.high.as_ref().unwrap();
+        let q = &quiet.high;
+        let d = high
+            .actor
+            .dist(&candle_core::Tensor::new(q.obs.as_slice(), &candle_core::Device::Cpu).unwrap())
+            .unwrap();
+        let t = candle_core::Tensor::new(q.teacher.as_slice(), &candle_core::Device::Cpu)
+            .unwrap()
+            .reshape((q.teacher.len(), 1))
+            .unwrap();
+        d.log_prob(&t)
+            .unwrap()
+            .exp()
+            .unwrap()
+            .mean_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    };
+    let before = prob(&learner);
+    let mut ce = Vec::new();
+    for _ in 0..5 {
+        let (s, _) = learner.update(std::slice::from_ref(&quiet)).unwrap();
+        let hs = s.high.unwrap();
+        assert!(hs.teacher_coef > 0.0 && hs.teacher_coef <= 1.0, "{hs:?}");
+        assert!((0.0..=1.0).contains(&hs.teacher_agree), "{hs:?}");
+        ce.push(hs.teacher_ce);
+    }
+    let after = prob(&learner);
+    assert!(after > before + 0.05, "P(teacher) {before} → {after}");
+    assert!(ce[4] < ce[0], "cross-entropy did not fall: {ce:?}");
+    // Off (the default), actors send no teacher and the learner asks for none.
+    let off = cfg("warehouse", "ippo", &set[..4]);
+    assert_eq!(off.hierarchy.teacher_coef, 0.0);
+    let off_learner = Learner::new(off.clone(), spec).unwrap();
+    assert!(off_learner.check(&none).is_ok());
+    let mut w = Worker::new(&off.rollout(), scenario_for(&off).unwrap().0, 0, "t").unwrap();
+    let plain = collect(&off, &off_learner, &mut w, &mut link).remove(0);
+    assert!(plain.high.teacher.is_empty());
+}
+
 /// A wide honest Normal policy's actions pass ingest's bounds (they scale with the std of
 /// the version that sampled them); the same action under a narrow policy, or one far past
 /// any std, is refused; a Beta policy's actions must stay in the box.
@@ -650,6 +742,22 @@ fn warehouse_defaults_are_the_documented_ones() {
         &["hierarchy.decide_every=0".into()],
     );
     assert!(zero.unwrap_err().to_string().contains("decide_every"));
+    // No teacher by default; one only for a learned level, with a weight ≥ 0 and a fraction
+    // of the run above 0.
+    assert_eq!(l.hierarchy.teacher_coef, 0.0);
+    for bad in [
+        vec!["hierarchy.teacher_coef=1"],
+        vec!["hierarchy.kind=learned", "hierarchy.teacher_coef=-1"],
+        vec![
+            "hierarchy.kind=learned",
+            "hierarchy.teacher_coef=1",
+            "hierarchy.teacher_frac=0",
+        ],
+    ] {
+        let set: Vec<String> = bad.iter().map(|s| s.to_string()).collect();
+        let e = TrainConfig::resolve(Some("warehouse"), Some("ippo"), None, &set);
+        assert!(e.unwrap_err().to_string().contains("teacher"), "{bad:?}");
+    }
     assert!(
         c.max_wall_secs > 0.0 && c.max_wall_secs <= 900.0,
         "the README run fits 15 minutes"

@@ -70,6 +70,9 @@ pub struct Decision {
     /// `[N]`: choices overridden to complete a pair on a large box
     /// ([`Hierarchy::pair_up`]); they carry no policy gradient.
     pub forced: Vec<bool>,
+    /// `[N]`, or empty without a teacher (`hierarchy.teacher_coef` = 0): the scripted
+    /// assigner's choice for each robot in the same state (as `actions`).
+    pub teacher: Vec<f32>,
 }
 
 /// Everything one step of acting produced.
@@ -229,8 +232,18 @@ impl Agent {
                     }
                     let (choices, logp) = high.act(&obs, rng, deterministic)?;
                     let n = self.agents;
+                    let with_teacher = h.config().teacher_coef > 0.0;
                     for (k, &e) in due.iter().enumerate() {
                         let (a, forced) = resolve(h, &views[e], &choices[k * n..(k + 1) * n]);
+                        // What the scripted level would decide here, from the same plan.
+                        let teacher = if with_teacher {
+                            h.scripted_assign(&views[e], &plans[e].assignment)
+                                .iter()
+                                .map(|&b| if b < 0 { h.boxes() as f32 } else { b as f32 })
+                                .collect()
+                        } else {
+                            Vec::new()
+                        };
                         h.commit(&views[e], &mut plans[e], a);
                         decisions.push(Decision {
                             env: e,
@@ -238,6 +251,7 @@ impl Agent {
                             actions: choices[k * n..(k + 1) * n].to_vec(),
                             logp: logp[k * n..(k + 1) * n].to_vec(),
                             forced,
+                            teacher,
                         });
                     }
                 }

@@ -118,6 +118,17 @@ pub struct HierarchyConfig {
     /// Learned: the reward of the high level's options.
     #[serde(default)]
     pub high_reward: HighReward,
+    /// Learned: weight of the imitation term that pulls the high level's choices toward the
+    /// scripted assigner's (the cross-entropy to its choice at every decision, added to the
+    /// PPO loss; "kickstarting" with the scripted level as teacher). 0 (the default): no
+    /// teacher, and actors send no teacher choices.
+    #[serde(default)]
+    pub teacher_coef: f32,
+    /// Learned: the fraction of the run's step budget over which `teacher_coef` falls
+    /// linearly to 0 (1: over the whole run; above 1, part of the weight is left at the end,
+    /// half of it at 2).
+    #[serde(default = "one")]
+    pub teacher_frac: f32,
 }
 
 /// What the learned high level's options are rewarded with.
@@ -138,6 +149,10 @@ fn yes() -> bool {
     true
 }
 
+fn one() -> f32 {
+    1.0
+}
+
 /// The scripted layer's re-decision period: its keep bonus already holds a robot on its box,
 /// so frequent re-decisions cost it little.
 pub const SCRIPTED_DECIDE_EVERY: u32 = 25;
@@ -147,6 +162,16 @@ pub const SCRIPTED_DECIDE_EVERY: u32 = 25;
 pub const LEARNED_DECIDE_EVERY: u32 = 100;
 
 impl HierarchyConfig {
+    /// The imitation weight after `step` of a run's `total` env steps: `teacher_coef`,
+    /// falling linearly to 0 at `teacher_frac · total`.
+    pub fn teacher_coef_at(&self, step: u64, total: u64) -> f32 {
+        let end = f64::from(self.teacher_frac) * total as f64;
+        if self.teacher_coef <= 0.0 || end <= 0.0 {
+            return 0.0;
+        }
+        (f64::from(self.teacher_coef) * (1.0 - step as f64 / end).max(0.0)) as f32
+    }
+
     /// Steps between periodic decisions: `decide_every` where set, else the kind's period.
     pub fn decide_every(&self) -> u32 {
         self.decide_every.unwrap_or(match self.kind {
@@ -167,6 +192,8 @@ impl Default for HierarchyConfig {
             large_penalty: 0.0,
             pair_large: true,
             high_reward: HighReward::Task,
+            teacher_coef: 0.0,
+            teacher_frac: 1.0,
         }
     }
 }
@@ -869,6 +896,24 @@ mod tests {
             ..h
         };
         assert_eq!(h3.scripted_assign(&view, &[]), vec![0, 1, 1]);
+    }
+
+    #[test]
+    fn the_teacher_weight_falls_linearly_to_zero() {
+        let mut c = HierarchyConfig {
+            kind: HierarchyKind::Learned,
+            teacher_coef: 2.0,
+            teacher_frac: 0.5,
+            ..HierarchyConfig::default()
+        };
+        // Zero at half of 1000 steps; by hand: 2 · (1 − 100/500) = 1.6.
+        assert_eq!(c.teacher_coef_at(0, 1000), 2.0);
+        assert!((c.teacher_coef_at(100, 1000) - 1.6).abs() < 1e-6);
+        assert_eq!(c.teacher_coef_at(500, 1000), 0.0);
+        assert_eq!(c.teacher_coef_at(900, 1000), 0.0);
+        c.teacher_coef = 0.0;
+        assert_eq!(c.teacher_coef_at(0, 1000), 0.0);
+        assert_eq!(HierarchyConfig::default().teacher_coef_at(0, 1000), 0.0);
     }
 
     #[test]

@@ -140,6 +140,7 @@ impl Collector {
                 t.high.actions.extend_from_slice(&d.actions);
                 t.high.logp.extend_from_slice(&d.logp);
                 t.high.forced.extend_from_slice(&d.forced);
+                t.high.teacher.extend_from_slice(&d.teacher);
             }
             let (obs, actions, logp) = (st.obs, st.actions, st.logp);
             t.obs.extend_from_slice(&obs);

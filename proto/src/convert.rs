@@ -56,6 +56,7 @@ pub fn chunk_from_owned(t: Trajectory, session: &str, chunk_id: u64) -> pb::Traj
             last_obs: t.high.last_obs,
             forced: t.high.forced,
             rewards: t.high.rewards,
+            teacher: t.high.teacher,
         }),
         episodes: t
             .episodes
@@ -119,6 +120,7 @@ impl TryFrom<pb::TrajectoryChunk> for Trajectory {
                     last_obs: h.last_obs,
                     forced: h.forced,
                     rewards: h.rewards,
+                    teacher: h.teacher,
                 })
                 .unwrap_or_default(),
             group_size: c.group_size as usize,
@@ -202,6 +204,7 @@ mod tests {
                 last_obs: vec![0.25],
                 forced: vec![true],
                 rewards: Vec::new(),
+                teacher: vec![0.0],
             },
         };
         let c = chunk_from_trajectory(&t, "s", 9);

@@ -117,6 +117,12 @@ pub struct HighLevelSteps {
     /// paid the task reward refuses a chunk with decisions and none of these.
     #[serde(default)]
     pub rewards: Vec<f32>,
+    /// `[D, N]`, or empty: the scripted assigner's choice for each robot at each decision (a
+    /// box index, or the number of boxes for none), the imitation target of
+    /// `hierarchy.teacher_coef`. A learner with a teacher refuses a chunk with decisions and
+    /// none of these.
+    #[serde(default)]
+    pub teacher: Vec<f32>,
 }
 
 impl Trajectory {
@@ -190,6 +196,7 @@ impl Trajectory {
             for (name, got, want) in [
                 ("high.rewards", h.rewards.len(), t * e),
                 ("high.forced", h.forced.len(), d * n),
+                ("high.teacher", h.teacher.len(), d * n),
             ] {
                 if got != 0 && got != want {
                     return Err(format!("{name} has {got} values, expected 0 or {want}"));
@@ -206,6 +213,7 @@ impl Trajectory {
                 ("high.logp", &h.logp),
                 ("high.last_obs", &h.last_obs),
                 ("high.rewards", &h.rewards),
+                ("high.teacher", &h.teacher),
             ] {
                 if let Some(i) = first_where(v, |x| !x.is_finite()) {
                     return Err(format!("{name}[{i}] is not finite"));
