@@ -70,8 +70,9 @@ pub struct Decision {
     /// `[N]`: choices overridden to complete a pair on a large box
     /// ([`Hierarchy::pair_up`]); they carry no policy gradient.
     pub forced: Vec<bool>,
-    /// `[N]`, or empty without a teacher (`hierarchy.teacher_coef` = 0): the scripted
-    /// assigner's choice for each robot in the same state (as `actions`).
+    /// `[N]`, or empty without a teacher (`hierarchy.teacher_coef` = 0) or when acting
+    /// deterministically: the scripted assigner's choice for each robot in the same state (as
+    /// `actions`).
     pub teacher: Vec<f32>,
 }
 
@@ -232,7 +233,8 @@ impl Agent {
                     }
                     let (choices, logp) = high.act(&obs, rng, deterministic)?;
                     let n = self.agents;
-                    let with_teacher = h.config().teacher_coef > 0.0;
+                    // Only sampled acting feeds training: eval and the mode skip the teacher.
+                    let with_teacher = h.config().teacher_coef > 0.0 && !deterministic;
                     for (k, &e) in due.iter().enumerate() {
                         let (a, forced) = resolve(h, &views[e], &choices[k * n..(k + 1) * n]);
                         // What the scripted level would decide here, from the same plan.
