@@ -358,6 +358,12 @@ impl TrainConfig {
             .map_err(|e| LearnerError::config(format!("config: {e}")))?;
         // The run's config.json records the period it used, whatever later defaults become.
         cfg.hierarchy.decide_every = Some(cfg.hierarchy.decide_every());
+        // A learned level decides for the team at once unless told otherwise (docs/results.md,
+        // "joint decision"); recorded, so that an older checkpoint, which lacks the key, keeps
+        // its per-robot draws.
+        if cfg.hierarchy.kind == boxpush_policy::hierarchy::HierarchyKind::Learned {
+            cfg.hierarchy.joint.get_or_insert(true);
+        }
         cfg.validate()?;
         Ok(cfg)
     }
@@ -426,6 +432,12 @@ impl TrainConfig {
         if h.teacher_coef > 0.0 && h.kind != boxpush_policy::hierarchy::HierarchyKind::Learned {
             return bad(format!(
                 "hierarchy.teacher_coef trains a learned high level toward the scripted one; this run's hierarchy is {}",
+                h.kind
+            ));
+        }
+        if h.joint == Some(true) && h.kind != boxpush_policy::hierarchy::HierarchyKind::Learned {
+            return bad(format!(
+                "hierarchy.joint makes a learned high level decide for the team at once; this run's hierarchy is {}",
                 h.kind
             ));
         }

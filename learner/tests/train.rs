@@ -678,23 +678,48 @@ advance_at = 1.0
 
 #[test]
 fn the_learned_hierarchy_trains_its_high_level_and_evaluates_as_one_policy() {
-    let dir = tmp("learned-hl");
-    let mut set = SMALL.to_vec();
-    set.push("total_timesteps=512");
-    set.push("hierarchy.kind=learned");
-    let c = cfg("warehouse", "ippo", &set);
-    train_small(&dir, c);
-    let rows = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
-    let last: serde_json::Value = serde_json::from_str(rows.lines().last().unwrap()).unwrap();
-    assert!(last["high/decisions"].as_f64().unwrap() > 0.0, "{last}");
-    for k in ["high/entropy", "high/policy_loss", "high/value_loss"] {
-        assert!(last[k].as_f64().unwrap().is_finite(), "{k}: {last}");
+    // Each robot's own draw, and the joint decision.
+    for joint in [false, true] {
+        let dir = tmp(&format!("learned-hl-{joint}"));
+        let mut set = SMALL.to_vec();
+        set.push("total_timesteps=512");
+        set.push("hierarchy.kind=learned");
+        let j = format!("hierarchy.joint={joint}");
+        set.push(&j);
+        let c = cfg("warehouse", "ippo", &set);
+        assert_eq!(c.hierarchy.joint, Some(joint));
+        train_small(&dir, c);
+        let rows = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
+        let last: serde_json::Value = serde_json::from_str(rows.lines().last().unwrap()).unwrap();
+        assert!(last["high/decisions"].as_f64().unwrap() > 0.0, "{last}");
+        for k in ["high/entropy", "high/policy_loss", "high/value_loss"] {
+            assert!(last[k].as_f64().unwrap().is_finite(), "{k}: {last}");
+        }
+        let forced = last["high/forced_frac"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&forced), "{last}");
+        if joint {
+            assert_eq!(forced, 0.0, "the solver pairs robots; nothing is forced");
+        }
+        let r = evaluate(&dir, 2, true, 0, 2, &[]).unwrap();
+        assert_eq!(r.episodes, 2);
+        assert!(r.boxes_delivered_frac.is_finite());
+        if joint {
+            // A checkpoint from before the key (here: the key removed) was trained with
+            // per-robot draws, and loads as such.
+            let ck = checkpoint::resolve(&dir).unwrap();
+            let js = ck.with_extension("json");
+            let mut v: serde_json::Value =
+                serde_json::from_slice(&std::fs::read(&js).unwrap()).unwrap();
+            assert_eq!(v["config"]["hierarchy"]["joint"], true);
+            v["config"]["hierarchy"]
+                .as_object_mut()
+                .unwrap()
+                .remove("joint");
+            std::fs::write(&js, serde_json::to_vec(&v).unwrap()).unwrap();
+            let (meta, _) = checkpoint::load(&ck).unwrap();
+            assert_eq!(meta.config.hierarchy.joint, Some(false));
+        }
     }
-    let forced = last["high/forced_frac"].as_f64().unwrap();
-    assert!((0.0..=1.0).contains(&forced), "{last}");
-    let r = evaluate(&dir, 2, true, 0, 2, &[]).unwrap();
-    assert_eq!(r.episodes, 2);
-    assert!(r.boxes_delivered_frac.is_finite());
 }
 
 #[test]
@@ -758,6 +783,17 @@ fn warehouse_defaults_are_the_documented_ones() {
         let e = TrainConfig::resolve(Some("warehouse"), Some("ippo"), None, &set);
         assert!(e.unwrap_err().to_string().contains("teacher"), "{bad:?}");
     }
+    // A learned level decides jointly unless told otherwise, and the config records it; the
+    // joint decision is only for a learned level.
+    assert_eq!(l.hierarchy.joint, Some(true));
+    assert_eq!(c.hierarchy.joint, None);
+    let e = TrainConfig::resolve(
+        Some("warehouse"),
+        Some("ippo"),
+        None,
+        &["hierarchy.joint=true".into()],
+    );
+    assert!(e.unwrap_err().to_string().contains("joint"));
     assert!(
         c.max_wall_secs > 0.0 && c.max_wall_secs <= 900.0,
         "the README run fits 15 minutes"
@@ -859,4 +895,90 @@ fn sharded_minibatches_give_the_single_pass_update() {
         }
         assert_ne!(one, vec![0.0; one.len()]);
     }
+}
+
+/// The joint decision (`hierarchy.joint`), sampled as in training: no small box gets two
+/// robots, a large box none or exactly two, nothing is forced, and each robot's recorded
+/// log-probability is its own categorical's at the choice the solver gave it (what PPO's ratio
+/// is computed from).
+#[test]
+fn a_joint_decision_obeys_the_pairing_rules_and_records_each_robots_own_choice() {
+    use boxpush_policy::agent::build_agent;
+    use boxpush_policy::hierarchy::Plan;
+    use boxpush_policy::model::{HL_ACTOR, HighLevelActor};
+    use rand::SeedableRng;
+    let c = cfg(
+        "warehouse",
+        "ippo",
+        &["hierarchy.kind=learned", "hierarchy.joint=true"],
+    );
+    let (scenario, _) = scenario_for(&c).unwrap();
+    let spec = scenario.spec().clone();
+    let (vm, agent) = build_agent(&c.arch(), &spec, &c.hierarchy).unwrap();
+    let h = agent.hierarchy().unwrap().clone();
+    let vb =
+        candle_nn::VarBuilder::from_varmap(&vm, candle_core::DType::F32, &candle_core::Device::Cpu);
+    let high = HighLevelActor::new(vb.pp(HL_ACTOR), &c.arch(), &h).unwrap();
+    let envs = 8;
+    let mut env = boxpush_sim::VecEnv::new(
+        scenario,
+        boxpush_sim::VecEnvConfig {
+            num_envs: envs,
+            seed: 3,
+            group_size: 1,
+            threads: 1,
+        },
+    )
+    .unwrap();
+    let mut plans = vec![Plan::default(); envs];
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+    let (n, per_env, choices) = (spec.agents, spec.agents * spec.obs_dim, h.hl_choices());
+    let (mut decisions, mut paired, mut none) = (0, 0, 0);
+    for _ in 0..120 {
+        let (step, _) = agent.act(&env.obs, &mut plans, &mut rng, false).unwrap();
+        for d in &step.decisions {
+            decisions += 1;
+            let view = h.view(&env.obs[d.env * per_env..(d.env + 1) * per_env]);
+            assert_eq!(d.forced, vec![false; n]);
+            for b in 0..h.boxes() {
+                let on = d.actions.iter().filter(|&&a| a as usize == b).count();
+                match view.boxes[b] {
+                    None => assert_eq!(on, 0, "box {b} cannot be chosen"),
+                    Some(v) if v.large => {
+                        assert!(on == 0 || on == 2, "large box {b} has {on} robots");
+                        paired += usize::from(on == 2);
+                    }
+                    Some(_) => assert!(on <= 1, "small box {b} has {on} robots"),
+                }
+            }
+            none += d
+                .actions
+                .iter()
+                .filter(|&&a| a as usize == h.boxes())
+                .count();
+            let lp = high.log_probs(&d.obs).unwrap();
+            for i in 0..n {
+                let want = lp[i * choices + d.actions[i] as usize];
+                assert!((d.logp[i] - want).abs() < 1e-5, "{} vs {want}", d.logp[i]);
+            }
+            // A robot that chose none helps push (the scripted level's rule): with a box in
+            // view, every robot is on one.
+            let plan = &plans[d.env].assignment;
+            assert_eq!(plan.len(), n);
+            if view.boxes.iter().any(Option::is_some) {
+                assert!(plan.iter().all(|&b| b >= 0), "{plan:?}");
+            }
+            for (&got, &chose) in plan.iter().zip(&d.actions) {
+                if (chose as usize) < h.boxes() {
+                    assert_eq!(got, chose as i32);
+                }
+            }
+        }
+        env.step(&step.actions).unwrap();
+    }
+    assert!(
+        decisions >= envs,
+        "every env decides at its start: {decisions}"
+    );
+    eprintln!("{decisions} decisions, {paired} pairs on large boxes, {none} robots on none");
 }

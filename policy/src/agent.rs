@@ -11,7 +11,7 @@ use boxpush_sim::EnvSpec;
 use rand::Rng;
 
 use crate::error::{PolicyError, Result};
-use crate::hierarchy::{Hierarchy, HierarchyConfig, HierarchyKind, Plan, TeamView};
+use crate::hierarchy::{Hierarchy, HierarchyConfig, HierarchyKind, MASKED_SCORE, Plan, TeamView};
 use crate::model::{Actor, HighLevelActor, NetSpec};
 
 /// The network spec the low-level actor is built for: the scenario's observation, or the
@@ -231,13 +231,26 @@ impl Agent {
                             &mut obs[k * hd..(k + 1) * hd],
                         );
                     }
-                    let (choices, logp) = high.act(&obs, rng, deterministic)?;
                     let n = self.agents;
+                    let joint = h.config().joint();
+                    let (choices, logp, assigned) = if joint {
+                        let views: Vec<&TeamView> = due.iter().map(|&e| &views[e]).collect();
+                        let (c, l, a) = decide_jointly(h, high, &obs, &views, rng, deterministic)?;
+                        (c, l, Some(a))
+                    } else {
+                        let (c, l) = high.act(&obs, rng, deterministic)?;
+                        (c, l, None)
+                    };
                     // Only sampled acting feeds training: eval and the mode skip the teacher.
                     let with_teacher = h.config().teacher_coef > 0.0 && !deterministic;
                     for (k, &e) in due.iter().enumerate() {
-                        let (a, forced) = resolve(h, &views[e], &choices[k * n..(k + 1) * n]);
-                        // What the scripted level would decide here, from the same plan.
+                        let (a, forced) = match &assigned {
+                            Some(a) => (a[k * n..(k + 1) * n].to_vec(), vec![false; n]),
+                            None => resolve(h, &views[e], &choices[k * n..(k + 1) * n]),
+                        };
+                        // What the scripted level would decide here, from the same plan. (For
+                        // a joint decision, its slots with none for the robots it sends to
+                        // help were measured as the teacher and imitated worse: 0.89×.)
                         let teacher = if with_teacher {
                             h.scripted_assign(&views[e], &plans[e].assignment)
                                 .iter()
@@ -286,8 +299,12 @@ impl Agent {
                     h.hl_obs(raw_env, &view, &p, &mut obs);
                     // The mode: the RNG is not drawn from.
                     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
-                    let (c, _) = high.act(&obs, &mut rng, true)?;
-                    resolve(h, &view, &c).0
+                    if h.config().joint() {
+                        decide_jointly(h, high, &obs, &[&view], &mut rng, true)?.2
+                    } else {
+                        let (c, _) = high.act(&obs, &mut rng, true)?;
+                        resolve(h, &view, &c).0
+                    }
                 }
             };
             h.commit(&view, &mut p, a);
@@ -317,6 +334,57 @@ impl Agent {
             targets,
         ))
     }
+}
+
+/// The learned high level's joint decision (`hierarchy.joint`) for the envs of `views`, whose
+/// high-level observations `obs` are `[E, N, hl_dim]`: every choice's log-probability, plus
+/// standard Gumbel noise when sampling, scores [`Hierarchy::joint_assign`]. Returns the choices
+/// `[E·N]` (box index, or the number of boxes for none, as f32), each one's log-probability
+/// under the robot's own categorical (what PPO trains on), and the assignment, where a robot
+/// that chose none helps push ([`Hierarchy::fill_idle`]).
+fn decide_jointly(
+    h: &Hierarchy,
+    high: &HighLevelActor,
+    obs: &[f32],
+    views: &[&TeamView],
+    rng: &mut impl Rng,
+    deterministic: bool,
+) -> Result<(Vec<f32>, Vec<f32>, Vec<i32>)> {
+    let (n, c) = (h.agents(), h.hl_choices());
+    let table = high.log_probs(obs)?;
+    if table.len() != views.len() * n * c {
+        return Err(PolicyError::shape(
+            "high-level log-probabilities",
+            format!("{} envs × {n} robots × {c} choices", views.len()),
+            format!("{} floats", table.len()),
+        ));
+    }
+    let mut choices = Vec::with_capacity(views.len() * n);
+    let mut logp = Vec::with_capacity(views.len() * n);
+    let mut assigned = Vec::with_capacity(views.len() * n);
+    for (k, view) in views.iter().enumerate() {
+        let lp = &table[k * n * c..(k + 1) * n * c];
+        let scores: Vec<f32> = if deterministic {
+            lp.to_vec()
+        } else {
+            lp.iter()
+                .map(|&l| {
+                    let u: f64 = rng.random_range(1e-12..1.0);
+                    l + (-(-u.ln()).ln()) as f32
+                })
+                .collect()
+        };
+        let mut a = h.joint_assign(view, &scores);
+        for (i, &b) in a.iter().enumerate() {
+            let choice = usize::try_from(b).unwrap_or(h.boxes());
+            choices.push(choice as f32);
+            logp.push(lp[i * c + choice]);
+        }
+        // A robot that chose none helps, as in the scripted level.
+        h.fill_idle(view, &mut a, |i, b| lp[i * c + b] > MASKED_SCORE);
+        assigned.extend(a);
+    }
+    Ok((choices, logp, assigned))
 }
 
 /// The assignment a learned decision makes: each robot's choice (box index, or the number of

@@ -30,7 +30,10 @@
 //!   box's distance to its goal, with a bonus for keeping the current box. Robots left over
 //!   join a large box being pushed.
 //! - **learned**: a categorical policy over the visible boxes, trained by the same PPO core
-//!   (see `boxpush_learner`).
+//!   (see `boxpush_learner`). Each robot draws its own box, or, with `joint`, the robots'
+//!   log-probabilities (Gumbel-perturbed when sampling) are the scores of the same slot
+//!   assignment the scripted level solves ([`Hierarchy::joint_assign`]), so the team decides
+//!   at once.
 
 use boxpush_sim::EnvSpec;
 use pathfinding::kuhn_munkres::kuhn_munkres_min;
@@ -115,6 +118,16 @@ pub struct HierarchyConfig {
     /// forced, and carries no policy gradient. `false`: every robot's choice stands alone.
     #[serde(default = "yes")]
     pub pair_large: bool,
+    /// Learned: decide for the team at once. The robots' log-probabilities of each choice
+    /// (plus Gumbel noise when sampling) are the scores of an optimal assignment under the
+    /// scripted level's rules ([`Hierarchy::joint_assign`]: one robot per small box, two per
+    /// large box taken on), so pairing and exclusivity come from the solver and learning goes
+    /// into the scores. Each robot's executed choice trains with its own log-probability, and
+    /// `pair_large` does not apply. `false`: every robot draws its own choice. Unset: `false`
+    /// (what checkpoints from before this key meant); a training config resolves it to `true`
+    /// for a learned level ([`HierarchyConfig::joint`]) and records it.
+    #[serde(default)]
+    pub joint: Option<bool>,
     /// Learned: the reward of the high level's options.
     #[serde(default)]
     pub high_reward: HighReward,
@@ -172,6 +185,11 @@ impl HierarchyConfig {
         (f64::from(self.teacher_coef) * (1.0 - step as f64 / end).max(0.0)) as f32
     }
 
+    /// Whether a learned level decides for the team at once (`joint`; unset: no).
+    pub fn joint(&self) -> bool {
+        self.kind == HierarchyKind::Learned && self.joint == Some(true)
+    }
+
     /// Steps between periodic decisions: `decide_every` where set, else the kind's period.
     pub fn decide_every(&self) -> u32 {
         self.decide_every.unwrap_or(match self.kind {
@@ -191,6 +209,7 @@ impl Default for HierarchyConfig {
             blocked_penalty: 2.0,
             large_penalty: 0.0,
             pair_large: true,
+            joint: None,
             high_reward: HighReward::Task,
             teacher_coef: 0.0,
             teacher_frac: 1.0,
@@ -205,6 +224,14 @@ pub const TARGET_DIM: usize = 18;
 pub const TARGET_FLAGS: [usize; 6] = [10, 11, 12, 13, 16, 17];
 /// Floats per box in the learned high level's observation.
 pub const HL_PER_BOX: usize = 10;
+
+/// The scripted assigner's cost (m) of leaving a robot idle, and of each broken pair.
+const IDLE_COST: f32 = 100.0;
+/// A joint decision's score at or below which a choice is masked (the categorical gives a
+/// masked choice a log-probability near −1e9).
+pub const MASKED_SCORE: f32 = -1.0e4;
+/// The cost of a masked slot in the joint decision: taken only when no other slot fits.
+const FORBIDDEN_COST: f32 = 1.0e5;
 
 /// Nearest other boxes in the low-level observation.
 pub const OBSTACLES: usize = 3;
@@ -603,22 +630,9 @@ impl Hierarchy {
         let visible: Vec<usize> = (0..self.boxes)
             .filter(|&b| view.boxes[b].is_some())
             .collect();
-        let large: Vec<usize> = visible
-            .iter()
-            .copied()
-            .filter(|&b| view.boxes[b].is_some_and(|v| v.large))
-            .collect();
-        let small: Vec<usize> = visible
-            .iter()
-            .copied()
-            .filter(|&b| view.boxes[b].is_some_and(|v| !v.large))
-            .collect();
         if visible.is_empty() {
             return vec![-1; n];
         }
-        // Large boxes beyond the 10 nearest to the team are not considered for pairing
-        // (2^10 subsets is the most we try).
-        let large: Vec<usize> = large.into_iter().take(10).collect();
         let cost_of = |i: usize, b: usize, share: f32| -> f32 {
             let v = view.boxes[b].map_or(
                 BoxView {
@@ -637,7 +651,102 @@ impl Hierarchy {
             };
             dist(view.robots[i], v.pos) + self.cfg.goal_weight * dist(v.pos, v.goal) * share - keep
         };
-        const IDLE: f32 = 100.0;
+        let mut assign = self.assign_slots(view, cost_of, |_| IDLE_COST, false);
+        self.fill_idle(view, &mut assign, |_, _| true);
+        assign
+    }
+
+    /// Robots left idle (−1) help push the nearest large box that is being worked on (or,
+    /// with none, the nearest box at all): more force never hurts. `allowed(i, b)` says
+    /// whether robot `i` may be put on box `b`.
+    pub fn fill_idle(
+        &self,
+        view: &TeamView,
+        assign: &mut [i32],
+        allowed: impl Fn(usize, usize) -> bool,
+    ) {
+        let visible: Vec<usize> = (0..self.boxes)
+            .filter(|&b| view.boxes[b].is_some())
+            .collect();
+        let worked: Vec<usize> = assign
+            .iter()
+            .filter_map(|&b| usize::try_from(b).ok())
+            .filter(|&b| view.boxes[b].is_some_and(|v| v.large))
+            .collect();
+        for (i, slot) in assign.iter_mut().enumerate() {
+            if *slot >= 0 {
+                continue;
+            }
+            let pool: &[usize] = if worked.is_empty() { &visible } else { &worked };
+            if let Some(&b) = pool.iter().filter(|&&b| allowed(i, b)).min_by(|&&a, &&b| {
+                let da = view.boxes[a].map_or(f32::INFINITY, |v| dist(view.robots[i], v.pos));
+                let db = view.boxes[b].map_or(f32::INFINITY, |v| dist(view.robots[i], v.pos));
+                da.total_cmp(&db)
+            }) {
+                *slot = b as i32;
+            }
+        }
+    }
+
+    /// The learned high level's joint decision (`hierarchy.joint`): the assignment of robots
+    /// to box slots that maximises the summed scores, under the scripted level's rules (one
+    /// robot per small box, exactly two per large box taken on, any robot may take "none").
+    /// `scores` is `[N, boxes + 1]`, robot-major: a robot's log-probability of each choice,
+    /// plus Gumbel noise when sampling (perturb-and-MAP), so that with no rules at all this is
+    /// each robot's own draw. A choice scored at or below [`MASKED_SCORE`] is never made.
+    /// Returns the box per robot, −1 for none. As in the scripted level, a robot on none then
+    /// helps ([`Hierarchy::fill_idle`]): the choice "none" means "help where help is needed".
+    pub fn joint_assign(&self, view: &TeamView, scores: &[f32]) -> Vec<i32> {
+        let c = self.hl_choices();
+        debug_assert_eq!(scores.len(), self.agents * c);
+        let score = |i: usize, b: usize| scores[i * c + b];
+        let cost = |i: usize, b: usize, _share: f32| {
+            let s = score(i, b);
+            if s > MASKED_SCORE { -s } else { FORBIDDEN_COST }
+        };
+        let mut assign = self.assign_slots(view, cost, |i| -score(i, self.boxes), true);
+        // A forbidden slot is only taken when nothing else fits; it is "none" then.
+        for (i, a) in assign.iter_mut().enumerate() {
+            if let Ok(b) = usize::try_from(*a)
+                && score(i, b) <= MASKED_SCORE
+            {
+                *a = -1;
+            }
+        }
+        assign
+    }
+
+    /// The optimal assignment (Kuhn–Munkres) of robots to box slots, the machinery of both
+    /// deciders: one slot per visible small box, two per large box taken on (every subset of
+    /// the 10 nearest large boxes is tried, and a taken box with one robot is a bad plan), and
+    /// idle slots. `cost(i, b, share)` is robot `i`'s cost of a slot on box `b` (`share` 0.5 on
+    /// a large box, 1 on a small one), `idle(i)` that of an idle slot; `idle_for_all` gives
+    /// every robot its own idle slot, else idle slots only fill up to one slot per robot.
+    /// Returns the box per robot, −1 for idle.
+    fn assign_slots(
+        &self,
+        view: &TeamView,
+        cost: impl Fn(usize, usize, f32) -> f32,
+        idle: impl Fn(usize) -> f32,
+        idle_for_all: bool,
+    ) -> Vec<i32> {
+        let n = self.agents;
+        let visible: Vec<usize> = (0..self.boxes)
+            .filter(|&b| view.boxes[b].is_some())
+            .collect();
+        let large: Vec<usize> = visible
+            .iter()
+            .copied()
+            .filter(|&b| view.boxes[b].is_some_and(|v| v.large))
+            .collect();
+        let small: Vec<usize> = visible
+            .iter()
+            .copied()
+            .filter(|&b| view.boxes[b].is_some_and(|v| !v.large))
+            .collect();
+        // Large boxes beyond the 10 nearest to the team are not considered for pairing
+        // (2^10 subsets is the most we try).
+        let large: Vec<usize> = large.into_iter().take(10).collect();
         let mut best: Option<(f32, Vec<i32>)> = None;
         for subset in 0u32..(1 << large.len()) {
             let pairs: Vec<usize> = (0..large.len())
@@ -656,17 +765,20 @@ impl Hierarchy {
             for &b in &small {
                 slots.push(Some((b, 1.0)));
             }
-            while slots.len() < n {
-                slots.push(None);
-            }
+            let idle_slots = if idle_for_all {
+                n
+            } else {
+                n.saturating_sub(slots.len())
+            };
+            slots.extend(std::iter::repeat_n(None, idle_slots));
             let rows: Vec<Vec<i64>> = (0..n)
                 .map(|i| {
                     slots
                         .iter()
                         .map(|s| {
                             let c = match s {
-                                Some((b, share)) => cost_of(i, *b, *share),
-                                None => IDLE,
+                                Some((b, share)) => cost(i, *b, *share),
+                                None => idle(i),
                             };
                             (c * 1000.0) as i64
                         })
@@ -686,7 +798,7 @@ impl Hierarchy {
                 }
             }
             let broken = pairs.iter().filter(|&&b| per_box[b] < 2).count() as f32;
-            let total = total as f32 / 1000.0 + broken * IDLE;
+            let total = total as f32 / 1000.0 + broken * IDLE_COST;
             let assign: Vec<i32> = cols
                 .iter()
                 .map(|&c| slots[c].map_or(-1, |(b, _)| b as i32))
@@ -695,28 +807,7 @@ impl Hierarchy {
                 best = Some((total, assign));
             }
         }
-        let mut assign = best.map_or_else(|| vec![-1; n], |(_, a)| a);
-        // Robots left idle help push the nearest large box that is being worked on (or, with
-        // none, the nearest box at all): more force never hurts.
-        let worked: Vec<usize> = assign
-            .iter()
-            .filter_map(|&b| usize::try_from(b).ok())
-            .filter(|&b| view.boxes[b].is_some_and(|v| v.large))
-            .collect();
-        for (i, slot) in assign.iter_mut().enumerate() {
-            if *slot >= 0 {
-                continue;
-            }
-            let pool: &[usize] = if worked.is_empty() { &visible } else { &worked };
-            if let Some(&b) = pool.iter().min_by(|&&a, &&b| {
-                let da = view.boxes[a].map_or(f32::INFINITY, |v| dist(view.robots[i], v.pos));
-                let db = view.boxes[b].map_or(f32::INFINITY, |v| dist(view.robots[i], v.pos));
-                da.total_cmp(&db)
-            }) {
-                *slot = b as i32;
-            }
-        }
-        assign
+        best.map_or_else(|| vec![-1; n], |(_, a)| a)
     }
 
     /// Writes every robot's low-level observation: `raw` `[N, obs_dim]` → `out`
@@ -964,6 +1055,67 @@ mod tests {
             vec![2, 1, 1, 1],
             "box 2's lone robot finds no free partner"
         );
+    }
+
+    #[test]
+    fn the_joint_decision_maximises_the_scores_under_the_pairing_rules() {
+        let (h, _) = layer("pair-large");
+        let bx = |pos: [f32; 2], large: bool| {
+            Some(BoxView {
+                pos,
+                vel: [0.0; 2],
+                goal: [pos[0], pos[1] + 1.0],
+                orient: [1.0, 0.0],
+                large,
+            })
+        };
+        // Box 0 small, boxes 1 and 2 large; choices 0, 1, 2 and none (3).
+        let view = TeamView {
+            robots: vec![[0.0, 0.0], [3.0, 0.0], [1.0, 0.0], [3.2, 0.0]],
+            boxes: vec![
+                bx([0.5, 0.5], false),
+                bx([3.0, 1.0], true),
+                bx([0.0, 3.0], true),
+            ],
+            delivered: 0,
+            episode_start: false,
+        };
+        let h4 = Hierarchy {
+            agents: 4,
+            boxes: 3,
+            ..h
+        };
+        #[rustfmt::skip]
+        let mut scores = vec![
+            -0.1, -3.0, -3.0, -5.0, // robot 0: small box 0
+            -2.0, -0.2, -4.0, -5.0, // robot 1: large box 1
+            -0.3, -1.0, -4.0, -5.0, // robot 2: box 0 too, which only one robot may take
+            -3.0, -0.5, -4.0, -5.0, // robot 3: large box 1
+        ];
+        // Each robot's argmax would put robots 0 and 2 on small box 0. By hand, the best
+        // plans: 0→0, {1, 3}→1, 2→none: −0.1 − 0.2 − 0.5 − 5 = −5.8; 2→0, 0→none: −6.0;
+        // 0→0, {1, 2}→1, 3→none: −6.3; {1, 3}→1, {0, 2}→2: −7.7. A large box alone is no plan.
+        let mut a = h4.joint_assign(&view, &scores);
+        assert_eq!(a, vec![0, 1, -1, 1]);
+        // Robot 2, on none, helps push the large box being worked on.
+        h4.fill_idle(&view, &mut a, |_, _| true);
+        assert_eq!(a, vec![0, 1, 1, 1]);
+        // Robot 2 happy with none: the same plan, now each robot's own first choice.
+        scores[8..12].copy_from_slice(&[-3.0, -3.0, -3.0, -0.1]);
+        assert_eq!(h4.joint_assign(&view, &scores), vec![0, 1, -1, 1]);
+        // Box 0 masked for robot 0 (its log-probability is −1e9): robot 2 takes it when it
+        // wants it, and robot 0 gets none (−0.3 − 0.2 − 0.5 − 5 against −8.5 with 0 on box 1).
+        scores[8..12].copy_from_slice(&[-0.3, -1.0, -4.0, -5.0]);
+        scores[0] = -1.0e9;
+        assert_eq!(h4.joint_assign(&view, &scores), vec![-1, 1, 0, 1]);
+        // A masked box is never given, even when nothing else is left.
+        let only: Vec<f32> = (0..4)
+            .flat_map(|_| [-1.0e9, -1.0e9, -1.0e9, -9.0])
+            .collect();
+        let mut a = h4.joint_assign(&view, &only);
+        assert_eq!(a, vec![-1; 4]);
+        h4.fill_idle(&view, &mut a, |i, b| only[i * 4 + b] > MASKED_SCORE);
+        assert_eq!(a, vec![-1; 4], "nor is it given to help");
     }
 
     #[test]

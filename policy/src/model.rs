@@ -633,6 +633,18 @@ impl HighLevelActor {
         Ok((a.flatten_all()?.to_vec1()?, logp.to_vec1()?))
     }
 
+    /// Every choice's log-probability for flat observations: `[B·N, choices]`, row-major
+    /// (a masked choice gets about −1e9).
+    pub fn log_probs(&self, obs: &[f32]) -> Result<Vec<f32>> {
+        let t = Tensor::from_slice(obs, obs.len(), &Device::Cpu)?;
+        match self.dist(&t)? {
+            ActionDist::Categorical(c) => Ok(c.log_probs().flatten_all()?.to_vec1()?),
+            _ => Err(PolicyError::config(
+                "the high level's choices are categorical",
+            )),
+        }
+    }
+
     /// Its network spec.
     pub fn spec(&self) -> &NetSpec {
         &self.spec
