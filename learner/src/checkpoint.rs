@@ -167,12 +167,18 @@ fn fill_config_defaults(meta: &mut serde_json::Value) -> Result<()> {
     let preset = TrainConfig::preset(scenario, algo.parse()?)?;
     let mut full = serde_json::to_value(&preset)?;
     overlay(&mut full, cfg.take());
-    // `hierarchy.joint` came after the per-robot draws: a checkpoint that does not record it
-    // was trained without it (a resumed run would otherwise resolve it to the new default).
-    if let Some(h) = full.get_mut("hierarchy").and_then(|h| h.as_object_mut())
-        && h.get("joint").is_none_or(serde_json::Value::is_null)
-    {
-        h.insert("joint".into(), false.into());
+    // `hierarchy.joint` and a default teacher came after the per-robot draws without one: a
+    // checkpoint that does not record them was trained without them (a resumed run would
+    // otherwise resolve them to the new defaults).
+    if let Some(h) = full.get_mut("hierarchy").and_then(|h| h.as_object_mut()) {
+        for (key, off) in [
+            ("joint", serde_json::json!(false)),
+            ("teacher_coef", 0.0.into()),
+        ] {
+            if h.get(key).is_none_or(serde_json::Value::is_null) {
+                h.insert(key.into(), off);
+            }
+        }
     }
     *cfg = full;
     Ok(())

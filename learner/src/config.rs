@@ -361,8 +361,11 @@ impl TrainConfig {
         // A learned level decides for the team at once unless told otherwise (docs/results.md,
         // "joint decision"); recorded, so that an older checkpoint, which lacks the key, keeps
         // its per-robot draws.
+        // It is also kickstarted by the scripted level as teacher ("with the scripted one as
+        // teacher"), recorded the same way.
         if cfg.hierarchy.kind == boxpush_policy::hierarchy::HierarchyKind::Learned {
             cfg.hierarchy.joint.get_or_insert(true);
+            cfg.hierarchy.teacher_coef.get_or_insert(1.0);
         }
         cfg.validate()?;
         Ok(cfg)
@@ -419,17 +422,18 @@ impl TrainConfig {
             return bad("hierarchy.decide_every must be at least 1".into());
         }
         let h = &self.hierarchy;
-        let teacher_ok = h.teacher_coef.is_finite()
-            && h.teacher_coef >= 0.0
+        let teacher_ok = h.teacher_weight().is_finite()
+            && h.teacher_weight() >= 0.0
             && h.teacher_frac.is_finite()
             && h.teacher_frac > 0.0;
         if !teacher_ok {
             return bad(format!(
                 "hierarchy.teacher_coef must be a number ≥ 0 and hierarchy.teacher_frac a number > 0, got {} and {}",
-                h.teacher_coef, h.teacher_frac
+                h.teacher_weight(),
+                h.teacher_frac
             ));
         }
-        if h.teacher_coef > 0.0 && h.kind != boxpush_policy::hierarchy::HierarchyKind::Learned {
+        if h.teacher_weight() > 0.0 && h.kind != boxpush_policy::hierarchy::HierarchyKind::Learned {
             return bad(format!(
                 "hierarchy.teacher_coef trains a learned high level toward the scripted one; this run's hierarchy is {}",
                 h.kind

@@ -1140,7 +1140,8 @@ fn check_shape(s: &NetSpec, cfg: &TrainConfig, t: &Trajectory) -> std::result::R
                 .into(),
         );
     }
-    if cfg.hierarchy.teacher_coef > 0.0 && !t.high.rows.is_empty() && t.high.teacher.is_empty() {
+    if cfg.hierarchy.teacher_weight() > 0.0 && !t.high.rows.is_empty() && t.high.teacher.is_empty()
+    {
         return Err(
             "high.teacher is empty: this run trains its high level toward the scripted one \
              (hierarchy.teacher_coef > 0), which every chunk with high-level decisions must \

@@ -348,9 +348,13 @@ fn a_teacher_is_carried_checked_and_imitated() {
     let after = prob(&learner);
     assert!(after > before + 0.05, "P(teacher) {before} → {after}");
     assert!(ce[4] < ce[0], "cross-entropy did not fall: {ce:?}");
-    // Off (the default), actors send no teacher and the learner asks for none.
-    let off = cfg("warehouse", "ippo", &set[..4]);
-    assert_eq!(off.hierarchy.teacher_coef, 0.0);
+    // Off, actors send no teacher and the learner asks for none.
+    let off = cfg(
+        "warehouse",
+        "ippo",
+        &[set[0], set[1], set[2], set[3], "hierarchy.teacher_coef=0"],
+    );
+    assert_eq!(off.hierarchy.teacher_weight(), 0.0);
     let off_learner = Learner::new(off.clone(), spec).unwrap();
     assert!(off_learner.check(&none).is_ok());
     let mut w = Worker::new(&off.rollout(), scenario_for(&off).unwrap().0, 0, "t").unwrap();
@@ -715,9 +719,15 @@ fn the_learned_hierarchy_trains_its_high_level_and_evaluates_as_one_policy() {
                 .as_object_mut()
                 .unwrap()
                 .remove("joint");
+            assert_eq!(v["config"]["hierarchy"]["teacher_coef"], 1.0);
+            v["config"]["hierarchy"]
+                .as_object_mut()
+                .unwrap()
+                .remove("teacher_coef");
             std::fs::write(&js, serde_json::to_vec(&v).unwrap()).unwrap();
             let (meta, _) = checkpoint::load(&ck).unwrap();
             assert_eq!(meta.config.hierarchy.joint, Some(false));
+            assert_eq!(meta.config.hierarchy.teacher_weight(), 0.0);
         }
     }
 }
@@ -767,9 +777,14 @@ fn warehouse_defaults_are_the_documented_ones() {
         &["hierarchy.decide_every=0".into()],
     );
     assert!(zero.unwrap_err().to_string().contains("decide_every"));
-    // No teacher by default; one only for a learned level, with a weight ≥ 0 and a fraction
-    // of the run above 0.
-    assert_eq!(l.hierarchy.teacher_coef, 0.0);
+    // A learned level has a teacher by default; a teacher only for a learned level, with a
+    // weight ≥ 0 and a fraction of the run above 0.
+    assert_eq!(
+        l.hierarchy.teacher_coef,
+        Some(1.0),
+        "kickstarted by default"
+    );
+    assert_eq!(c.hierarchy.teacher_coef, None);
     for bad in [
         vec!["hierarchy.teacher_coef=1"],
         vec!["hierarchy.kind=learned", "hierarchy.teacher_coef=-1"],

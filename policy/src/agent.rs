@@ -242,7 +242,7 @@ impl Agent {
                         (c, l, None)
                     };
                     // Only sampled acting feeds training: eval and the mode skip the teacher.
-                    let with_teacher = h.config().teacher_coef > 0.0 && !deterministic;
+                    let with_teacher = h.config().teacher_weight() > 0.0 && !deterministic;
                     for (k, &e) in due.iter().enumerate() {
                         let (a, forced) = match &assigned {
                             Some(a) => (a[k * n..(k + 1) * n].to_vec(), vec![false; n]),

@@ -133,10 +133,12 @@ pub struct HierarchyConfig {
     pub high_reward: HighReward,
     /// Learned: weight of the imitation term that pulls the high level's choices toward the
     /// scripted assigner's (the cross-entropy to its choice at every decision, added to the
-    /// PPO loss; "kickstarting" with the scripted level as teacher). 0 (the default): no
-    /// teacher, and actors send no teacher choices.
+    /// PPO loss; "kickstarting" with the scripted level as teacher). 0: no teacher, and
+    /// actors send no teacher choices. Unset: 0 (what checkpoints from before this default
+    /// meant); a training config resolves it to 1 for a learned level and records it
+    /// ([`HierarchyConfig::teacher_weight`]).
     #[serde(default)]
-    pub teacher_coef: f32,
+    pub teacher_coef: Option<f32>,
     /// Learned: the fraction of the run's step budget over which `teacher_coef` falls
     /// linearly to 0 (1: over the whole run; above 1, part of the weight is left at the end,
     /// half of it at 2).
@@ -179,10 +181,16 @@ impl HierarchyConfig {
     /// falling linearly to 0 at `teacher_frac · total`.
     pub fn teacher_coef_at(&self, step: u64, total: u64) -> f32 {
         let end = f64::from(self.teacher_frac) * total as f64;
-        if self.teacher_coef <= 0.0 || end <= 0.0 {
+        let coef = self.teacher_weight();
+        if coef <= 0.0 || end <= 0.0 {
             return 0.0;
         }
-        (f64::from(self.teacher_coef) * (1.0 - step as f64 / end).max(0.0)) as f32
+        (f64::from(coef) * (1.0 - step as f64 / end).max(0.0)) as f32
+    }
+
+    /// The imitation weight at the start of a run (`teacher_coef`; unset: 0).
+    pub fn teacher_weight(&self) -> f32 {
+        self.teacher_coef.unwrap_or(0.0)
     }
 
     /// Whether a learned level decides for the team at once (`joint`; unset: no).
@@ -211,7 +219,7 @@ impl Default for HierarchyConfig {
             pair_large: true,
             joint: None,
             high_reward: HighReward::Task,
-            teacher_coef: 0.0,
+            teacher_coef: None,
             teacher_frac: 1.0,
         }
     }
@@ -993,7 +1001,7 @@ mod tests {
     fn the_teacher_weight_falls_linearly_to_zero() {
         let mut c = HierarchyConfig {
             kind: HierarchyKind::Learned,
-            teacher_coef: 2.0,
+            teacher_coef: Some(2.0),
             teacher_frac: 0.5,
             ..HierarchyConfig::default()
         };
@@ -1002,7 +1010,7 @@ mod tests {
         assert!((c.teacher_coef_at(100, 1000) - 1.6).abs() < 1e-6);
         assert_eq!(c.teacher_coef_at(500, 1000), 0.0);
         assert_eq!(c.teacher_coef_at(900, 1000), 0.0);
-        c.teacher_coef = 0.0;
+        c.teacher_coef = Some(0.0);
         assert_eq!(c.teacher_coef_at(0, 1000), 0.0);
         assert_eq!(HierarchyConfig::default().teacher_coef_at(0, 1000), 0.0);
     }
