@@ -940,8 +940,7 @@ fn a_joint_decision_obeys_the_pairing_rules_and_records_each_robots_own_choice()
         boxpush_sim::VecEnvConfig {
             num_envs: envs,
             seed: 3,
-            group_size: 1,
-            threads: 1,
+            ..Default::default()
         },
     )
     .unwrap();

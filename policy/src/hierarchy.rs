@@ -942,6 +942,37 @@ mod tests {
         (h, env)
     }
 
+    /// Four robots in a row; box 0 small (near robot 0), boxes 1 (near robots 1 and 3) and 2
+    /// large.
+    fn four_robots_three_boxes() -> (Hierarchy, TeamView) {
+        let (h, _) = layer("pair-large");
+        let bx = |pos: [f32; 2], large: bool| {
+            Some(BoxView {
+                pos,
+                vel: [0.0; 2],
+                goal: [pos[0], pos[1] + 1.0],
+                orient: [1.0, 0.0],
+                large,
+            })
+        };
+        let view = TeamView {
+            robots: vec![[0.0, 0.0], [3.0, 0.0], [1.0, 0.0], [3.2, 0.0]],
+            boxes: vec![
+                bx([0.5, 0.5], false),
+                bx([3.0, 1.0], true),
+                bx([0.0, 3.0], true),
+            ],
+            delivered: 0,
+            episode_start: false,
+        };
+        let h4 = Hierarchy {
+            agents: 4,
+            boxes: 3,
+            ..h
+        };
+        (h4, view)
+    }
+
     #[test]
     fn the_view_matches_the_world() {
         let (h, env) = layer("warehouse");
@@ -1017,32 +1048,8 @@ mod tests {
 
     #[test]
     fn a_lone_choice_of_a_large_box_brings_the_nearest_free_partner() {
-        let (h, _) = layer("pair-large");
-        let bx = |pos: [f32; 2], large: bool| {
-            Some(BoxView {
-                pos,
-                vel: [0.0; 2],
-                goal: [pos[0], pos[1] + 1.0],
-                orient: [1.0, 0.0],
-                large,
-            })
-        };
         // Robots 0-3; box 0 small, boxes 1 and 2 large.
-        let view = TeamView {
-            robots: vec![[0.0, 0.0], [3.0, 0.0], [1.0, 0.0], [3.2, 0.0]],
-            boxes: vec![
-                bx([0.5, 0.5], false),
-                bx([3.0, 1.0], true),
-                bx([0.0, 3.0], true),
-            ],
-            delivered: 0,
-            episode_start: false,
-        };
-        let h4 = Hierarchy {
-            agents: 4,
-            boxes: 3,
-            ..h
-        };
+        let (h4, view) = four_robots_three_boxes();
         // Robot 1 alone on large box 1: robot 2 has no box, so it is taken before robot 3,
         // which is nearer but on a small box.
         let mut a = vec![0, 1, -1, 0];
@@ -1067,32 +1074,8 @@ mod tests {
 
     #[test]
     fn the_joint_decision_maximises_the_scores_under_the_pairing_rules() {
-        let (h, _) = layer("pair-large");
-        let bx = |pos: [f32; 2], large: bool| {
-            Some(BoxView {
-                pos,
-                vel: [0.0; 2],
-                goal: [pos[0], pos[1] + 1.0],
-                orient: [1.0, 0.0],
-                large,
-            })
-        };
-        // Box 0 small, boxes 1 and 2 large; choices 0, 1, 2 and none (3).
-        let view = TeamView {
-            robots: vec![[0.0, 0.0], [3.0, 0.0], [1.0, 0.0], [3.2, 0.0]],
-            boxes: vec![
-                bx([0.5, 0.5], false),
-                bx([3.0, 1.0], true),
-                bx([0.0, 3.0], true),
-            ],
-            delivered: 0,
-            episode_start: false,
-        };
-        let h4 = Hierarchy {
-            agents: 4,
-            boxes: 3,
-            ..h
-        };
+        // Choices 0, 1, 2 and none (3).
+        let (h4, view) = four_robots_three_boxes();
         #[rustfmt::skip]
         let mut scores = vec![
             -0.1, -3.0, -3.0, -5.0, // robot 0: small box 0
