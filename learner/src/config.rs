@@ -358,11 +358,10 @@ impl TrainConfig {
             .map_err(|e| LearnerError::config(format!("config: {e}")))?;
         // The run's config.json records the period it used, whatever later defaults become.
         cfg.hierarchy.decide_every = Some(cfg.hierarchy.decide_every());
-        // A learned level decides for the team at once unless told otherwise (docs/results.md,
-        // "joint decision"); recorded, so that an older checkpoint, which lacks the key, keeps
-        // its per-robot draws.
-        // It is also kickstarted by the scripted level as teacher ("with the scripted one as
-        // teacher"), recorded the same way.
+        // A learned level decides for the team at once and is kickstarted by the scripted
+        // level as teacher unless told otherwise (docs/results.md, "The joint decision"). Both
+        // are recorded; a checkpoint that lacks them was trained without them and loads so
+        // (`checkpoint::load`).
         if cfg.hierarchy.kind == boxpush_policy::hierarchy::HierarchyKind::Learned {
             cfg.hierarchy.joint.get_or_insert(true);
             cfg.hierarchy.teacher_coef.get_or_insert(1.0);
