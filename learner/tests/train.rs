@@ -777,38 +777,37 @@ fn warehouse_defaults_are_the_documented_ones() {
         &["hierarchy.decide_every=0".into()],
     );
     assert!(zero.unwrap_err().to_string().contains("decide_every"));
-    // A learned level has a teacher by default; a teacher only for a learned level, with a
-    // weight ≥ 0 and a fraction of the run above 0.
+    // A learned level has a teacher by default and decides jointly unless told otherwise,
+    // and the config records both. A teacher is only for a learned level, with a weight ≥ 0
+    // and a fraction of the run above 0; so is the joint decision.
     assert_eq!(
         l.hierarchy.teacher_coef,
         Some(1.0),
         "kickstarted by default"
     );
     assert_eq!(c.hierarchy.teacher_coef, None);
-    for bad in [
-        vec!["hierarchy.teacher_coef=1"],
-        vec!["hierarchy.kind=learned", "hierarchy.teacher_coef=-1"],
-        vec![
-            "hierarchy.kind=learned",
-            "hierarchy.teacher_coef=1",
-            "hierarchy.teacher_frac=0",
-        ],
+    assert_eq!(l.hierarchy.joint, Some(true));
+    assert_eq!(c.hierarchy.joint, None);
+    for (bad, named) in [
+        (vec!["hierarchy.teacher_coef=1"], "teacher"),
+        (
+            vec!["hierarchy.kind=learned", "hierarchy.teacher_coef=-1"],
+            "teacher",
+        ),
+        (
+            vec![
+                "hierarchy.kind=learned",
+                "hierarchy.teacher_coef=1",
+                "hierarchy.teacher_frac=0",
+            ],
+            "teacher",
+        ),
+        (vec!["hierarchy.joint=true"], "joint"),
     ] {
         let set: Vec<String> = bad.iter().map(|s| s.to_string()).collect();
         let e = TrainConfig::resolve(Some("warehouse"), Some("ippo"), None, &set);
-        assert!(e.unwrap_err().to_string().contains("teacher"), "{bad:?}");
+        assert!(e.unwrap_err().to_string().contains(named), "{bad:?}");
     }
-    // A learned level decides jointly unless told otherwise, and the config records it; the
-    // joint decision is only for a learned level.
-    assert_eq!(l.hierarchy.joint, Some(true));
-    assert_eq!(c.hierarchy.joint, None);
-    let e = TrainConfig::resolve(
-        Some("warehouse"),
-        Some("ippo"),
-        None,
-        &["hierarchy.joint=true".into()],
-    );
-    assert!(e.unwrap_err().to_string().contains("joint"));
     assert!(
         c.max_wall_secs > 0.0 && c.max_wall_secs <= 900.0,
         "the README run fits 15 minutes"
