@@ -1,5 +1,6 @@
 //! `boxpush bench grpc`: learner ingest from 1/2/4 pushing clients and `Act` latency with
-//! 1/8/32 concurrent clients, with and without server-side batching, beside the gRPC stack's
+//! 1/8/32 concurrent clients (unary `Act`, and `ActStream` with one stream per client), with
+//! and without server-side batching, beside the gRPC stack's
 //! own latency at 32 clients (`act_floor_32`: `GetPolicyInfo`, no forward pass). Servers are
 //! real child processes on 127.0.0.1; clients are real gRPC clients in this process.
 
@@ -163,6 +164,7 @@ pub async fn run(scenario: &str, seconds: f64) -> Result<serde_json::Value> {
         env.obs.clone()
     };
     let mut act = Vec::new();
+    let mut act_stream = Vec::new();
     let mut floor = None;
     for max_batch in [1usize, 256] {
         let p = port()?;
@@ -176,16 +178,21 @@ pub async fn run(scenario: &str, seconds: f64) -> Result<serde_json::Value> {
             max_batch.to_string(),
         ])?;
         let c = connect(&format!("http://127.0.0.1:{p}")).await?;
-        for clients in [1usize, 8, 32] {
-            let start = Instant::now();
-            let all = closed_loop(&c, clients, seconds / 2.0, Rpc::Act(obs.clone())).await?;
-            let secs = start.elapsed().as_secs_f64();
-            let qps = all.len() as f64 / secs;
-            let mut row = percentiles(all);
-            row["server_batching"] = json!(max_batch > 1);
-            row["clients"] = json!(clients);
-            row["qps"] = json!(qps);
-            act.push(row);
+        for (rows, rpc) in [
+            (&mut act, Rpc::Act(obs.clone())),
+            (&mut act_stream, Rpc::ActStream(obs.clone())),
+        ] {
+            for clients in [1usize, 8, 32] {
+                let start = Instant::now();
+                let all = closed_loop(&c, clients, seconds / 2.0, rpc.clone()).await?;
+                let secs = start.elapsed().as_secs_f64();
+                let qps = all.len() as f64 / secs;
+                let mut row = percentiles(all);
+                row["server_batching"] = json!(max_batch > 1);
+                row["clients"] = json!(clients);
+                row["qps"] = json!(qps);
+                rows.push(row);
+            }
         }
         if max_batch == 1 {
             floor = Some(stack_floor(&c, seconds / 2.0).await?);
@@ -199,6 +206,7 @@ pub async fn run(scenario: &str, seconds: f64) -> Result<serde_json::Value> {
         "control": control,
         "ingest": ingest,
         "act": act,
+        "act_stream": act_stream,
         "act_floor_32": floor,
     }))
     .context("bench grpc")
@@ -209,30 +217,55 @@ pub async fn run(scenario: &str, seconds: f64) -> Result<serde_json::Value> {
 enum Rpc {
     /// `Act` on one env's observation.
     Act(Vec<f32>),
+    /// `ActStream`: one stream per client, one request in flight on it.
+    ActStream(Vec<f32>),
     /// `GetPolicyInfo`.
     Info,
 }
 
+/// The request every latency client sends for `obs`.
+fn act_request(obs: &[f32]) -> pb::ActRequest {
+    pb::ActRequest {
+        obs: obs.to_vec(),
+        num_envs: 1,
+        deterministic: true,
+        seed: 0,
+        plans: vec![],
+    }
+}
+
 /// `clients` closed-loop clients, each on its own connection, calling `rpc` back to back for
-/// `seconds`; every call's latency in µs.
+/// `seconds` (one call in flight each); every call's latency in µs.
 async fn closed_loop(c: &Connect, clients: usize, seconds: f64, rpc: Rpc) -> Result<Vec<f64>> {
     let deadline = Instant::now() + Duration::from_secs_f64(seconds);
     let one = move |c: Connect, rpc: Rpc| async move {
         let mut client = c.policy().await?;
+        // ActStream: one stream for the client's life, one request in flight on it.
+        let mut stream = match &rpc {
+            Rpc::ActStream(_) => {
+                let (tx, rx) = tokio::sync::mpsc::channel(1);
+                let answers = client
+                    .act_stream(tokio_stream::wrappers::ReceiverStream::new(rx))
+                    .await?
+                    .into_inner();
+                Some((tx, answers))
+            }
+            _ => None,
+        };
         let mut lat = Vec::new();
         while Instant::now() < deadline {
             let t = Instant::now();
             match &rpc {
                 Rpc::Act(obs) => {
-                    client
-                        .act(pb::ActRequest {
-                            obs: obs.clone(),
-                            num_envs: 1,
-                            deterministic: true,
-                            seed: 0,
-                            plans: vec![],
-                        })
-                        .await?;
+                    client.act(act_request(obs)).await?;
+                }
+                Rpc::ActStream(obs) => {
+                    let (tx, answers) = stream.as_mut().context("no ActStream open")?;
+                    tx.send(act_request(obs)).await?;
+                    answers
+                        .message()
+                        .await?
+                        .context("the server ended an ActStream early")?;
                 }
                 Rpc::Info => {
                     client.get_policy_info(pb::PolicyInfoRequest {}).await?;

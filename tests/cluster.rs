@@ -255,6 +255,38 @@ async fn bad_input_is_rejected_and_the_model_untouched() {
         .unwrap_err();
     assert_eq!(err.code(), Code::ResourceExhausted, "{err}");
 
+    // ActStream answers each request exactly as Act does (sampled, so the seed is honoured),
+    // in order; a bad request ends the stream with Act's status.
+    let req = |obs: Vec<f32>, num_envs: u32, seed: u64| pb::ActRequest {
+        obs,
+        num_envs,
+        deterministic: false,
+        seed,
+        plans: vec![],
+    };
+    let good: Vec<_> = (0..3u64)
+        .map(|k| req(vec![0.1 * k as f32; 2 * 25], 2, k))
+        .collect();
+    let mut want = Vec::new();
+    for r in &good {
+        want.push(policy.act(r.clone()).await.unwrap().into_inner());
+    }
+    assert_ne!(want[1].actions, want[2].actions);
+    let mut sent = good.clone();
+    sent.push(req(vec![0.1; 20], 1, 0));
+    sent.push(good[0].clone());
+    let mut answers = policy
+        .act_stream(tokio_stream::iter(sent))
+        .await
+        .unwrap()
+        .into_inner();
+    for w in &want {
+        assert_eq!(answers.message().await.unwrap().as_ref(), Some(w));
+    }
+    let err = answers.message().await.unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument);
+    assert!(err.message().contains("obs_dim=25"), "{}", err.message());
+
     // Nothing reached the optimiser: same version, same bytes.
     let after = first_weights(&mut client).await;
     assert_eq!(
@@ -283,6 +315,11 @@ async fn a_token_guards_every_rpc_but_health() {
     assert_eq!(err.code(), Code::Unauthenticated);
     let err = PolicyClient::new(ch.clone())
         .get_policy_info(pb::PolicyInfoRequest {})
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::Unauthenticated);
+    let err = PolicyClient::new(ch.clone())
+        .act_stream(tokio_stream::iter(Vec::<pb::ActRequest>::new()))
         .await
         .unwrap_err();
     assert_eq!(err.code(), Code::Unauthenticated);

@@ -175,6 +175,12 @@ fn certificates_from_boxpush_certs_work_for_every_client() {
     let v: serde_json::Value = serde_json::from_str(text.trim()).unwrap();
     assert_eq!(v["scenario"], "push-one");
     assert_eq!(v["actions"].as_array().unwrap().len(), 2);
+    let streamed = v["streamed_actions"].as_array().unwrap();
+    assert_eq!(streamed.len(), 3, "{text}");
+    assert!(
+        streamed.iter().all(|a| a.as_array().unwrap().len() == 2),
+        "{text}"
+    );
 }
 
 #[test]

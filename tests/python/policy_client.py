@@ -1,7 +1,8 @@
 """A Python gRPC client of boxpush.v1.Policy that knows only the .proto file.
 
 Generates the stubs with grpcio-tools into a temporary folder, connects (TLS with --ca, or
-plain), calls GetPolicyInfo, then Act on zeros of the right size, and prints one JSON line.
+plain), calls GetPolicyInfo, then Act on zeros of the right size, then ActStream with three
+such requests on one stream, and prints one JSON line.
 
 Usage: python policy_client.py --proto proto/boxpush/v1/boxpush.proto --target localhost:PORT
            [--ca ca.pem] [--token T]
@@ -43,9 +44,12 @@ def main():
     info = stub.GetPolicyInfo(pb.PolicyInfoRequest(), metadata=md, timeout=20)
     obs = [0.0] * (info.agents * info.obs_dim)
     r = stub.Act(pb.ActRequest(obs=obs, num_envs=1, deterministic=True), metadata=md, timeout=20)
+    reqs = [pb.ActRequest(obs=obs, num_envs=1, deterministic=True) for _ in range(3)]
+    streamed = [list(x.actions) for x in stub.ActStream(iter(reqs), metadata=md, timeout=20)]
     print(json.dumps({
         "scenario": info.scenario, "agents": info.agents, "obs_dim": info.obs_dim,
         "actions": list(r.actions), "policy_version": r.policy_version,
+        "streamed_actions": streamed,
     }))
 
 

@@ -266,19 +266,15 @@ impl PolicySvc {
     }
 }
 
-#[tonic::async_trait]
-impl pb::policy_server::Policy for PolicySvc {
-    async fn act(
-        &self,
-        req: Request<pb::ActRequest>,
-    ) -> std::result::Result<Response<pb::ActResponse>, Status> {
-        let size = req.get_ref().encoded_len();
+impl PolicySvc {
+    /// One `Act` request, validated and answered (shared by `Act` and `ActStream`).
+    async fn answer(&self, r: pb::ActRequest) -> std::result::Result<pb::ActResponse, Status> {
+        let size = r.encoded_len();
         if size > MAX_MESSAGE_BYTES {
             return Err(Status::resource_exhausted(format!(
                 "request is {size} bytes; the limit is {MAX_MESSAGE_BYTES}"
             )));
         }
-        let r = req.into_inner();
         let s = &self.state;
         let per_env = s.env.agents * s.env.obs_dim;
         if r.num_envs == 0 || r.obs.len() != r.num_envs as usize * per_env {
@@ -307,7 +303,7 @@ impl pb::policy_server::Policy for PolicySvc {
         let (actions, logp, plans, policy_version) =
             s.act(r.obs, plans, r.deterministic, r.seed).await?;
         let hierarchical = s.cfg.hierarchy.kind != HierarchyKind::None;
-        Ok(Response::new(pb::ActResponse {
+        Ok(pb::ActResponse {
             actions,
             logp,
             policy_version,
@@ -316,7 +312,48 @@ impl pb::policy_server::Policy for PolicySvc {
             } else {
                 Vec::new()
             },
-        }))
+        })
+    }
+}
+
+/// `ActStream`'s responses: each request answered in turn, on the stream's own task (no task
+/// or channel per stream); the first bad request ends the stream with its status.
+type ActResponses = std::pin::Pin<
+    Box<dyn tokio_stream::Stream<Item = std::result::Result<pb::ActResponse, Status>> + Send>,
+>;
+
+#[tonic::async_trait]
+impl pb::policy_server::Policy for PolicySvc {
+    async fn act(
+        &self,
+        req: Request<pb::ActRequest>,
+    ) -> std::result::Result<Response<pb::ActResponse>, Status> {
+        self.answer(req.into_inner()).await.map(Response::new)
+    }
+
+    type ActStreamStream = ActResponses;
+
+    async fn act_stream(
+        &self,
+        req: Request<tonic::Streaming<pb::ActRequest>>,
+    ) -> std::result::Result<Response<ActResponses>, Status> {
+        let svc = self.clone();
+        let responses = futures_util::stream::unfold(Some(req.into_inner()), move |inbound| {
+            let svc = svc.clone();
+            async move {
+                let mut inbound = inbound?;
+                let r = match inbound.message().await {
+                    Ok(Some(r)) => r,
+                    Ok(None) => return None,
+                    Err(e) => return Some((Err(e), None)),
+                };
+                match svc.answer(r).await {
+                    Ok(a) => Some((Ok(a), Some(inbound))),
+                    Err(e) => Some((Err(e), None)),
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(responses)))
     }
 
     async fn get_policy_info(
