@@ -578,3 +578,63 @@ fn cluster_metrics(name: &str, extra: &[&str]) -> Vec<serde_json::Value> {
     // Each update's batch is one 4-env chunk from each actor.
     rows
 }
+
+/// `bench grpc` reports every row issue 10 names, each one measured: `act` and `act_stream` at
+/// 1/8/32 clients with and without batching, the stack's floor, the control plane and ingest
+/// (a row without calls would be a broken client loop, not a figure).
+#[test]
+fn bench_grpc_measures_every_row_it_reports() {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_boxpush"))
+        .args([
+            "bench",
+            "grpc",
+            "--scenario",
+            "push-one",
+            "--seconds",
+            "0.4",
+        ])
+        .arg("--json")
+        .env_remove("BOXPUSH_TOKEN")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let measured = |r: &serde_json::Value| {
+        r["n"].as_u64().unwrap() > 0
+            && r["p99_us"].as_f64().unwrap() >= r["p50_us"].as_f64().unwrap()
+            && r["p50_us"].as_f64().unwrap() > 0.0
+    };
+    for key in ["act", "act_stream"] {
+        let rows = v[key].as_array().unwrap();
+        let got: Vec<(u64, bool)> = rows
+            .iter()
+            .map(|r| {
+                assert!(
+                    measured(r) && r["qps"].as_f64().unwrap() > 0.0,
+                    "{key}: {r}"
+                );
+                (
+                    r["clients"].as_u64().unwrap(),
+                    r["server_batching"].as_bool().unwrap(),
+                )
+            })
+            .collect();
+        let want = [1, 8, 32].map(|c| (c, false)).into_iter();
+        let want: Vec<_> = want.chain([1, 8, 32].map(|c| (c, true))).collect();
+        assert_eq!(got, want, "{key}");
+    }
+    assert!(measured(&v["act_floor_32"]), "{}", v["act_floor_32"]);
+    for k in ["register", "weights"] {
+        assert_eq!(v["control"][k]["n"], 200, "{}", v["control"]);
+        assert!(measured(&v["control"][k]), "{}", v["control"]);
+    }
+    let ingest = v["ingest"].as_array().unwrap();
+    assert_eq!(ingest.len(), 3);
+    assert!(
+        ingest
+            .iter()
+            .all(|r| r["env_steps_per_s"].as_f64().unwrap() > 0.0),
+        "{ingest:?}"
+    );
+}
