@@ -755,64 +755,75 @@ impl Hierarchy {
         // Large boxes beyond the 10 nearest to the team are not considered for pairing
         // (2^10 subsets is the most we try).
         let large: Vec<usize> = large.into_iter().take(10).collect();
+        // Every robot's cost of every kind of slot, once: the subsets below share them. The
+        // costs are in thousandths, truncated, as the solver takes integers.
+        let scaled = |c: f32| (c * 1000.0) as i64;
+        let (nl, ns) = (large.len(), small.len());
+        let mut pair_cost = Vec::with_capacity(n * nl);
+        let mut small_cost = Vec::with_capacity(n * ns);
+        for i in 0..n {
+            pair_cost.extend(large.iter().map(|&b| scaled(cost(i, b, 0.5))));
+            small_cost.extend(small.iter().map(|&b| scaled(cost(i, b, 1.0))));
+        }
+        let idle_cost: Vec<i64> = (0..n).map(|i| scaled(idle(i))).collect();
+        /// A slot: the k-th large box, the k-th small box, or idle.
+        #[derive(Clone, Copy)]
+        enum Slot {
+            Pair(usize),
+            Small(usize),
+            Idle,
+        }
+        let mut slots: Vec<Slot> = Vec::new();
+        let mut per_box = vec![0usize; self.boxes];
         let mut best: Option<(f32, Vec<i32>)> = None;
-        for subset in 0u32..(1 << large.len()) {
-            let pairs: Vec<usize> = (0..large.len())
-                .filter(|k| subset & (1 << k) != 0)
-                .map(|k| large[k])
-                .collect();
-            if 2 * pairs.len() > n {
+        for subset in 0u32..(1 << nl) {
+            let paired = subset.count_ones() as usize;
+            if 2 * paired > n {
                 continue;
             }
             // Slots: two per paired large box, one per small box, idle slots to fill up.
-            let mut slots: Vec<Option<(usize, f32)>> = Vec::new();
-            for &b in &pairs {
-                slots.push(Some((b, 0.5)));
-                slots.push(Some((b, 0.5)));
+            slots.clear();
+            for k in (0..nl).filter(|k| subset & (1 << k) != 0) {
+                slots.extend([Slot::Pair(k), Slot::Pair(k)]);
             }
-            for &b in &small {
-                slots.push(Some((b, 1.0)));
-            }
+            slots.extend((0..ns).map(Slot::Small));
             let idle_slots = if idle_for_all {
                 n
             } else {
                 n.saturating_sub(slots.len())
             };
-            slots.extend(std::iter::repeat_n(None, idle_slots));
-            let rows: Vec<Vec<i64>> = (0..n)
-                .map(|i| {
-                    slots
-                        .iter()
-                        .map(|s| {
-                            let c = match s {
-                                Some((b, share)) => cost(i, *b, *share),
-                                None => idle(i),
-                            };
-                            (c * 1000.0) as i64
-                        })
-                        .collect()
-                })
-                .collect();
-            let Ok(m) = Matrix::from_rows(rows) else {
+            slots.extend(std::iter::repeat_n(Slot::Idle, idle_slots));
+            let mut weights = Vec::with_capacity(n * slots.len());
+            for i in 0..n {
+                weights.extend(slots.iter().map(|s| match *s {
+                    Slot::Pair(k) => pair_cost[i * nl + k],
+                    Slot::Small(k) => small_cost[i * ns + k],
+                    Slot::Idle => idle_cost[i],
+                }));
+            }
+            let Ok(m) = Matrix::from_vec(n, slots.len(), weights) else {
                 continue;
             };
             let (total, cols) = kuhn_munkres_min(&m);
+            let box_of = |c: usize| match slots[c] {
+                Slot::Pair(k) => large[k] as i32,
+                Slot::Small(k) => small[k] as i32,
+                Slot::Idle => -1,
+            };
             // A paired box with only one robot (its twin slot went unused) cannot move: make
             // that a bad plan rather than a cheap one.
-            let mut per_box = vec![0usize; self.boxes];
+            per_box.fill(0);
             for &c in &cols {
-                if let Some((b, _)) = slots[c] {
+                if let Ok(b) = usize::try_from(box_of(c)) {
                     per_box[b] += 1;
                 }
             }
-            let broken = pairs.iter().filter(|&&b| per_box[b] < 2).count() as f32;
+            let broken = (0..nl)
+                .filter(|&k| subset & (1 << k) != 0 && per_box[large[k]] < 2)
+                .count() as f32;
             let total = total as f32 / 1000.0 + broken * IDLE_COST;
-            let assign: Vec<i32> = cols
-                .iter()
-                .map(|&c| slots[c].map_or(-1, |(b, _)| b as i32))
-                .collect();
             if best.as_ref().is_none_or(|(t, _)| total < *t) {
-                best = Some((total, assign));
+                best = Some((total, cols.iter().map(|&c| box_of(c)).collect()));
             }
         }
         best.map_or_else(|| vec![-1; n], |(_, a)| a)
