@@ -1,13 +1,14 @@
 //! The gRPC codec of every `boxpush.v1` service: prost's, with a bulk path for the large
-//! packed `float` arrays of a [`pb::TrajectoryChunk`].
+//! packed `float` arrays of a [`pb::TrajectoryChunk`], an [`pb::ActRequest`] and an
+//! [`pb::ActResponse`].
 //!
 //! prost encodes and decodes a packed `repeated float` one element at a time, and its decoder
 //! grows the vector by pushes without reserving: a warehouse chunk (1.6 MB, 400 k floats) took
-//! ≈ 2 ms to decode on the learner's critical path and 3 % of an actor to encode. Here a
-//! chunk's arrays are written as one slice each and read into a vector reserved to size; the
-//! bytes on the wire are standard protobuf (each array one packed field), so any client built
-//! from the .proto reads and writes them. Every other field, and every other message, goes
-//! through prost unchanged.
+//! ≈ 2 ms to decode on the learner's critical path and 3 % of an actor to encode, and an `Act`
+//! request's observations were 7 % of a policy server's CPU. Here those arrays are written as
+//! one slice each and read into a vector reserved to size; the bytes on the wire are standard
+//! protobuf (each array one packed field), so any client built from the .proto reads and
+//! writes them. Every other field, and every other message, goes through prost unchanged.
 
 use std::any::{Any, TypeId};
 use std::marker::PhantomData;
@@ -22,7 +23,7 @@ use tonic::codec::{Codec, DecodeBuf, Decoder, EncodeBuf, Encoder};
 
 use crate::pb;
 
-/// [`tonic_prost::ProstCodec`] with the bulk path for trajectory chunks (module docs).
+/// [`tonic_prost::ProstCodec`] with the bulk path for the messages of [`Bulk`] (module docs).
 #[derive(Debug, Clone)]
 pub struct BulkCodec<T, U> {
     _pd: PhantomData<(T, U)>,
@@ -77,20 +78,68 @@ fn same<A: 'static, B: 'static>(a: A) -> Result<B, A> {
     }
 }
 
+/// A message whose large packed `repeated float` fields are coded in bulk.
+pub trait Bulk: Message + Default + Sized + 'static {
+    /// Field number and contents of each array.
+    fn arrays(&mut self) -> Vec<(u32, &mut Vec<f32>)>;
+}
+
+impl Bulk for pb::TrajectoryChunk {
+    fn arrays(&mut self) -> Vec<(u32, &mut Vec<f32>)> {
+        vec![
+            (12, &mut self.obs),
+            (13, &mut self.state),
+            (14, &mut self.actions),
+            (15, &mut self.logp),
+            (16, &mut self.rewards),
+            (21, &mut self.last_obs),
+            (22, &mut self.last_state),
+            (24, &mut self.agent_rewards),
+        ]
+    }
+}
+
+impl Bulk for pb::ActRequest {
+    fn arrays(&mut self) -> Vec<(u32, &mut Vec<f32>)> {
+        vec![(1, &mut self.obs)]
+    }
+}
+
+impl Bulk for pb::ActResponse {
+    fn arrays(&mut self) -> Vec<(u32, &mut Vec<f32>)> {
+        vec![(1, &mut self.actions), (2, &mut self.logp)]
+    }
+}
+
+/// Encodes `item` in bulk if it is an `M`, else hands it back.
+fn encode_as<M: Bulk, T: 'static>(item: T, buf: &mut impl BufMut) -> Result<(), T> {
+    same::<T, M>(item).map(|m| encode_bulk(m, buf))
+}
+
+/// Decodes an `M` in bulk if `U` is one (`None` if it is not).
+fn decode_as<M: Bulk, U: 'static>(buf: &mut DecodeBuf<'_>) -> Option<Result<U, String>> {
+    if TypeId::of::<U>() != TypeId::of::<M>() {
+        return None;
+    }
+    let bytes = buf.copy_to_bytes(buf.remaining());
+    Some(decode_bulk::<M>(bytes).and_then(|m| {
+        same::<M, U>(m).map_err(|_| "the codec confused two message types".to_string())
+    }))
+}
+
 impl<T: Message + 'static> Encoder for BulkEncoder<T> {
     type Item = T;
     type Error = Status;
 
     fn encode(&mut self, item: T, buf: &mut EncodeBuf<'_>) -> Result<(), Status> {
-        match same::<T, pb::TrajectoryChunk>(item) {
-            Ok(chunk) => {
-                encode_chunk(chunk, buf);
-                Ok(())
-            }
-            Err(item) => item
-                .encode(buf)
-                .map_err(|e| Status::internal(format!("encoding a message: {e}"))),
-        }
+        let Err(item) = encode_as::<pb::TrajectoryChunk, T>(item, buf)
+            .or_else(|item| encode_as::<pb::ActRequest, T>(item, buf))
+            .or_else(|item| encode_as::<pb::ActResponse, T>(item, buf))
+        else {
+            return Ok(());
+        };
+        item.encode(buf)
+            .map_err(|e| Status::internal(format!("encoding a message: {e}")))
     }
 }
 
@@ -99,39 +148,26 @@ impl<U: Message + Default + 'static> Decoder for BulkDecoder<U> {
     type Error = Status;
 
     fn decode(&mut self, buf: &mut DecodeBuf<'_>) -> Result<Option<U>, Status> {
-        let decoded = if TypeId::of::<U>() == TypeId::of::<pb::TrajectoryChunk>() {
-            let bytes = buf.copy_to_bytes(buf.remaining());
-            decode_chunk(bytes).map(|c| same::<pb::TrajectoryChunk, U>(c).ok())
-        } else {
-            U::decode(buf).map(Some).map_err(|e| e.to_string())
-        };
-        decoded.map_err(|e| Status::internal(format!("decoding a message: {e}")))
+        let decoded = decode_as::<pb::TrajectoryChunk, U>(buf)
+            .or_else(|| decode_as::<pb::ActRequest, U>(buf))
+            .or_else(|| decode_as::<pb::ActResponse, U>(buf))
+            .unwrap_or_else(|| U::decode(buf).map_err(|e| e.to_string()));
+        decoded
+            .map(Some)
+            .map_err(|e| Status::internal(format!("decoding a message: {e}")))
     }
 }
 
-/// The chunk's packed float arrays, by field number.
-fn arrays(c: &mut pb::TrajectoryChunk) -> [(u32, &mut Vec<f32>); 8] {
-    [
-        (12, &mut c.obs),
-        (13, &mut c.state),
-        (14, &mut c.actions),
-        (15, &mut c.logp),
-        (16, &mut c.rewards),
-        (21, &mut c.last_obs),
-        (22, &mut c.last_state),
-        (24, &mut c.agent_rewards),
-    ]
-}
-
-/// Writes `c`: prost for everything but the big arrays, then each array as one packed field
+/// Writes `m`: prost for everything but the big arrays, then each array as one packed field
 /// (protobuf parsers accept fields in any order).
-pub fn encode_chunk(mut c: pb::TrajectoryChunk, buf: &mut impl BufMut) {
-    let big: Vec<(u32, Vec<f32>)> = arrays(&mut c)
+pub fn encode_bulk<M: Bulk>(mut m: M, buf: &mut impl BufMut) {
+    let big: Vec<(u32, Vec<f32>)> = m
+        .arrays()
         .into_iter()
         .map(|(tag, v)| (tag, std::mem::take(v)))
         .collect();
     // Only fails for want of space, and a BytesMut-backed buffer grows.
-    let _ = c.encode(buf);
+    let _ = m.encode(buf);
     for (tag, v) in big {
         if v.is_empty() {
             continue;
@@ -154,20 +190,22 @@ fn put_f32s(v: &[f32], buf: &mut impl BufMut) {
     }
 }
 
-/// Reads a chunk: the big arrays' packed fields in bulk, every other field by prost. A chunk
+/// Reads an `M`: the big arrays' packed fields in bulk, every other field by prost. A message
 /// whose arrays come unpacked (legal protobuf, one key per element) is decoded by prost alone.
-pub fn decode_chunk(bytes: Bytes) -> Result<pb::TrajectoryChunk, String> {
+pub fn decode_bulk<M: Bulk>(bytes: Bytes) -> Result<M, String> {
     let mut rest: Vec<u8> = Vec::new();
-    let mut big: [(u32, Vec<f32>); 8] = [12, 13, 14, 15, 16, 21, 22, 24].map(|t| (t, Vec::new()));
+    let mut big: Vec<(u32, Vec<f32>)> = M::default()
+        .arrays()
+        .into_iter()
+        .map(|(t, _)| (t, Vec::new()))
+        .collect();
     let mut cur: &[u8] = &bytes;
     while cur.has_remaining() {
         let start = bytes.len() - cur.len();
         let (tag, wire) = decode_key(&mut cur).map_err(|e| e.to_string())?;
         match big.iter_mut().find(|(t, _)| *t == tag) {
             Some((_, v)) if wire == WireType::LengthDelimited => read_packed(&mut cur, v)?,
-            Some(_) => {
-                return pb::TrajectoryChunk::decode(bytes.clone()).map_err(|e| e.to_string());
-            }
+            Some(_) => return M::decode(bytes.clone()).map_err(|e| e.to_string()),
             None => {
                 skip_field(wire, tag, &mut cur, DecodeContext::default())
                     .map_err(|e| e.to_string())?;
@@ -175,11 +213,11 @@ pub fn decode_chunk(bytes: Bytes) -> Result<pb::TrajectoryChunk, String> {
             }
         }
     }
-    let mut c = pb::TrajectoryChunk::decode(rest.as_slice()).map_err(|e| e.to_string())?;
-    for ((_, dst), (_, v)) in arrays(&mut c).into_iter().zip(big) {
+    let mut m = M::decode(rest.as_slice()).map_err(|e| e.to_string())?;
+    for ((_, dst), (_, v)) in m.arrays().into_iter().zip(big) {
         *dst = v;
     }
-    Ok(c)
+    Ok(m)
 }
 
 fn read_packed(cur: &mut &[u8], v: &mut Vec<f32>) -> Result<(), String> {
@@ -260,17 +298,20 @@ mod tests {
     fn chunks_round_trip_against_prost_both_ways() {
         let c = sample();
         let mut ours = Vec::new();
-        encode_chunk(c.clone(), &mut ours);
+        encode_bulk(c.clone(), &mut ours);
         assert_eq!(pb::TrajectoryChunk::decode(ours.as_slice()).unwrap(), c);
         assert_eq!(ours.len(), c.encoded_len());
         let theirs = Bytes::from(c.encode_to_vec());
-        assert_eq!(decode_chunk(theirs).unwrap(), c);
+        assert_eq!(decode_bulk::<pb::TrajectoryChunk>(theirs).unwrap(), c);
         // Empty arrays are omitted, as prost does.
         let empty = pb::TrajectoryChunk::default();
         let mut buf = Vec::new();
-        encode_chunk(empty.clone(), &mut buf);
+        encode_bulk(empty.clone(), &mut buf);
         assert!(buf.is_empty());
-        assert_eq!(decode_chunk(Bytes::new()).unwrap(), empty);
+        assert_eq!(
+            decode_bulk::<pb::TrajectoryChunk>(Bytes::new()).unwrap(),
+            empty
+        );
     }
 
     /// A packed field split in two parts concatenates; unpacked elements fall back to prost;
@@ -286,30 +327,72 @@ mod tests {
             }
         }
         assert_eq!(
-            decode_chunk(Bytes::from(buf.clone())).unwrap().logp,
+            decode_bulk::<pb::TrajectoryChunk>(Bytes::from(buf.clone()))
+                .unwrap()
+                .logp,
             [1.0, 2.0, 3.0, 4.0]
         );
         let mut unpacked = buf.clone();
         encode_key(15, WireType::ThirtyTwoBit, &mut unpacked);
         unpacked.put_f32_le(5.0);
         assert_eq!(
-            decode_chunk(Bytes::from(unpacked)).unwrap().logp,
+            decode_bulk::<pb::TrajectoryChunk>(Bytes::from(unpacked))
+                .unwrap()
+                .logp,
             [1.0, 2.0, 3.0, 4.0, 5.0]
         );
         let bytes = sample().encode_to_vec();
         for cut in [1, 7, bytes.len() / 2, bytes.len() - 1] {
-            assert!(decode_chunk(Bytes::copy_from_slice(&bytes[..cut])).is_err());
+            assert!(
+                decode_bulk::<pb::TrajectoryChunk>(Bytes::copy_from_slice(&bytes[..cut])).is_err()
+            );
         }
         let mut odd = Vec::new();
         encode_key(12, WireType::LengthDelimited, &mut odd);
         encode_varint(3, &mut odd);
         odd.extend_from_slice(&[0, 0, 0]);
-        assert!(decode_chunk(Bytes::from(odd)).is_err());
+        assert!(decode_bulk::<pb::TrajectoryChunk>(Bytes::from(odd)).is_err());
+    }
+
+    /// `Act`'s messages, with plans and every scalar set, agree with prost both ways.
+    #[test]
+    fn act_messages_round_trip_against_prost_both_ways() {
+        let plans = vec![pb::Plan {
+            assignment: vec![2, -1, 0],
+            age: 3,
+            delivered: 5,
+        }];
+        let req = pb::ActRequest {
+            obs: (0..75).map(|i| i as f32 * 0.3 - 7.0).collect(),
+            num_envs: 3,
+            deterministic: true,
+            seed: 1 << 40,
+            plans: plans.clone(),
+        };
+        let resp = pb::ActResponse {
+            actions: vec![0.25, -1.0, 3.5, 1e-7, f32::MAX, -0.0],
+            logp: vec![-1.5, -2.25, 0.0],
+            policy_version: 17,
+            plans,
+        };
+        fn check<M: Bulk + Clone + PartialEq + std::fmt::Debug>(m: M) {
+            let mut ours = Vec::new();
+            encode_bulk(m.clone(), &mut ours);
+            assert_eq!(M::decode(ours.as_slice()).unwrap(), m);
+            assert_eq!(ours.len(), m.encoded_len());
+            assert_eq!(decode_bulk::<M>(Bytes::from(m.encode_to_vec())).unwrap(), m);
+        }
+        check(req);
+        check(resp);
     }
 
     #[test]
-    fn the_codec_picks_the_bulk_path_for_chunks_only() {
-        assert!(same::<pb::TrajectoryChunk, pb::TrajectoryChunk>(sample()).is_ok());
-        assert!(same::<pb::Bootstrap, pb::TrajectoryChunk>(pb::Bootstrap::default()).is_err());
+    fn the_codec_picks_the_bulk_path_for_the_bulk_messages_only() {
+        let mut buf = Vec::new();
+        assert!(encode_as::<pb::TrajectoryChunk, _>(sample(), &mut buf).is_ok());
+        assert!(encode_as::<pb::ActRequest, _>(pb::ActRequest::default(), &mut buf).is_ok());
+        assert!(encode_as::<pb::ActResponse, _>(pb::ActResponse::default(), &mut buf).is_ok());
+        assert!(encode_as::<pb::TrajectoryChunk, _>(pb::Bootstrap::default(), &mut buf).is_err());
+        assert!(encode_as::<pb::ActRequest, _>(pb::ActResponse::default(), &mut buf).is_err());
     }
 }
