@@ -116,7 +116,8 @@ pub async fn run(scenario: &str, seconds: f64) -> Result<serde_json::Value> {
                     .await?
                     .into_inner();
                 let mut id = 0u64;
-                while Instant::now() < deadline {
+                // At least one chunk per client, however late a loaded machine starts it.
+                loop {
                     let mut t = traj.clone();
                     t.policy_version = version.load(Ordering::Relaxed);
                     tx.send(chunk_from_trajectory(&t, &reg.session, id)).await?;
@@ -126,6 +127,9 @@ pub async fn run(scenario: &str, seconds: f64) -> Result<serde_json::Value> {
                             accepted.fetch_add(1, Ordering::Relaxed);
                         }
                         _ => {}
+                    }
+                    if Instant::now() >= deadline {
+                        break;
                     }
                 }
                 Ok::<(), anyhow::Error>(())
@@ -253,7 +257,8 @@ async fn closed_loop(c: &Connect, clients: usize, seconds: f64, rpc: Rpc) -> Res
             _ => None,
         };
         let mut lat = Vec::new();
-        while Instant::now() < deadline {
+        // At least one call per client, however late a loaded machine starts it.
+        loop {
             let t = Instant::now();
             match &rpc {
                 Rpc::Act(obs) => {
@@ -272,6 +277,9 @@ async fn closed_loop(c: &Connect, clients: usize, seconds: f64, rpc: Rpc) -> Res
                 }
             }
             lat.push(t.elapsed().as_secs_f64() * 1e6);
+            if Instant::now() >= deadline {
+                break;
+            }
         }
         Ok::<Vec<f64>, anyhow::Error>(lat)
     };

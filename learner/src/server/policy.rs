@@ -264,9 +264,7 @@ impl PolicySvc {
     pub fn new(state: Arc<PolicyState>) -> Self {
         Self { state }
     }
-}
 
-impl PolicySvc {
     /// One `Act` request, validated and answered (shared by `Act` and `ActStream`).
     async fn answer(&self, r: pb::ActRequest) -> std::result::Result<pb::ActResponse, Status> {
         let size = r.encoded_len();
