@@ -187,14 +187,8 @@ pub async fn run(scenario: &str, seconds: f64) -> Result<serde_json::Value> {
             (&mut act_stream, Rpc::ActStream(obs.clone())),
         ] {
             for clients in [1usize, 8, 32] {
-                let start = Instant::now();
-                let all = closed_loop(&c, clients, seconds / 2.0, rpc.clone()).await?;
-                let secs = start.elapsed().as_secs_f64();
-                let qps = all.len() as f64 / secs;
-                let mut row = percentiles(all);
+                let mut row = measure(&c, clients, seconds / 2.0, rpc.clone()).await?;
                 row["server_batching"] = json!(max_batch > 1);
-                row["clients"] = json!(clients);
-                row["qps"] = json!(qps);
                 rows.push(row);
             }
         }
@@ -296,12 +290,18 @@ async fn closed_loop(c: &Connect, clients: usize, seconds: f64, rpc: Rpc) -> Res
 /// The gRPC stack's own latency at 32 concurrent clients on this machine: `GetPolicyInfo`,
 /// which runs no forward pass, timed exactly as `Act` is. `Act`'s p99 cannot go below it.
 async fn stack_floor(c: &Connect, seconds: f64) -> Result<serde_json::Value> {
+    let mut row = measure(c, 32, seconds, Rpc::Info).await?;
+    row["rpc"] = json!("GetPolicyInfo");
+    Ok(row)
+}
+
+/// One row: [`closed_loop`]'s p50/p99, with the client count and the QPS over the phase.
+async fn measure(c: &Connect, clients: usize, seconds: f64, rpc: Rpc) -> Result<serde_json::Value> {
     let start = Instant::now();
-    let all = closed_loop(c, 32, seconds, Rpc::Info).await?;
+    let all = closed_loop(c, clients, seconds, rpc).await?;
     let qps = all.len() as f64 / start.elapsed().as_secs_f64();
     let mut row = percentiles(all);
-    row["rpc"] = json!("GetPolicyInfo");
-    row["clients"] = json!(32);
+    row["clients"] = json!(clients);
     row["qps"] = json!(qps);
     Ok(row)
 }
