@@ -36,7 +36,7 @@
 //!   at once.
 
 use boxpush_sim::EnvSpec;
-use pathfinding::kuhn_munkres::kuhn_munkres_min;
+use pathfinding::kuhn_munkres::kuhn_munkres;
 use pathfinding::matrix::Matrix;
 use serde::{Deserialize, Serialize};
 
@@ -756,8 +756,9 @@ impl Hierarchy {
         // (2^10 subsets is the most we try).
         let large: Vec<usize> = large.into_iter().take(10).collect();
         // Every robot's cost of every kind of slot, once: the subsets below share them. The
-        // costs are in thousandths, truncated, as the solver takes integers.
-        let scaled = |c: f32| (c * 1000.0) as i64;
+        // costs are in thousandths, truncated, as the solver takes integers, and negated: the
+        // solver maximises (`kuhn_munkres_min` is it on a negated copy of the matrix).
+        let scaled = |c: f32| -((c * 1000.0) as i64);
         let (nl, ns) = (large.len(), small.len());
         let mut pair_cost = Vec::with_capacity(n * nl);
         let mut small_cost = Vec::with_capacity(n * ns);
@@ -804,7 +805,8 @@ impl Hierarchy {
             let Ok(m) = Matrix::from_vec(n, slots.len(), weights) else {
                 continue;
             };
-            let (total, cols) = kuhn_munkres_min(&m);
+            let (total, cols) = kuhn_munkres(&m);
+            let total = -total;
             let box_of = |c: usize| match slots[c] {
                 Slot::Pair(k) => large[k] as i32,
                 Slot::Small(k) => small[k] as i32,
