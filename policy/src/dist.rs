@@ -30,7 +30,9 @@ use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{PolicyError, Result};
-use crate::special::{beta_entropy, beta_log_density, digamma, lbeta, one_plus_softplus};
+use crate::special::{
+    beta_entropy, beta_log_density, beta_log_density_f64, digamma, lbeta, one_plus_softplus,
+};
 
 /// `ln(2π) / 2`.
 const HALF_LN_2PI: f64 = 0.918_938_533_204_672_8;
@@ -119,6 +121,27 @@ fn to_host_f64(t: &Tensor) -> Result<Vec<f64>> {
         .to_vec1::<f64>()?)
 }
 
+/// Action dimensions up to which [`ActionDist::act`] evaluates on the host: candle sums the
+/// first 32 floats of a row one by one from zero, as the host path does; beyond that it
+/// sums in SIMD lanes, in another order.
+const HOST_MAX_ACTION_DIM: usize = 32;
+
+/// Whether a distribution with parameters like `t` `[M, A]` is evaluated on the host.
+fn host_ok(t: &Tensor) -> bool {
+    t.device().is_cpu()
+        && t.dtype() == DType::F32
+        && t.dim(1).is_ok_and(|a| a < HOST_MAX_ACTION_DIM)
+}
+
+fn to_host_f32(t: &Tensor) -> Result<Vec<f32>> {
+    Ok(t.detach().flatten_all()?.to_vec1::<f32>()?)
+}
+
+/// `0 + x₀ + x₁ + …` in f32, in order: candle's sum over a short last dimension.
+fn sum_f32(xs: impl Iterator<Item = f32>) -> f32 {
+    xs.fold(0.0, |acc, x| acc + x)
+}
+
 /// Diagonal Gaussian `N(mean, diag(exp(log_std)²))` over `[M, A]`.
 ///
 /// `log_std` may be a state-independent parameter of shape `[A]` (cleanrl's `actor_logstd`,
@@ -188,6 +211,44 @@ impl DiagNormal {
         let noise = host_tensor(noise, &self.mean)?;
         let std = self.log_std.detach().exp()?;
         Ok((self.mean.detach() + (std * noise)?)?)
+    }
+
+    /// [`ActionDist::act`] on the host: [`DiagNormal::mode`] or [`DiagNormal::sample`], then
+    /// [`DiagNormal::log_prob`], each written with the tensor path's f32 operations in its order
+    /// (`x * m + a` is candle's affine op, which `tensor * f64` and `tensor - f64` run).
+    fn act_host<R: Rng + ?Sized>(
+        &self,
+        rng: &mut R,
+        deterministic: bool,
+    ) -> Result<(Vec<f32>, Vec<f32>)> {
+        let (_, a_dim) = self.mean.dims2()?;
+        let mean = to_host_f32(&self.mean)?;
+        let log_std = to_host_f32(&self.log_std)?;
+        let actions: Vec<f32> = if deterministic {
+            mean.clone()
+        } else {
+            // Every draw first, row-major, as `sample` takes them.
+            let noise: Vec<f64> = (0..mean.len())
+                .map(|_| StandardNormal.sample(rng))
+                .collect();
+            mean.iter()
+                .zip(&log_std)
+                .zip(&noise)
+                .map(|((&mu, &ls), &e)| mu + ls.exp() * e as f32)
+                .collect()
+        };
+        let shift = (-HALF_LN_2PI) as f32;
+        let logp = actions
+            .chunks(a_dim)
+            .zip(mean.chunks(a_dim).zip(log_std.chunks(a_dim)))
+            .map(|(a, (mu, ls))| {
+                sum_f32((0..a_dim).map(|j| {
+                    let z = (a[j] - mu[j]) * (-ls[j]).exp();
+                    ((z * z * -0.5 + 0.0) - ls[j]) * 1.0 + shift
+                }))
+            })
+            .collect();
+        Ok((actions, logp))
     }
 }
 
@@ -336,6 +397,58 @@ impl Beta {
         }
         let x = host_tensor(x, &self.alpha)?;
         self.to_range(&x.detach())
+    }
+
+    /// [`ActionDist::act`] on the host: [`Beta::mode`] or [`Beta::sample`], then
+    /// [`Beta::log_prob`], each written with the tensor path's f32 operations in its order
+    /// (the density itself is the fused op's own f64 function).
+    fn act_host<R: Rng + ?Sized>(
+        &self,
+        rng: &mut R,
+        deterministic: bool,
+    ) -> Result<(Vec<f32>, Vec<f32>)> {
+        let (_, a_dim) = self.alpha.dims2()?;
+        let alpha = to_host_f32(&self.alpha)?;
+        let beta = to_host_f32(&self.beta)?;
+        let low = to_host_f32(&self.low)?;
+        let high = to_host_f32(&self.high)?;
+        let scale: Vec<f32> = high.iter().zip(&low).map(|(h, l)| h - l).collect();
+        let mut actions = Vec::with_capacity(alpha.len());
+        for (k, (&a, &b)) in alpha.iter().zip(&beta).enumerate() {
+            let x = if deterministic {
+                let denom = (a + b) * 1.0 + -2.0;
+                if denom >= 1e-6_f64 as f32 {
+                    (a * 1.0 + -1.0) / denom
+                } else {
+                    a / (a + b)
+                }
+            } else {
+                let (a, b) = (f64::from(a), f64::from(b));
+                let d = rand_distr::Beta::new(a, b).map_err(|e| {
+                    PolicyError::non_finite(format!("beta parameters ({a}, {b}): {e}"))
+                })?;
+                d.sample(rng) as f32
+            };
+            let j = k % a_dim;
+            actions.push(x * scale[j] + low[j]);
+        }
+        // candle's clamp is `maximum` then `minimum`, with the bounds rounded to f32.
+        let (lo, hi) = (BETA_X_EPS as f32, (1.0 - BETA_X_EPS) as f32);
+        let log_scale = sum_f32(scale.iter().map(|s| s.ln()));
+        let logp = (0..alpha.len() / a_dim)
+            .map(|r| {
+                let lp = sum_f32((0..a_dim).map(|j| {
+                    let k = r * a_dim + j;
+                    let x = (actions[k] - low[j]) / scale[j];
+                    let x = if x < lo { lo } else { x };
+                    let x = if x > hi { hi } else { x };
+                    let (a, b) = (f64::from(alpha[k]), f64::from(beta[k]));
+                    beta_log_density_f64(a, b, f64::from(x)) as f32
+                }));
+                lp - log_scale
+            })
+            .collect();
+        Ok((actions, logp))
     }
 }
 
@@ -571,6 +684,44 @@ impl ActionDist {
             Self::Categorical(d) => d.sample(rng),
         }
     }
+
+    /// Acting (rollouts, `Act`): the mode when `deterministic`, else a sample drawn from `rng`,
+    /// with its log-prob → actions `[M·A]`, log-probs `[M]`.
+    ///
+    /// A Normal or a Beta over f32 on the CPU (action dim below 32) is evaluated on the host,
+    /// in a few scalar loops over the parameters instead of some twenty candle ops on a handful
+    /// of numbers: the same f32 operations in the same order and the same draws from `rng` as
+    /// [`ActionDist::act_tensors`], so the same bits (tested). Anything else runs the tensors.
+    pub fn act<R: Rng + ?Sized>(
+        &self,
+        rng: &mut R,
+        deterministic: bool,
+    ) -> Result<(Vec<f32>, Vec<f32>)> {
+        match self {
+            Self::Normal(d) if host_ok(&d.mean) => d.act_host(rng, deterministic),
+            Self::Beta(d) if host_ok(&d.alpha) => d.act_host(rng, deterministic),
+            _ => self.act_tensors(rng, deterministic),
+        }
+    }
+
+    /// [`ActionDist::act`] with tensor ops: [`ActionDist::mode`] or [`ActionDist::sample`],
+    /// then [`ActionDist::log_prob`].
+    pub fn act_tensors<R: Rng + ?Sized>(
+        &self,
+        rng: &mut R,
+        deterministic: bool,
+    ) -> Result<(Vec<f32>, Vec<f32>)> {
+        let a = if deterministic {
+            self.mode()?
+        } else {
+            self.sample(rng)?
+        };
+        let logp = self.log_prob(&a)?;
+        let host = |t: Tensor| -> Result<Vec<f32>> {
+            Ok(t.flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>()?)
+        };
+        Ok((host(a)?, host(logp)?))
+    }
 }
 
 #[cfg(test)]
@@ -612,6 +763,98 @@ mod tests {
             .unwrap()
             .to_dtype(dtype)
             .unwrap()
+    }
+
+    /// The host path of `act` against the tensor path, bit for bit: Normal with a parameter
+    /// log-std (capped or not) and with a state-dependent one, Beta, modes and seeded samples,
+    /// over heads from moderate to saturated (a flat Beta whose mode falls back to its mean,
+    /// samples clamped at the bounds).
+    #[test]
+    fn acting_on_the_host_gives_the_tensor_paths_bits() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let dev = Device::Cpu;
+        let mut checked = 0;
+        for a_dim in [1usize, 2, 3] {
+            let (low, high): (Vec<f32>, Vec<f32>) = (0..a_dim)
+                .map(|j| [(-1.0, 1.0), (0.0, 2.5), (-0.3, 0.7)][j])
+                .unzip();
+            let (low, high) = (
+                Tensor::new(low.as_slice(), &dev).unwrap(),
+                Tensor::new(high.as_slice(), &dev).unwrap(),
+            );
+            for spread in [0.5f32, 3.0, 40.0] {
+                let m = 29;
+                let mut head: Vec<f32> = (0..m * 2 * a_dim)
+                    .map(|_| rng.random_range(-spread..spread))
+                    .collect();
+                // A flat Beta (α = β = 1 to f32) and a zero head.
+                head[..2 * a_dim].fill(-60.0);
+                head[2 * a_dim..4 * a_dim].fill(0.0);
+                let wide = Tensor::from_vec(head.clone(), (m, 2 * a_dim), &dev).unwrap();
+                let narrow = wide.narrow(1, 0, a_dim).unwrap().contiguous().unwrap();
+                let ls: Vec<f32> = (0..a_dim).map(|_| rng.random_range(-3.0..1.0)).collect();
+                let ls = Tensor::new(ls.as_slice(), &dev).unwrap();
+                let capped = crate::model::capped_log_std(&ls, -0.5).unwrap();
+                let dists = [
+                    ActionDist::from_head(DistKind::Normal, &narrow, Some(&ls), &low, &high),
+                    ActionDist::from_head(DistKind::Normal, &narrow, Some(&capped), &low, &high),
+                    ActionDist::from_head(DistKind::Normal, &wide, None, &low, &high),
+                    ActionDist::from_head(DistKind::Beta, &wide, None, &low, &high),
+                ];
+                for d in dists {
+                    let d = d.unwrap();
+                    for (deterministic, seed) in [(true, 0), (false, 1), (false, 2)] {
+                        let host = d
+                            .act(&mut ChaCha8Rng::seed_from_u64(seed), deterministic)
+                            .unwrap();
+                        let tensors = d
+                            .act_tensors(&mut ChaCha8Rng::seed_from_u64(seed), deterministic)
+                            .unwrap();
+                        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                        let what = format!(
+                            "{:?} A={a_dim} spread={spread} det={deterministic}",
+                            d.kind()
+                        );
+                        assert_eq!(bits(&host.0), bits(&tensors.0), "actions, {what}");
+                        assert_eq!(bits(&host.1), bits(&tensors.1), "log-probs, {what}");
+                        assert_eq!(host.1.len(), m, "{what}");
+                        assert!(host.1.iter().all(|l| l.is_finite()), "{what}: {:?}", host.1);
+                        checked += 1;
+                    }
+                }
+            }
+        }
+        assert_eq!(checked, 3 * 3 * 4 * 3);
+    }
+
+    /// A Beta sample that lands on a bound (x clamped before the logs) is handled the same way
+    /// on both paths, and a NaN head is the same clear error.
+    #[test]
+    fn acting_on_the_host_matches_at_the_bounds_and_refuses_nan() {
+        let dev = Device::Cpu;
+        let (low, high) = (t1(&[-1.0], DType::F32), t1(&[1.0], DType::F32));
+        // α huge, β = 1: samples crowd at the upper bound.
+        let head = Tensor::new(&[[80.0f32, -80.0], [-80.0, 80.0]], &dev).unwrap();
+        let d = ActionDist::from_head(DistKind::Beta, &head, None, &low, &high).unwrap();
+        for seed in 0..20 {
+            let a = d.act(&mut ChaCha8Rng::seed_from_u64(seed), false).unwrap();
+            let b = d
+                .act_tensors(&mut ChaCha8Rng::seed_from_u64(seed), false)
+                .unwrap();
+            assert_eq!(a, b, "seed {seed}");
+        }
+        let nan = Tensor::new(&[[f32::NAN, 0.0]], &dev).unwrap();
+        let d = ActionDist::from_head(DistKind::Beta, &nan, None, &low, &high).unwrap();
+        let e = d
+            .act(&mut ChaCha8Rng::seed_from_u64(0), false)
+            .unwrap_err()
+            .to_string();
+        let t = d
+            .act_tensors(&mut ChaCha8Rng::seed_from_u64(0), false)
+            .unwrap_err()
+            .to_string();
+        assert_eq!(e, t);
+        assert!(e.contains("beta parameters"), "{e}");
     }
 
     #[test]

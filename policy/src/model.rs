@@ -509,14 +509,7 @@ impl Actor {
     ) -> Result<(Vec<f32>, Vec<f32>)> {
         let rows = obs.len() / self.spec.obs_dim;
         let t = Tensor::from_slice(obs, rows * self.spec.obs_dim, &Device::Cpu)?;
-        let d = self.dist(&self.inputs(&t)?)?;
-        let a = if deterministic {
-            d.mode()?
-        } else {
-            d.sample(rng)?
-        };
-        let logp = d.log_prob(&a)?;
-        Ok((a.flatten_all()?.to_vec1()?, logp.to_vec1()?))
+        self.dist(&self.inputs(&t)?)?.act(rng, deterministic)
     }
 
     /// The spec the actor was built for.
@@ -623,14 +616,7 @@ impl HighLevelActor {
         deterministic: bool,
     ) -> Result<(Vec<f32>, Vec<f32>)> {
         let t = Tensor::from_slice(obs, obs.len(), &Device::Cpu)?;
-        let d = self.dist(&t)?;
-        let a = if deterministic {
-            d.mode()?
-        } else {
-            d.sample(rng)?
-        };
-        let logp = d.log_prob(&a)?;
-        Ok((a.flatten_all()?.to_vec1()?, logp.to_vec1()?))
+        self.dist(&t)?.act(rng, deterministic)
     }
 
     /// Every choice's log-probability for flat observations: `[B·N, choices]`, row-major

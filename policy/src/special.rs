@@ -46,6 +46,13 @@ pub fn lgamma_f64(x: f64) -> f64 {
     (y - 0.5) * y.ln() - y + HALF_LN_2PI + r * inner - shift
 }
 
+/// `(α−1) ln x + (β−1) ln(1−x) − ln B(α, β)` for one element (the fused op's forward, and the
+/// host-side action path's, so both give the same bits).
+pub fn beta_log_density_f64(a: f64, b: f64, x: f64) -> f64 {
+    (a - 1.0) * x.ln() + (b - 1.0) * (1.0 - x).ln() - lgamma_f64(a) - lgamma_f64(b)
+        + lgamma_f64(a + b)
+}
+
 /// `ψ(x)` for one `x > 0`.
 pub fn digamma_f64(x: f64) -> f64 {
     let mut acc = 0.0;
@@ -259,10 +266,7 @@ impl candle_core::CustomOp3 for BetaLogDensity {
             .iter()
             .zip(&b)
             .zip(&x)
-            .map(|((a, b), x)| {
-                (a - 1.0) * x.ln() + (b - 1.0) * (1.0 - x).ln() - lgamma_f64(*a) - lgamma_f64(*b)
-                    + lgamma_f64(a + b)
-            })
+            .map(|((a, b), x)| beta_log_density_f64(*a, *b, *x))
             .collect();
         Ok((storage_like(s1, out), l1.shape().clone()))
     }
