@@ -55,7 +55,11 @@ fn matmul(
     {
         candle_core::bail!("matmul: a layout reaches past its storage");
     }
-    let parallelism = match candle_core::utils::get_num_threads() {
+    // candle's thread count, read once: candle's own matmul reads `RAYON_NUM_THREADS` from the
+    // environment on every call (a lock and a scan of the environment, ~1 % of a policy
+    // server), and the process sets it once at start-up.
+    static THREADS: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    let parallelism = match *THREADS.get_or_init(candle_core::utils::get_num_threads) {
         t if t > 1 => gemm::Parallelism::Rayon(t),
         _ => gemm::Parallelism::None,
     };
