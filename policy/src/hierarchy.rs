@@ -36,8 +36,6 @@
 //!   at once.
 
 use boxpush_sim::EnvSpec;
-use pathfinding::kuhn_munkres::kuhn_munkres;
-use pathfinding::matrix::Matrix;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{PolicyError, Result};
@@ -757,7 +755,7 @@ impl Hierarchy {
         let large: Vec<usize> = large.into_iter().take(10).collect();
         // Every robot's cost of every kind of slot, once: the subsets below share them. The
         // costs are in thousandths, truncated, as the solver takes integers, and negated: the
-        // solver maximises (`kuhn_munkres_min` is it on a negated copy of the matrix).
+        // solver maximises.
         let scaled = |c: f32| -((c * 1000.0) as i64);
         let (nl, ns) = (large.len(), small.len());
         let mut pair_cost = Vec::with_capacity(n * nl);
@@ -777,6 +775,8 @@ impl Hierarchy {
         let mut slots: Vec<Slot> = Vec::new();
         let mut per_box = vec![0usize; self.boxes];
         let mut best: Option<(f32, Vec<i32>)> = None;
+        let mut solver = crate::assign::Solver::default();
+        let mut weights = Vec::new();
         for subset in 0u32..(1 << nl) {
             let paired = subset.count_ones() as usize;
             if 2 * paired > n {
@@ -794,7 +794,7 @@ impl Hierarchy {
                 n.saturating_sub(slots.len())
             };
             slots.extend(std::iter::repeat_n(Slot::Idle, idle_slots));
-            let mut weights = Vec::with_capacity(n * slots.len());
+            weights.clear();
             for i in 0..n {
                 weights.extend(slots.iter().map(|s| match *s {
                     Slot::Pair(k) => pair_cost[i * nl + k],
@@ -802,10 +802,10 @@ impl Hierarchy {
                     Slot::Idle => idle_cost[i],
                 }));
             }
-            let Ok(m) = Matrix::from_vec(n, slots.len(), weights) else {
+            if n > slots.len() {
                 continue;
-            };
-            let (total, cols) = kuhn_munkres(&m);
+            }
+            let (total, cols) = solver.solve(n, slots.len(), &weights);
             let total = -total;
             let box_of = |c: usize| match slots[c] {
                 Slot::Pair(k) => large[k] as i32,
@@ -815,7 +815,7 @@ impl Hierarchy {
             // A paired box with only one robot (its twin slot went unused) cannot move: make
             // that a bad plan rather than a cheap one.
             per_box.fill(0);
-            for &c in &cols {
+            for &c in cols {
                 if let Ok(b) = usize::try_from(box_of(c)) {
                     per_box[b] += 1;
                 }

@@ -19,6 +19,7 @@
 //! - [`worker`]: a rollout worker and the sink/source traits it talks through.
 
 pub mod agent;
+pub mod assign;
 pub mod config;
 pub mod dist;
 pub mod error;
