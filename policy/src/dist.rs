@@ -32,6 +32,7 @@ use serde::{Deserialize, Serialize};
 use crate::error::{PolicyError, Result};
 use crate::special::{
     beta_entropy, beta_log_density, beta_log_density_f64, digamma, lbeta, one_plus_softplus,
+    one_plus_softplus_f64,
 };
 
 /// `ln(2π) / 2`.
@@ -213,9 +214,7 @@ impl DiagNormal {
         Ok((self.mean.detach() + (std * noise)?)?)
     }
 
-    /// [`ActionDist::act`] on the host: [`DiagNormal::mode`] or [`DiagNormal::sample`], then
-    /// [`DiagNormal::log_prob`], each written with the tensor path's f32 operations in its order
-    /// (`x * m + a` is candle's affine op, which `tensor * f64` and `tensor - f64` run).
+    /// [`ActionDist::act`] on the host ([`normal_act_host`] on this distribution's values).
     fn act_host<R: Rng + ?Sized>(
         &self,
         rng: &mut R,
@@ -224,32 +223,46 @@ impl DiagNormal {
         let (_, a_dim) = self.mean.dims2()?;
         let mean = to_host_f32(&self.mean)?;
         let log_std = to_host_f32(&self.log_std)?;
-        let actions: Vec<f32> = if deterministic {
-            mean.clone()
-        } else {
-            // Every draw first, row-major, as `sample` takes them.
-            let noise: Vec<f64> = (0..mean.len())
-                .map(|_| StandardNormal.sample(rng))
-                .collect();
-            mean.iter()
-                .zip(&log_std)
-                .zip(&noise)
-                .map(|((&mu, &ls), &e)| mu + ls.exp() * e as f32)
-                .collect()
-        };
-        let shift = (-HALF_LN_2PI) as f32;
-        let logp = actions
-            .chunks(a_dim)
-            .zip(mean.chunks(a_dim).zip(log_std.chunks(a_dim)))
-            .map(|(a, (mu, ls))| {
-                sum_f32((0..a_dim).map(|j| {
-                    let z = (a[j] - mu[j]) * (-ls[j]).exp();
-                    ((z * z * -0.5 + 0.0) - ls[j]) * 1.0 + shift
-                }))
-            })
-            .collect();
-        Ok((actions, logp))
+        Ok(normal_act_host(&mean, &log_std, a_dim, rng, deterministic))
     }
+}
+
+/// Acting with a Normal on the host: [`DiagNormal::mode`] or [`DiagNormal::sample`], then
+/// [`DiagNormal::log_prob`], each written with the tensor path's f32 operations in its order
+/// (`x * m + a` is candle's affine op, which `tensor * f64` and `tensor - f64` run). `mean` and
+/// `log_std` are `[M, A]` row-major.
+fn normal_act_host<R: Rng + ?Sized>(
+    mean: &[f32],
+    log_std: &[f32],
+    a_dim: usize,
+    rng: &mut R,
+    deterministic: bool,
+) -> (Vec<f32>, Vec<f32>) {
+    let actions: Vec<f32> = if deterministic {
+        mean.to_vec()
+    } else {
+        // Every draw first, row-major, as `sample` takes them.
+        let noise: Vec<f64> = (0..mean.len())
+            .map(|_| StandardNormal.sample(rng))
+            .collect();
+        mean.iter()
+            .zip(log_std)
+            .zip(&noise)
+            .map(|((&mu, &ls), &e)| mu + ls.exp() * e as f32)
+            .collect()
+    };
+    let shift = (-HALF_LN_2PI) as f32;
+    let logp = actions
+        .chunks(a_dim)
+        .zip(mean.chunks(a_dim).zip(log_std.chunks(a_dim)))
+        .map(|(a, (mu, ls))| {
+            sum_f32((0..a_dim).map(|j| {
+                let z = (a[j] - mu[j]) * (-ls[j]).exp();
+                ((z * z * -0.5 + 0.0) - ls[j]) * 1.0 + shift
+            }))
+        })
+        .collect();
+    (actions, logp)
 }
 
 /// Beta(α, β) on the unit interval, affinely mapped to `[low, high]` per action dimension.
@@ -399,9 +412,7 @@ impl Beta {
         self.to_range(&x.detach())
     }
 
-    /// [`ActionDist::act`] on the host: [`Beta::mode`] or [`Beta::sample`], then
-    /// [`Beta::log_prob`], each written with the tensor path's f32 operations in its order
-    /// (the density itself is the fused op's own f64 function).
+    /// [`ActionDist::act`] on the host ([`beta_act_host`] on this distribution's values).
     fn act_host<R: Rng + ?Sized>(
         &self,
         rng: &mut R,
@@ -412,44 +423,59 @@ impl Beta {
         let beta = to_host_f32(&self.beta)?;
         let low = to_host_f32(&self.low)?;
         let high = to_host_f32(&self.high)?;
-        let scale: Vec<f32> = high.iter().zip(&low).map(|(h, l)| h - l).collect();
-        let mut actions = Vec::with_capacity(alpha.len());
-        for (k, (&a, &b)) in alpha.iter().zip(&beta).enumerate() {
-            let x = if deterministic {
-                let denom = (a + b) * 1.0 + -2.0;
-                if denom >= 1e-6_f64 as f32 {
-                    (a * 1.0 + -1.0) / denom
-                } else {
-                    a / (a + b)
-                }
-            } else {
-                let (a, b) = (f64::from(a), f64::from(b));
-                let d = rand_distr::Beta::new(a, b).map_err(|e| {
-                    PolicyError::non_finite(format!("beta parameters ({a}, {b}): {e}"))
-                })?;
-                d.sample(rng) as f32
-            };
-            let j = k % a_dim;
-            actions.push(x * scale[j] + low[j]);
-        }
-        // candle's clamp is `maximum` then `minimum`, with the bounds rounded to f32.
-        let (lo, hi) = (BETA_X_EPS as f32, (1.0 - BETA_X_EPS) as f32);
-        let log_scale = sum_f32(scale.iter().map(|s| s.ln()));
-        let logp = (0..alpha.len() / a_dim)
-            .map(|r| {
-                let lp = sum_f32((0..a_dim).map(|j| {
-                    let k = r * a_dim + j;
-                    let x = (actions[k] - low[j]) / scale[j];
-                    let x = if x < lo { lo } else { x };
-                    let x = if x > hi { hi } else { x };
-                    let (a, b) = (f64::from(alpha[k]), f64::from(beta[k]));
-                    beta_log_density_f64(a, b, f64::from(x)) as f32
-                }));
-                lp - log_scale
-            })
-            .collect();
-        Ok((actions, logp))
+        beta_act_host(&alpha, &beta, &low, &high, a_dim, rng, deterministic)
     }
+}
+
+/// Acting with a Beta on the host: [`Beta::mode`] or [`Beta::sample`], then
+/// [`Beta::log_prob`], each written with the tensor path's f32 operations in its order (the
+/// density itself is the fused op's own f64 function). `alpha`, `beta` are `[M, A]`
+/// row-major, `low`, `high` `[A]`.
+fn beta_act_host<R: Rng + ?Sized>(
+    alpha: &[f32],
+    beta: &[f32],
+    low: &[f32],
+    high: &[f32],
+    a_dim: usize,
+    rng: &mut R,
+    deterministic: bool,
+) -> Result<(Vec<f32>, Vec<f32>)> {
+    let scale: Vec<f32> = high.iter().zip(low).map(|(h, l)| h - l).collect();
+    let mut actions = Vec::with_capacity(alpha.len());
+    for (k, (&a, &b)) in alpha.iter().zip(beta).enumerate() {
+        let x = if deterministic {
+            let denom = (a + b) * 1.0 + -2.0;
+            if denom >= 1e-6_f64 as f32 {
+                (a * 1.0 + -1.0) / denom
+            } else {
+                a / (a + b)
+            }
+        } else {
+            let (a, b) = (f64::from(a), f64::from(b));
+            let d = rand_distr::Beta::new(a, b)
+                .map_err(|e| PolicyError::non_finite(format!("beta parameters ({a}, {b}): {e}")))?;
+            d.sample(rng) as f32
+        };
+        let j = k % a_dim;
+        actions.push(x * scale[j] + low[j]);
+    }
+    // candle's clamp is `maximum` then `minimum`, with the bounds rounded to f32.
+    let (lo, hi) = (BETA_X_EPS as f32, (1.0 - BETA_X_EPS) as f32);
+    let log_scale = sum_f32(scale.iter().map(|s| s.ln()));
+    let logp = (0..alpha.len() / a_dim)
+        .map(|r| {
+            let lp = sum_f32((0..a_dim).map(|j| {
+                let k = r * a_dim + j;
+                let x = (actions[k] - low[j]) / scale[j];
+                let x = if x < lo { lo } else { x };
+                let x = if x > hi { hi } else { x };
+                let (a, b) = (f64::from(alpha[k]), f64::from(beta[k]));
+                beta_log_density_f64(a, b, f64::from(x)) as f32
+            }));
+            lp - log_scale
+        })
+        .collect();
+    Ok((actions, logp))
 }
 
 /// Logit given to choices that are not allowed: `exp` of it underflows to exactly 0.
@@ -552,6 +578,26 @@ impl Categorical {
     }
 }
 
+/// Checks a policy head's width for `kind` and returns the action dim.
+fn check_head(
+    kind: DistKind,
+    head: &Tensor,
+    log_std: Option<&Tensor>,
+    low: &Tensor,
+) -> Result<usize> {
+    let (_, width) = check_rank2("policy head", head)?;
+    let a_dim = low.dim(0)?;
+    let want = kind.head_dim(a_dim, log_std.is_none());
+    if width != want {
+        return Err(PolicyError::shape(
+            format!("{kind} policy head"),
+            format!("[M, {want}] for action dim {a_dim}"),
+            format!("{:?}", head.dims()),
+        ));
+    }
+    Ok(a_dim)
+}
+
 /// A policy's action distribution, any family, with the same method set.
 #[derive(Debug, Clone)]
 pub enum ActionDist {
@@ -576,16 +622,7 @@ impl ActionDist {
         low: &Tensor,
         high: &Tensor,
     ) -> Result<Self> {
-        let (_, width) = check_rank2("policy head", head)?;
-        let a_dim = low.dim(0)?;
-        let want = kind.head_dim(a_dim, log_std.is_none());
-        if width != want {
-            return Err(PolicyError::shape(
-                format!("{kind} policy head"),
-                format!("[M, {want}] for action dim {a_dim}"),
-                format!("{:?}", head.dims()),
-            ));
-        }
+        let a_dim = check_head(kind, head, log_std, low)?;
         match (kind, log_std) {
             (DistKind::Normal, Some(ls)) => Ok(Self::Normal(DiagNormal::new(head.clone(), ls)?)),
             (DistKind::Normal, None) => {
@@ -602,6 +639,76 @@ impl ActionDist {
                     low.clone(),
                     high.clone(),
                 )?))
+            }
+            (DistKind::Beta, Some(_)) => Err(PolicyError::config(
+                "the beta distribution takes no log_std parameter",
+            )),
+        }
+    }
+
+    /// [`ActionDist::from_head`] then [`ActionDist::act`] in one, for acting. On the host
+    /// (as `act`), the head's values are read once and the distribution's parameters computed
+    /// from them there, with the same bits as `from_head`'s ops (`1 + softplus` is the fused
+    /// op's own f64 function); this skips the head's split, copies and the softplus ops too.
+    pub fn act_from_head<R: Rng + ?Sized>(
+        kind: DistKind,
+        head: &Tensor,
+        log_std: Option<&Tensor>,
+        low: &Tensor,
+        high: &Tensor,
+        rng: &mut R,
+        deterministic: bool,
+    ) -> Result<(Vec<f32>, Vec<f32>)> {
+        let a_dim = check_head(kind, head, log_std, low)?;
+        let f32s = [low, high]
+            .into_iter()
+            .chain(log_std)
+            .all(|t| t.dtype() == DType::F32);
+        if !host_ok(head) || a_dim >= HOST_MAX_ACTION_DIM || !f32s {
+            return Self::from_head(kind, head, log_std, low, high)?
+                .act_tensors(rng, deterministic);
+        }
+        let h = to_host_f32(head)?;
+        // The head's two halves, `[M, A]` each, row-major.
+        let halves = || -> (Vec<f32>, Vec<f32>) {
+            let (mut first, mut second) = (
+                Vec::with_capacity(h.len() / 2),
+                Vec::with_capacity(h.len() / 2),
+            );
+            for row in h.chunks(2 * a_dim) {
+                first.extend_from_slice(&row[..a_dim]);
+                second.extend_from_slice(&row[a_dim..]);
+            }
+            (first, second)
+        };
+        match (kind, log_std) {
+            (DistKind::Normal, Some(ls)) if ls.dims() == [a_dim] || ls.dims() == head.dims() => {
+                let ls = to_host_f32(ls)?;
+                // A parameter `[A]` is broadcast over the rows, as `DiagNormal::new` does.
+                let ls = if ls.len() == h.len() {
+                    ls
+                } else {
+                    ls.repeat(h.len() / a_dim)
+                };
+                Ok(normal_act_host(&h, &ls, a_dim, rng, deterministic))
+            }
+            // Any other log-std: `DiagNormal::new` says what is wrong with it.
+            (DistKind::Normal, Some(_)) => {
+                Self::from_head(kind, head, log_std, low, high)?.act_tensors(rng, deterministic)
+            }
+            (DistKind::Normal, None) => {
+                let (mean, ls) = halves();
+                Ok(normal_act_host(&mean, &ls, a_dim, rng, deterministic))
+            }
+            (DistKind::Beta, None) => {
+                let (ha, hb) = halves();
+                let conc = |v: Vec<f32>| -> Vec<f32> {
+                    v.into_iter()
+                        .map(|x| one_plus_softplus_f64(f64::from(x)) as f32)
+                        .collect()
+                };
+                let (low, high) = (to_host_f32(low)?, to_host_f32(high)?);
+                beta_act_host(&conc(ha), &conc(hb), &low, &high, a_dim, rng, deterministic)
             }
             (DistKind::Beta, Some(_)) => Err(PolicyError::config(
                 "the beta distribution takes no log_std parameter",
@@ -795,28 +902,34 @@ mod tests {
                 let ls: Vec<f32> = (0..a_dim).map(|_| rng.random_range(-3.0..1.0)).collect();
                 let ls = Tensor::new(ls.as_slice(), &dev).unwrap();
                 let capped = crate::model::capped_log_std(&ls, -0.5).unwrap();
-                let dists = [
-                    ActionDist::from_head(DistKind::Normal, &narrow, Some(&ls), &low, &high),
-                    ActionDist::from_head(DistKind::Normal, &narrow, Some(&capped), &low, &high),
-                    ActionDist::from_head(DistKind::Normal, &wide, None, &low, &high),
-                    ActionDist::from_head(DistKind::Beta, &wide, None, &low, &high),
+                let heads = [
+                    (DistKind::Normal, &narrow, Some(&ls)),
+                    (DistKind::Normal, &narrow, Some(&capped)),
+                    (DistKind::Normal, &wide, None),
+                    (DistKind::Beta, &wide, None),
                 ];
-                for d in dists {
-                    let d = d.unwrap();
+                for (kind, head, log_std) in heads {
+                    let d = ActionDist::from_head(kind, head, log_std, &low, &high).unwrap();
                     for (deterministic, seed) in [(true, 0), (false, 1), (false, 2)] {
-                        let host = d
-                            .act(&mut ChaCha8Rng::seed_from_u64(seed), deterministic)
-                            .unwrap();
-                        let tensors = d
-                            .act_tensors(&mut ChaCha8Rng::seed_from_u64(seed), deterministic)
-                            .unwrap();
+                        let rng = || ChaCha8Rng::seed_from_u64(seed);
+                        let tensors = d.act_tensors(&mut rng(), deterministic).unwrap();
+                        let host = d.act(&mut rng(), deterministic).unwrap();
+                        let from_head = ActionDist::act_from_head(
+                            kind,
+                            head,
+                            log_std,
+                            &low,
+                            &high,
+                            &mut rng(),
+                            deterministic,
+                        )
+                        .unwrap();
                         let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-                        let what = format!(
-                            "{:?} A={a_dim} spread={spread} det={deterministic}",
-                            d.kind()
-                        );
-                        assert_eq!(bits(&host.0), bits(&tensors.0), "actions, {what}");
-                        assert_eq!(bits(&host.1), bits(&tensors.1), "log-probs, {what}");
+                        let what = format!("{kind} A={a_dim} spread={spread} det={deterministic}");
+                        for (path, got) in [("act", &host), ("act_from_head", &from_head)] {
+                            assert_eq!(bits(&got.0), bits(&tensors.0), "{path} actions, {what}");
+                            assert_eq!(bits(&got.1), bits(&tensors.1), "{path} log-probs, {what}");
+                        }
                         assert_eq!(host.1.len(), m, "{what}");
                         assert!(host.1.iter().all(|l| l.is_finite()), "{what}: {:?}", host.1);
                         checked += 1;
@@ -837,18 +950,38 @@ mod tests {
         let head = Tensor::new(&[[80.0f32, -80.0], [-80.0, 80.0]], &dev).unwrap();
         let d = ActionDist::from_head(DistKind::Beta, &head, None, &low, &high).unwrap();
         for seed in 0..20 {
-            let a = d.act(&mut ChaCha8Rng::seed_from_u64(seed), false).unwrap();
-            let b = d
-                .act_tensors(&mut ChaCha8Rng::seed_from_u64(seed), false)
-                .unwrap();
-            assert_eq!(a, b, "seed {seed}");
+            let rng = || ChaCha8Rng::seed_from_u64(seed);
+            let want = d.act_tensors(&mut rng(), false).unwrap();
+            assert_eq!(d.act(&mut rng(), false).unwrap(), want, "seed {seed}");
+            let from_head = ActionDist::act_from_head(
+                DistKind::Beta,
+                &head,
+                None,
+                &low,
+                &high,
+                &mut rng(),
+                false,
+            );
+            assert_eq!(from_head.unwrap(), want, "from the head, seed {seed}");
         }
         let nan = Tensor::new(&[[f32::NAN, 0.0]], &dev).unwrap();
+        let from_head = ActionDist::act_from_head(
+            DistKind::Beta,
+            &nan,
+            None,
+            &low,
+            &high,
+            &mut ChaCha8Rng::seed_from_u64(0),
+            false,
+        )
+        .unwrap_err()
+        .to_string();
         let d = ActionDist::from_head(DistKind::Beta, &nan, None, &low, &high).unwrap();
         let e = d
             .act(&mut ChaCha8Rng::seed_from_u64(0), false)
             .unwrap_err()
             .to_string();
+        assert_eq!(from_head, e);
         let t = d
             .act_tensors(&mut ChaCha8Rng::seed_from_u64(0), false)
             .unwrap_err()

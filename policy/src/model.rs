@@ -487,6 +487,12 @@ impl Actor {
 
     /// The action distribution for `[B·N]` robots, rows in env-major, robot-minor order.
     pub fn dist(&self, inp: &Inputs) -> Result<ActionDist> {
+        let (head, log_std) = self.head(inp)?;
+        ActionDist::from_head(self.dist, &head, log_std.as_ref(), &self.low, &self.high)
+    }
+
+    /// The policy head's output `[B·N, head_dim]` and the (capped) log-std parameter, if any.
+    fn head(&self, inp: &Inputs) -> Result<(Tensor, Option<Tensor>)> {
         let head = self
             .trunk
             .forward(&inp.x, inp.id.as_ref(), &inp.pos, &inp.vel)?;
@@ -496,7 +502,7 @@ impl Actor {
             Some(ls) => Some(capped_log_std(ls, self.max_log_std)?),
             None => None,
         };
-        ActionDist::from_head(self.dist, &head, log_std.as_ref(), &self.low, &self.high)
+        Ok((head, log_std))
     }
 
     /// Acts on flat observations `[B·N·obs_dim]`: returns actions `[B·N·A]` and their
@@ -509,7 +515,16 @@ impl Actor {
     ) -> Result<(Vec<f32>, Vec<f32>)> {
         let rows = obs.len() / self.spec.obs_dim;
         let t = Tensor::from_slice(obs, rows * self.spec.obs_dim, &Device::Cpu)?;
-        self.dist(&self.inputs(&t)?)?.act(rng, deterministic)
+        let (head, log_std) = self.head(&self.inputs(&t)?)?;
+        ActionDist::act_from_head(
+            self.dist,
+            &head,
+            log_std.as_ref(),
+            &self.low,
+            &self.high,
+            rng,
+            deterministic,
+        )
     }
 
     /// The spec the actor was built for.

@@ -53,6 +53,11 @@ pub fn beta_log_density_f64(a: f64, b: f64, x: f64) -> f64 {
         + lgamma_f64(a + b)
 }
 
+/// `1 + softplus(h)` for one element (the fused op's forward, and the host-side action path's).
+pub fn one_plus_softplus_f64(h: f64) -> f64 {
+    1.0 + h.max(0.0) + (-h.abs()).exp().ln_1p()
+}
+
 /// `ψ(x)` for one `x > 0`.
 pub fn digamma_f64(x: f64) -> f64 {
     let mut acc = 0.0;
@@ -372,10 +377,7 @@ impl CustomOp1 for OnePlusSoftplus {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let h = host_f64(s, l, self.name())?;
-        let out = h
-            .into_iter()
-            .map(|h| 1.0 + h.max(0.0) + (-h.abs()).exp().ln_1p())
-            .collect();
+        let out = h.into_iter().map(one_plus_softplus_f64).collect();
         Ok((storage_like(s, out), l.shape().clone()))
     }
 
