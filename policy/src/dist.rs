@@ -131,7 +131,7 @@ const HOST_MAX_ACTION_DIM: usize = 32;
 fn host_ok(t: &Tensor) -> bool {
     t.device().is_cpu()
         && t.dtype() == DType::F32
-        && t.dim(1).is_ok_and(|a| a < HOST_MAX_ACTION_DIM)
+        && t.dim(1).is_ok_and(|a| a > 0 && a < HOST_MAX_ACTION_DIM)
 }
 
 fn to_host_f32(t: &Tensor) -> Result<Vec<f32>> {
@@ -664,7 +664,7 @@ impl ActionDist {
             .into_iter()
             .chain(log_std)
             .all(|t| t.dtype() == DType::F32);
-        if !host_ok(head) || a_dim >= HOST_MAX_ACTION_DIM || !f32s {
+        if !host_ok(head) || a_dim == 0 || a_dim >= HOST_MAX_ACTION_DIM || !f32s {
             return Self::from_head(kind, head, log_std, low, high)?
                 .act_tensors(rng, deterministic);
         }
