@@ -213,18 +213,6 @@ impl DiagNormal {
         let std = self.log_std.detach().exp()?;
         Ok((self.mean.detach() + (std * noise)?)?)
     }
-
-    /// [`ActionDist::act`] on the host ([`normal_act_host`] on this distribution's values).
-    fn act_host<R: Rng + ?Sized>(
-        &self,
-        rng: &mut R,
-        deterministic: bool,
-    ) -> Result<(Vec<f32>, Vec<f32>)> {
-        let (_, a_dim) = self.mean.dims2()?;
-        let mean = to_host_f32(&self.mean)?;
-        let log_std = to_host_f32(&self.log_std)?;
-        Ok(normal_act_host(&mean, &log_std, a_dim, rng, deterministic))
-    }
 }
 
 /// Acting with a Normal on the host: [`DiagNormal::mode`] or [`DiagNormal::sample`], then
@@ -410,20 +398,6 @@ impl Beta {
         }
         let x = host_tensor(x, &self.alpha)?;
         self.to_range(&x.detach())
-    }
-
-    /// [`ActionDist::act`] on the host ([`beta_act_host`] on this distribution's values).
-    fn act_host<R: Rng + ?Sized>(
-        &self,
-        rng: &mut R,
-        deterministic: bool,
-    ) -> Result<(Vec<f32>, Vec<f32>)> {
-        let (_, a_dim) = self.alpha.dims2()?;
-        let alpha = to_host_f32(&self.alpha)?;
-        let beta = to_host_f32(&self.beta)?;
-        let low = to_host_f32(&self.low)?;
-        let high = to_host_f32(&self.high)?;
-        beta_act_host(&alpha, &beta, &low, &high, a_dim, rng, deterministic)
     }
 }
 
@@ -664,7 +638,8 @@ impl ActionDist {
             .into_iter()
             .chain(log_std)
             .all(|t| t.dtype() == DType::F32);
-        if !host_ok(head) || a_dim == 0 || a_dim >= HOST_MAX_ACTION_DIM || !f32s {
+        // `host_ok` bounds the head's width, so the action dim too (it is A or 2A wide).
+        if !host_ok(head) || !f32s {
             return Self::from_head(kind, head, log_std, low, high)?
                 .act_tensors(rng, deterministic);
         }
@@ -805,8 +780,17 @@ impl ActionDist {
         deterministic: bool,
     ) -> Result<(Vec<f32>, Vec<f32>)> {
         match self {
-            Self::Normal(d) if host_ok(&d.mean) => d.act_host(rng, deterministic),
-            Self::Beta(d) if host_ok(&d.alpha) => d.act_host(rng, deterministic),
+            Self::Normal(d) if host_ok(&d.mean) => {
+                let (mean, log_std) = (to_host_f32(&d.mean)?, to_host_f32(&d.log_std)?);
+                let a_dim = d.mean.dim(1)?;
+                Ok(normal_act_host(&mean, &log_std, a_dim, rng, deterministic))
+            }
+            Self::Beta(d) if host_ok(&d.alpha) => {
+                let (alpha, beta) = (to_host_f32(&d.alpha)?, to_host_f32(&d.beta)?);
+                let (low, high) = (to_host_f32(&d.low)?, to_host_f32(&d.high)?);
+                let a_dim = d.alpha.dim(1)?;
+                beta_act_host(&alpha, &beta, &low, &high, a_dim, rng, deterministic)
+            }
             _ => self.act_tensors(rng, deterministic),
         }
     }
