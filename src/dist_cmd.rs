@@ -369,6 +369,7 @@ pub fn act(a: ActArgs) -> Result<()> {
                     "algo": info.algo,
                     "dist": info.dist,
                     "hierarchy": info.hierarchy,
+                    "joint": info.joint,
                     "agents": info.agents,
                     "obs_dim": info.obs_dim,
                     "action_dim": info.action_dim,

@@ -382,6 +382,7 @@ impl pb::policy_server::Policy for PolicySvc {
             policy_version: s.weights.borrow().version,
             checkpoint: s.checkpoint.clone(),
             hierarchy: s.cfg.hierarchy.kind.to_string(),
+            joint: s.cfg.hierarchy.joint(),
         }))
     }
 }
@@ -415,7 +416,13 @@ mod tests {
     /// A warehouse policy (scripted hierarchy, so every call also plans) served with the given
     /// batching, and raw observations of `envs` different envs.
     fn served(max_batch: usize, envs: usize) -> (PolicySvc, Vec<Vec<f32>>) {
-        let cfg = TrainConfig::resolve(Some("warehouse"), Some("ippo"), None, &[]).unwrap();
+        served_with(max_batch, envs, &[])
+    }
+
+    /// [`served`] with config overrides (`key=value`).
+    fn served_with(max_batch: usize, envs: usize, sets: &[&str]) -> (PolicySvc, Vec<Vec<f32>>) {
+        let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+        let cfg = TrainConfig::resolve(Some("warehouse"), Some("ippo"), None, &sets).unwrap();
         let (sc, spec) = scenario_for(&cfg).unwrap();
         let learner = Learner::new(cfg.clone(), spec).unwrap();
         let (_tx, rx) = watch::channel(Arc::new(Published {
@@ -495,5 +502,33 @@ mod tests {
         }
         // Different envs act differently (the comparison above is not vacuous).
         assert!(want.iter().any(|w| w != &want[0]));
+    }
+
+    /// `GetPolicyInfo` names the high level and says whether a learned one decides jointly.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn policy_info_names_the_high_level_and_its_joint_form() {
+        for (sets, level, joint) in [
+            (&[][..], "scripted", false),
+            // A learned level decides jointly unless told otherwise.
+            (&["hierarchy.kind=learned"][..], "learned", true),
+            (
+                &["hierarchy.kind=learned", "hierarchy.joint=false"][..],
+                "learned",
+                false,
+            ),
+        ] {
+            let (svc, _) = served_with(1, 1, sets);
+            let info = svc
+                .get_policy_info(Request::new(pb::PolicyInfoRequest {}))
+                .await
+                .unwrap()
+                .into_inner();
+            assert_eq!(
+                (info.hierarchy.as_str(), info.joint),
+                (level, joint),
+                "{sets:?}"
+            );
+            assert_eq!((info.scenario.as_str(), info.agents), ("warehouse", 4));
+        }
     }
 }
