@@ -169,6 +169,7 @@ pub async fn run(scenario: &str, seconds: f64) -> Result<serde_json::Value> {
     };
     let mut act = Vec::new();
     let mut act_stream = Vec::new();
+    let mut open = Vec::new();
     let mut floor = None;
     for max_batch in [1usize, 256] {
         let p = port()?;
@@ -191,6 +192,17 @@ pub async fn run(scenario: &str, seconds: f64) -> Result<serde_json::Value> {
                 row["server_batching"] = json!(max_batch > 1);
                 rows.push(row);
             }
+            // The same 32 clients below saturation: a quarter and a half of the closed loop's
+            // QPS just measured, offered on a fixed schedule.
+            let saturated = rows.last().and_then(|r| r["qps"].as_f64()).unwrap_or(0.0);
+            for load in [0.25, 0.5] {
+                let mut row =
+                    measure_open(&c, 32, load * saturated, seconds / 2.0, rpc.clone()).await?;
+                row["rpc"] = json!(rpc.name());
+                row["server_batching"] = json!(max_batch > 1);
+                row["load"] = json!(load);
+                open.push(row);
+            }
         }
         if max_batch == 1 {
             floor = Some(stack_floor(&c, seconds / 2.0).await?);
@@ -205,6 +217,7 @@ pub async fn run(scenario: &str, seconds: f64) -> Result<serde_json::Value> {
         "ingest": ingest,
         "act": act,
         "act_stream": act_stream,
+        "open_loop": open,
         "act_floor_32": floor,
     }))
     .context("bench grpc")
@@ -219,6 +232,17 @@ enum Rpc {
     ActStream(Vec<f32>),
     /// `GetPolicyInfo`.
     Info,
+}
+
+impl Rpc {
+    /// The RPC's name, as the rows report it.
+    fn name(&self) -> &'static str {
+        match self {
+            Rpc::Act(_) => "Act",
+            Rpc::ActStream(_) => "ActStream",
+            Rpc::Info => "GetPolicyInfo",
+        }
+    }
 }
 
 /// The request every latency client sends for `obs`.
@@ -237,39 +261,12 @@ fn act_request(obs: &[f32]) -> pb::ActRequest {
 async fn closed_loop(c: &Connect, clients: usize, seconds: f64, rpc: Rpc) -> Result<Vec<f64>> {
     let deadline = Instant::now() + Duration::from_secs_f64(seconds);
     let one = move |c: Connect, rpc: Rpc| async move {
-        let mut client = c.policy().await?;
-        // ActStream: one stream for the client's life, one request in flight on it.
-        let mut stream = match &rpc {
-            Rpc::ActStream(_) => {
-                let (tx, rx) = tokio::sync::mpsc::channel(1);
-                let answers = client
-                    .act_stream(tokio_stream::wrappers::ReceiverStream::new(rx))
-                    .await?
-                    .into_inner();
-                Some((tx, answers))
-            }
-            _ => None,
-        };
+        let mut caller = Caller::open(&c, rpc).await?;
         let mut lat = Vec::new();
         // At least one call per client, however late a loaded machine starts it.
         loop {
             let t = Instant::now();
-            match &rpc {
-                Rpc::Act(obs) => {
-                    client.act(act_request(obs)).await?;
-                }
-                Rpc::ActStream(obs) => {
-                    let (tx, answers) = stream.as_mut().context("no ActStream open")?;
-                    tx.send(act_request(obs)).await?;
-                    answers
-                        .message()
-                        .await?
-                        .context("the server ended an ActStream early")?;
-                }
-                Rpc::Info => {
-                    client.get_policy_info(pb::PolicyInfoRequest {}).await?;
-                }
-            }
+            caller.call().await?;
             lat.push(t.elapsed().as_secs_f64() * 1e6);
             if Instant::now() >= deadline {
                 break;
@@ -285,6 +282,129 @@ async fn closed_loop(c: &Connect, clients: usize, seconds: f64, rpc: Rpc) -> Res
         all.extend(t.await??);
     }
     Ok(all)
+}
+
+/// One call of `rpc` on a client's connection (and its stream, for `ActStream`).
+struct Caller {
+    client: boxpush_actor::client::Policy,
+    stream: Option<(
+        tokio::sync::mpsc::Sender<pb::ActRequest>,
+        tonic::Streaming<pb::ActResponse>,
+    )>,
+    rpc: Rpc,
+}
+
+impl Caller {
+    async fn open(c: &Connect, rpc: Rpc) -> Result<Self> {
+        let mut client = c.policy().await?;
+        // ActStream: one stream for the client's life, one request in flight on it.
+        let stream = match &rpc {
+            Rpc::ActStream(_) => {
+                let (tx, rx) = tokio::sync::mpsc::channel(1);
+                let answers = client
+                    .act_stream(tokio_stream::wrappers::ReceiverStream::new(rx))
+                    .await?
+                    .into_inner();
+                Some((tx, answers))
+            }
+            _ => None,
+        };
+        Ok(Self {
+            client,
+            stream,
+            rpc,
+        })
+    }
+
+    async fn call(&mut self) -> Result<()> {
+        match &self.rpc {
+            Rpc::Act(obs) => {
+                self.client.act(act_request(obs)).await?;
+            }
+            Rpc::ActStream(obs) => {
+                let (tx, answers) = self.stream.as_mut().context("no ActStream open")?;
+                tx.send(act_request(obs)).await?;
+                answers
+                    .message()
+                    .await?
+                    .context("the server ended an ActStream early")?;
+            }
+            Rpc::Info => {
+                self.client
+                    .get_policy_info(pb::PolicyInfoRequest {})
+                    .await?;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// `clients` open-loop clients offering `qps` calls per second in all for `seconds`: client
+/// `i` calls at `t0 + (k + i / clients) · clients / qps`, one call in flight each. A call is
+/// timed from its send, or from its scheduled time when the client's previous call ran past it
+/// (so a slow server's queueing is counted, not hidden by the schedule slipping, while the
+/// timer's millisecond granularity is not counted against the server). Returns the latencies
+/// (µs) and the seconds from the schedule's start to the last answer.
+async fn open_loop(
+    c: &Connect,
+    clients: usize,
+    qps: f64,
+    seconds: f64,
+    rpc: Rpc,
+) -> Result<(Vec<f64>, f64)> {
+    let period = Duration::from_secs_f64(clients as f64 / qps.max(1.0));
+    let mut callers = Vec::with_capacity(clients);
+    for _ in 0..clients {
+        callers.push(Caller::open(c, rpc.clone()).await?);
+    }
+    let t0 = tokio::time::Instant::now() + Duration::from_millis(20);
+    let end = t0 + Duration::from_secs_f64(seconds);
+    let tasks: Vec<_> = callers
+        .into_iter()
+        .enumerate()
+        .map(|(i, mut caller)| {
+            tokio::spawn(async move {
+                let mut lat = Vec::new();
+                let mut due = t0 + period.mul_f64(i as f64 / clients as f64);
+                while due < end {
+                    let late = tokio::time::Instant::now() > due;
+                    tokio::time::sleep_until(due).await;
+                    let start = if late {
+                        due
+                    } else {
+                        tokio::time::Instant::now()
+                    };
+                    caller.call().await?;
+                    lat.push(start.elapsed().as_secs_f64() * 1e6);
+                    due += period;
+                }
+                Ok::<Vec<f64>, anyhow::Error>(lat)
+            })
+        })
+        .collect();
+    let mut all = Vec::new();
+    for t in tasks {
+        all.extend(t.await??);
+    }
+    Ok((all, t0.elapsed().as_secs_f64()))
+}
+
+/// One row of [`open_loop`]: p50/p99 with the offered and the achieved QPS.
+async fn measure_open(
+    c: &Connect,
+    clients: usize,
+    qps: f64,
+    seconds: f64,
+    rpc: Rpc,
+) -> Result<serde_json::Value> {
+    let (all, secs) = open_loop(c, clients, qps, seconds, rpc).await?;
+    // Over the phase as it ran: below `qps` when the server fell behind the schedule.
+    let achieved = all.len() as f64 / secs.max(1e-3);
+    let mut row = percentiles(all);
+    row["clients"] = json!(clients);
+    row["offered_qps"] = json!(qps);
+    row["qps"] = json!(achieved);
+    Ok(row)
 }
 
 /// The gRPC stack's own latency at 32 concurrent clients on this machine: `GetPolicyInfo`,

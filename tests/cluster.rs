@@ -580,7 +580,8 @@ fn cluster_metrics(name: &str, extra: &[&str]) -> Vec<serde_json::Value> {
 }
 
 /// `bench grpc` reports every row issue 10 names, each one measured: `act` and `act_stream` at
-/// 1/8/32 clients with and without batching, the stack's floor, the control plane and ingest
+/// 1/8/32 clients with and without batching, both at a quarter and a half of that load (open
+/// loop), the stack's floor, the control plane and ingest
 /// (a row without calls would be a broken client loop, not a figure).
 #[test]
 fn bench_grpc_measures_every_row_it_reports() {
@@ -624,6 +625,32 @@ fn bench_grpc_measures_every_row_it_reports() {
         let want: Vec<_> = want.chain([1, 8, 32].map(|c| (c, true))).collect();
         assert_eq!(got, want, "{key}");
     }
+    // Below saturation: each RPC, with and without batching, at a quarter and a half of its
+    // closed-loop QPS at 32 clients, offered on a schedule the clients kept.
+    let open = v["open_loop"].as_array().unwrap();
+    let got: Vec<(&str, bool, f64)> = open
+        .iter()
+        .map(|r| {
+            assert!(measured(r) && r["clients"] == 32, "{r}");
+            let (offered, qps) = (
+                r["offered_qps"].as_f64().unwrap(),
+                r["qps"].as_f64().unwrap(),
+            );
+            assert!(offered > 0.0 && qps > 0.25 * offered, "{r}");
+            (
+                r["rpc"].as_str().unwrap(),
+                r["server_batching"].as_bool().unwrap(),
+                r["load"].as_f64().unwrap(),
+            )
+        })
+        .collect();
+    let mut want = Vec::new();
+    for batching in [false, true] {
+        for rpc in ["Act", "ActStream"] {
+            want.extend([(rpc, batching, 0.25), (rpc, batching, 0.5)]);
+        }
+    }
+    assert_eq!(got, want);
     assert!(measured(&v["act_floor_32"]), "{}", v["act_floor_32"]);
     for k in ["register", "weights"] {
         assert_eq!(v["control"][k]["n"], 200, "{}", v["control"]);
