@@ -173,18 +173,36 @@ impl GraphLayer {
         let dist = dp.sqr()?.sum_keepdim(3)?.sqrt()?; // [B, N, N, 1]
         let hj = h.unsqueeze(1)?.broadcast_as((b, n, n, d))?;
         let msg_in = Tensor::cat(&[&hj, &dp, &dist, &dv], 3)?; // [B, N, N, d+5]
-        let m = self.grouped(&msg_in, |x| self.msg.forward(x))?; // [B, N, N, msg]
-
         let dev = h.device();
-        let off_diag = (1.0 - Tensor::eye(n, h.dtype(), dev)?)?.reshape((1, n, n, 1))?;
-        let mask = match comm_radius {
-            None => off_diag,
-            Some(r) => dist
-                .le(f64::from(r))?
-                .to_dtype(h.dtype())?
-                .broadcast_mul(&off_diag)?,
+        let agg = if n > 1 {
+            // Only the N·(N−1) edges: a robot sends no message to itself, so the N diagonal
+            // pairs are left out of the message MLP (half its rows for two robots, a quarter
+            // for four) rather than computed and masked to zero.
+            let off: Vec<u32> = (0..n)
+                .flat_map(|i| {
+                    (0..n)
+                        .filter(move |&j| j != i)
+                        .map(move |j| (i * n + j) as u32)
+                })
+                .collect();
+            let off = Tensor::from_vec(off, n * (n - 1), dev)?;
+            let edges = |x: &Tensor| -> Result<Tensor> {
+                let f = x.dim(3)?;
+                Ok(x.reshape((b, n * n, f))?
+                    .index_select(&off, 1)?
+                    .reshape((b, n, n - 1, f))?)
+            };
+            let m = self.grouped(&edges(&msg_in)?, |x| self.msg.forward(x))?; // [B, N, N−1, msg]
+            match comm_radius {
+                None => m.sum(2)?,
+                Some(r) => {
+                    let near = edges(&dist)?.le(f64::from(r))?.to_dtype(h.dtype())?;
+                    m.broadcast_mul(&near)?.sum(2)?
+                }
+            } // [B, N, msg]
+        } else {
+            Tensor::zeros((b, n, self.cfg.msg_dim), h.dtype(), dev)?
         };
-        let agg = m.broadcast_mul(&mask)?.sum(2)?; // [B, N, msg]
         let upd_in = Tensor::cat(&[h, &agg], 2)?;
         Ok(super::activation::tanh(
             &self.grouped(&upd_in, |x| self.upd.forward(x))?,
@@ -331,6 +349,70 @@ mod tests {
             )
             .unwrap();
         assert!(max_abs_diff(&three.narrow(1, 2, 1).unwrap(), &alone) < 1e-6);
+    }
+
+    /// The layer as first written: the message MLP on all N² pairs, the diagonal masked.
+    fn all_pairs(l: &GraphLayer, h: &Tensor, pos: &Tensor, vel: &Tensor, r: Option<f32>) -> Tensor {
+        let (b, n, d) = h.dims3().unwrap();
+        let rel = |x: &Tensor| {
+            x.unsqueeze(1)
+                .unwrap()
+                .broadcast_sub(&x.unsqueeze(2).unwrap())
+        };
+        let (dp, dv) = (rel(pos).unwrap(), rel(vel).unwrap());
+        let dist = dp.sqr().unwrap().sum_keepdim(3).unwrap().sqrt().unwrap();
+        let hj = h.unsqueeze(1).unwrap().broadcast_as((b, n, n, d)).unwrap();
+        let msg_in = Tensor::cat(&[&hj, &dp, &dist, &dv], 3).unwrap();
+        let m = l.grouped(&msg_in, |x| l.msg().forward(x)).unwrap();
+        let eye = Tensor::eye(n, DTYPE, &Device::Cpu).unwrap();
+        let mut mask = (1.0 - eye).unwrap().reshape((1, n, n, 1)).unwrap();
+        if let Some(r) = r {
+            let near = dist.le(f64::from(r)).unwrap().to_dtype(DTYPE).unwrap();
+            mask = near.broadcast_mul(&mask).unwrap();
+        }
+        let agg = m.broadcast_mul(&mask).unwrap().sum(2).unwrap();
+        let upd_in = Tensor::cat(&[h, &agg], 2).unwrap();
+        let z = l.grouped(&upd_in, |x| l.upd().forward(x)).unwrap();
+        crate::nets::activation::tanh(&z).unwrap()
+    }
+
+    /// Leaving the diagonal pairs out of the message MLP changes nothing: the same outputs
+    /// and the same gradients (parameters and embeddings) as the all-pairs form, for shared
+    /// and per-robot parameters, with and without a radius, for one to five robots.
+    #[test]
+    fn edges_only_match_the_all_pairs_form() {
+        for (groups, sizes) in [(1, &[1usize, 2, 3, 5][..]), (3, &[3][..])] {
+            let (vm, l) = layer(groups);
+            for &n in sizes {
+                for r in [None, Some(2.5)] {
+                    let (h, p, v) = inputs(6, n);
+                    let h = Var::from_tensor(&h).unwrap();
+                    let got = l.forward(h.as_tensor(), &p, &v, r).unwrap();
+                    let want = all_pairs(&l, h.as_tensor(), &p, &v, r);
+                    assert!(
+                        max_abs_diff(&got, &want) < 1e-6,
+                        "groups {groups} n {n} r {r:?}"
+                    );
+                    // A loss that weighs every output differently.
+                    let w = crate::nets::test_randn(&[6, n, 5], 1.0, 9);
+                    let grads =
+                        |y: &Tensor| y.mul(&w).unwrap().sum_all().unwrap().backward().unwrap();
+                    let (g1, g2) = (grads(&got), grads(&want));
+                    let data = vm.data().lock().unwrap();
+                    let vars = data.values().map(Var::as_tensor).chain([h.as_tensor()]);
+                    for t in vars {
+                        let b = g2.get(t).unwrap();
+                        // A lone robot's message MLP is not in the graph at all: its gradient
+                        // is absent, where the all-pairs form gives zeros.
+                        let a = g1
+                            .get(t)
+                            .cloned()
+                            .unwrap_or_else(|| b.zeros_like().unwrap());
+                        assert!(max_abs_diff(&a, b) < 1e-5, "groups {groups} n {n} r {r:?}");
+                    }
+                }
+            }
+        }
     }
 
     #[test]
