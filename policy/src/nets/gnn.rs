@@ -164,42 +164,38 @@ impl GraphLayer {
                 ));
             }
         }
-        let (pos, vel) = (pos.detach(), vel.detach());
-        // [b, i, j] = x_j − x_i: sender j along dim 2, receiver i along dim 1.
-        let rel =
-            |x: &Tensor| -> Result<Tensor> { Ok(x.unsqueeze(1)?.broadcast_sub(&x.unsqueeze(2)?)?) };
-        let dp = rel(&pos)?; // [B, N, N, 2]
-        let dv = rel(&vel)?;
-        let dist = dp.sqr()?.sum_keepdim(3)?.sqrt()?; // [B, N, N, 1]
-        let hj = h.unsqueeze(1)?.broadcast_as((b, n, n, d))?;
-        let msg_in = Tensor::cat(&[&hj, &dp, &dist, &dv], 3)?; // [B, N, N, d+5]
+        // index_select needs contiguous inputs (positions and velocities are usually views of
+        // the observation).
+        let (pos, vel) = (pos.detach().contiguous()?, vel.detach().contiguous()?);
         let dev = h.device();
         let agg = if n > 1 {
-            // Only the N·(N−1) edges: a robot sends no message to itself, so the N diagonal
-            // pairs are left out of the message MLP (half its rows for two robots, a quarter
-            // for four) rather than computed and masked to zero.
-            let off: Vec<u32> = (0..n)
-                .flat_map(|i| {
-                    (0..n)
-                        .filter(move |&j| j != i)
-                        .map(move |j| (i * n + j) as u32)
-                })
-                .collect();
-            let off = Tensor::from_vec(off, n * (n - 1), dev)?;
-            let edges = |x: &Tensor| -> Result<Tensor> {
-                let f = x.dim(3)?;
-                Ok(x.reshape((b, n * n, f))?
-                    .index_select(&off, 1)?
-                    .reshape((b, n, n - 1, f))?)
+            // The N·(N−1) edges (i, j), receiver i major, sender j ≠ i: a robot sends no
+            // message to itself, so the diagonal pairs are not computed (half the message
+            // MLP's rows for two robots, a quarter for four).
+            let (recv, send): (Vec<u32>, Vec<u32>) = (0..n as u32)
+                .flat_map(|i| (0..n as u32).filter(move |&j| j != i).map(move |j| (i, j)))
+                .unzip();
+            let e = recv.len();
+            let recv = Tensor::from_vec(recv, e, dev)?;
+            let send = Tensor::from_vec(send, e, dev)?;
+            // x_j − x_i per edge, `[B, E, 2]`.
+            let rel = |x: &Tensor| -> Result<Tensor> {
+                Ok((x.index_select(&send, 1)? - x.index_select(&recv, 1)?)?)
             };
-            let m = self.grouped(&edges(&msg_in)?, |x| self.msg.forward(x))?; // [B, N, N−1, msg]
-            match comm_radius {
-                None => m.sum(2)?,
-                Some(r) => {
-                    let near = edges(&dist)?.le(f64::from(r))?.to_dtype(h.dtype())?;
-                    m.broadcast_mul(&near)?.sum(2)?
-                }
-            } // [B, N, msg]
+            let dp = rel(&pos)?;
+            let dv = rel(&vel)?;
+            let dist = dp.sqr()?.sum_keepdim(2)?.sqrt()?; // [B, E, 1]
+            let hj = h.contiguous()?.index_select(&send, 1)?; // [B, E, d]
+            let msg_in =
+                Tensor::cat(&[&hj, &dp, &dist, &dv], 2)?.reshape((b, n, n - 1, d + EDGE_DIM))?;
+            let mut m = self.grouped(&msg_in, |x| self.msg.forward(x))?; // [B, N, N−1, msg]
+            if let Some(r) = comm_radius {
+                let near = dist.le(f64::from(r))?.to_dtype(h.dtype())?;
+                m = m.broadcast_mul(&near.reshape((b, n, n - 1, 1))?)?;
+            }
+            let k = self.cfg.msg_dim;
+            // Σ over the senders, in sender order (candle's own order, in one pass).
+            super::linear_op::row_sum(&m.reshape((b * n, n - 1, k))?)?.reshape((b, n, k))?
         } else {
             Tensor::zeros((b, n, self.cfg.msg_dim), h.dtype(), dev)?
         };

@@ -199,8 +199,9 @@ impl CustomOp3 for Linear {
     }
 }
 
-/// `[G, M, O] → [G, 1, O]`, the sum over `M`, in row order (no gradient: it is only used
-/// inside a backward pass).
+/// `[G, M, O] → [G, 1, O]`, the sum over `M`, in row order from zero: the order of candle's own
+/// reduction over a middle axis, so the same bits, without its per-element index arithmetic.
+/// Its gradient broadcasts the output's back over `M`.
 struct RowSum;
 
 impl CustomOp1 for RowSum {
@@ -222,6 +223,25 @@ impl CustomOp1 for RowSum {
             );
         }
         Ok((CpuStorage::F32(out), Shape::from((g, 1, o))))
+    }
+
+    fn bwd(
+        &self,
+        arg: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<Option<Tensor>> {
+        Ok(Some(grad.broadcast_as(arg.shape())?.contiguous()?))
+    }
+}
+
+/// `[G, M, O] → [G, 1, O]`, the sum over the middle axis (one op for f32 on the CPU, candle's
+/// `sum_keepdim` elsewhere), differentiable.
+pub fn row_sum(x: &Tensor) -> candle_core::Result<Tensor> {
+    if x.device().is_cpu() && x.dtype() == candle_core::DType::F32 {
+        x.contiguous()?.apply_op1(RowSum)
+    } else {
+        x.sum_keepdim(1)
     }
 }
 
@@ -251,6 +271,28 @@ mod tests {
         assert_eq!(a.len(), b.len());
         for (p, q) in a.iter().zip(b) {
             assert!((p - q).abs() < 1e-5, "{a:?} vs {b:?}");
+        }
+    }
+
+    /// `row_sum` gives candle's `sum_keepdim(1)` bit for bit, and its gradient is the output's
+    /// broadcast back over the summed axis.
+    #[test]
+    fn row_sum_gives_candles_bits_and_broadcasts_its_gradient() {
+        for (g, m, o) in [(1, 1, 1), (3, 7, 5), (40, 3, 32)] {
+            let x = Var::from_tensor(&crate::nets::test_randn(&[g, m, o], 3.0, 5)).unwrap();
+            let got = row_sum(x.as_tensor()).unwrap();
+            let want = x.as_tensor().sum_keepdim(1).unwrap();
+            assert_eq!(got.dims(), [g, 1, o]);
+            let bits = |t: &Tensor| flat(t).iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&got), bits(&want));
+            let w = crate::nets::test_randn(&[g, 1, o], 1.0, 6);
+            let grad = |y: &Tensor| {
+                let gs = y.mul(&w).unwrap().sum_all().unwrap().backward().unwrap();
+                flat(gs.get(x.as_tensor()).unwrap())
+            };
+            let gw = flat(&w.broadcast_as((g, m, o)).unwrap().contiguous().unwrap());
+            assert_eq!(grad(&got), gw);
+            assert_eq!(grad(&want), gw);
         }
     }
 
