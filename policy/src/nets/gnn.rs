@@ -372,9 +372,9 @@ mod tests {
         crate::nets::activation::tanh(&z).unwrap()
     }
 
-    /// Leaving the diagonal pairs out of the message MLP changes nothing: the same outputs
-    /// and the same gradients (parameters and embeddings) as the all-pairs form, for shared
-    /// and per-robot parameters, with and without a radius, for one to five robots.
+    /// Leaving the diagonal pairs out changes nothing: the all-pairs form's outputs bit for
+    /// bit, and its gradients (parameters and embeddings) to rounding, for shared and
+    /// per-robot parameters, with and without a radius, for one to five robots.
     #[test]
     fn edges_only_match_the_all_pairs_form() {
         for (groups, sizes) in [(1, &[1usize, 2, 3, 5][..]), (3, &[3][..])] {
@@ -385,8 +385,10 @@ mod tests {
                     let h = Var::from_tensor(&h).unwrap();
                     let got = l.forward(h.as_tensor(), &p, &v, r).unwrap();
                     let want = all_pairs(&l, h.as_tensor(), &p, &v, r);
-                    assert!(
-                        max_abs_diff(&got, &want) < 1e-6,
+                    // The same bits: each edge's row goes through the same products.
+                    assert_eq!(
+                        max_abs_diff(&got, &want),
+                        0.0,
                         "groups {groups} n {n} r {r:?}"
                     );
                     // A loss that weighs every output differently.
