@@ -24,4 +24,4 @@ for d in normal beta; do
 done
 m "boxpush grpc" "$bp" bench grpc --scenario warehouse --seconds 3 --json
 m "benchmarl mappo transport 60s" "$py" bench/peers/benchmarl_train.py --task transport --algo mappo --seconds 60 --threads 2
-m "boxpush train transport mappo --actors 2" "$bp" train --scenario transport --algo mappo --actors 2 --quiet --set total_timesteps=1500000 --run-dir "$(mktemp -d)/run"
+m "boxpush train transport mappo --actors 2" "$bp" train --scenario transport --algo mappo --actors 2 --quiet --set run.total_timesteps=1500000 --run-dir "$(mktemp -d)/run"

@@ -11,7 +11,7 @@ services:
   learner:
     image: boxpush:dev
     command: ["learner", "--listen", "0.0.0.0:50051", "--scenario", "${SCENARIO:-warehouse}",
-              "--algo", "${ALGO:-mappo}", "--set", "total_timesteps=${STEPS:-10000000}",
+              "--algo", "${ALGO:-mappo}", "--set", "run.total_timesteps=${STEPS:-10000000}",
               "--run-dir", "/runs/compose", "--resume", "--quiet"]
     ports: ["127.0.0.1:50051:50051"]
     volumes: ["runs:/runs"]

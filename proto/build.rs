@@ -14,6 +14,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .build_client(true)
         // prost's codec with a bulk path for trajectory chunks (src/codec.rs).
         .codec_path("crate::codec::BulkCodec")
+        // One shared buffer per weights version: every watcher's message refers to it.
+        .bytes(".boxpush.v1.Weights.safetensors")
         .compile_fds(fds)?;
     println!("cargo:rerun-if-changed=boxpush");
     Ok(())

@@ -61,7 +61,7 @@ async fn connect(url: &str) -> Result<Connect> {
 
 /// Runs the benchmark and returns its JSON report.
 pub async fn run(scenario: &str, seconds: f64) -> Result<serde_json::Value> {
-    let cfg = TrainConfig::resolve(Some(scenario), Some("ippo"), None, &[])?;
+    let cfg = TrainConfig::resolve(Some(scenario), None, None, &[])?;
     // One real chunk, collected once, reused by every pushing client.
     let (sc, spec) = scenario_for(&cfg)?;
     let learner = Learner::new(cfg.clone(), spec)?;
@@ -436,7 +436,7 @@ fn spawn_learner(scenario: &str, extra: &[&str]) -> Result<(Server, u16)> {
         "--scenario".into(),
         scenario.into(),
         "--set".into(),
-        "total_timesteps=1000000000000".into(),
+        "run.total_timesteps=1000000000000".into(),
         "--quiet".into(),
     ];
     args.extend(extra.iter().map(|a| a.to_string()));

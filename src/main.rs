@@ -1,36 +1,51 @@
-//! The `boxpush` command line: thin parsing over the workspace crates.
+//! The `boxpush` command line: thin parsing over the workspace crates, one file per command
+//! (`*_cmd.rs`) and the flags they share (`args.rs`).
 
+mod act_cmd;
+mod actor_cmd;
+mod args;
+mod bench_cmd;
 mod bench_grpc;
 mod certs_cmd;
-mod dashboard;
-mod dist_cmd;
-mod metrics_http;
+mod config_cmd;
+mod dashboard_cmd;
+mod eval_cmd;
+mod learner_cmd;
+mod serve_cmd;
 mod sim_cmd;
 mod study_cmd;
 mod train_cmd;
 
-use clap::{Parser, Subcommand};
+use clap::{Parser, Subcommand, ValueEnum};
 
 /// mimalloc instead of glibc's malloc: training allocates and frees tensors of the same few
 /// sizes thousands of times a second; glibc returned the large ones to the kernel and paid a
-/// page fault per page to get them back (≈10 % of an update in a profile), mimalloc keeps them.
+/// page fault per page to get them back, mimalloc keeps them.
 #[global_allocator]
 static ALLOC: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+/// Log formats on stderr.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+enum LogFormat {
+    /// For people.
+    Text,
+    /// One JSON object per line, for machines.
+    Json,
+}
 
 /// Cooperative multi-robot box-pushing RL.
 #[derive(Parser)]
 #[command(name = "boxpush", version, about)]
 struct Cli {
-    /// Log format on stderr: `text` for people, `json` (one object per line) for machines.
-    /// The level comes from RUST_LOG (default: info).
+    /// Log format on stderr. The level comes from RUST_LOG (default: info).
     #[arg(
         long,
         global = true,
         env = "BOXPUSH_LOG_FORMAT",
         default_value = "text",
-        value_parser = ["text", "json"]
+        value_enum
     )]
-    log_format: String,
+    log_format: LogFormat,
     #[command(subcommand)]
     cmd: Cmd,
 }
@@ -42,40 +57,33 @@ enum Cmd {
     Sim(sim_cmd::SimCmd),
     /// Benchmarks (JSON output).
     #[command(subcommand)]
-    Bench(sim_cmd::BenchCmd),
+    Bench(bench_cmd::BenchCmd),
     /// Train a policy.
     Train(train_cmd::TrainArgs),
     /// Evaluate a checkpoint.
-    Eval(train_cmd::EvalArgs),
+    Eval(eval_cmd::EvalArgs),
     /// Config tools.
     #[command(subcommand)]
-    Config(ConfigCmd),
+    Config(config_cmd::ConfigCmd),
     /// Run the learner process (gRPC Learner + Policy services).
-    Learner(dist_cmd::LearnerArgs),
+    Learner(learner_cmd::LearnerArgs),
     /// Run a rollout actor process.
-    Actor(dist_cmd::ActorArgs),
+    Actor(actor_cmd::ActorArgs),
     /// Serve a checkpoint's policy over gRPC.
-    Serve(dist_cmd::ServeArgs),
+    Serve(serve_cmd::ServeArgs),
     /// Query a policy server once.
-    Act(dist_cmd::ActArgs),
+    Act(act_cmd::ActArgs),
     /// Make a private CA and TLS certificates signed by it (server, optional clients).
     Certs(certs_cmd::CertsArgs),
     /// Run a grid of training runs and tabulate their deterministic evals (resumable).
     Study(study_cmd::StudyArgs),
     /// Serve a live web dashboard over a folder of runs.
-    Dashboard(dashboard::DashboardArgs),
-}
-
-#[derive(Subcommand)]
-enum ConfigCmd {
-    /// Print the effective training config as TOML.
-    Show(train_cmd::ConfigArgs),
+    Dashboard(dashboard_cmd::DashboardArgs),
 }
 
 /// candle sizes its matmul thread pool from `RAYON_NUM_THREADS`, and without it re-reads
-/// /proc/cpuinfo on every matmul (≈5 % of a training step in a profile). One thread is also the
-/// faster setting for this project's small networks on 2 cores, and leaves the other core to
-/// the simulator or a second process.
+/// /proc/cpuinfo on every matmul. One thread is also the faster setting for this project's
+/// small networks on 2 cores, and leaves the other core to the simulator or a second process.
 #[allow(unsafe_code)]
 fn default_threads() {
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
@@ -92,25 +100,25 @@ fn main() {
     let logs = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr);
-    if cli.log_format == "json" {
-        logs.json().with_current_span(false).init();
-    } else {
-        logs.with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-            .init();
+    match cli.log_format {
+        LogFormat::Json => logs.json().with_current_span(false).init(),
+        LogFormat::Text => logs
+            .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+            .init(),
     }
     let result = match cli.cmd {
-        Cmd::Sim(c) => sim_cmd::run_sim(c),
-        Cmd::Bench(c) => sim_cmd::run_bench(c),
+        Cmd::Sim(c) => sim_cmd::run(c),
+        Cmd::Bench(c) => bench_cmd::run(c),
         Cmd::Train(a) => train_cmd::train(a),
-        Cmd::Eval(a) => train_cmd::eval(a),
-        Cmd::Config(ConfigCmd::Show(c)) => train_cmd::config_show(c),
-        Cmd::Learner(a) => dist_cmd::learner(a),
-        Cmd::Actor(a) => dist_cmd::actor(a),
-        Cmd::Serve(a) => dist_cmd::serve(a),
-        Cmd::Act(a) => dist_cmd::act(a),
+        Cmd::Eval(a) => eval_cmd::eval(a),
+        Cmd::Config(c) => config_cmd::run(c),
+        Cmd::Learner(a) => learner_cmd::learner(a),
+        Cmd::Actor(a) => actor_cmd::actor(a),
+        Cmd::Serve(a) => serve_cmd::serve(a),
+        Cmd::Act(a) => act_cmd::act(a),
         Cmd::Certs(a) => certs_cmd::certs(a),
         Cmd::Study(a) => study_cmd::study(a),
-        Cmd::Dashboard(a) => dashboard::dashboard(a),
+        Cmd::Dashboard(a) => dashboard_cmd::dashboard(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

@@ -12,7 +12,9 @@ use std::process::Command;
 use std::sync::Mutex;
 
 use anyhow::{Context, Result, bail};
+use boxpush_learner::algo::Algo;
 use boxpush_learner::eval::{EvalReport, evaluate};
+use boxpush_policy::dist::DistKind;
 use clap::Args;
 use plotters::prelude::*;
 use rand::{Rng, SeedableRng};
@@ -45,10 +47,10 @@ pub struct Study {
     /// Scenarios.
     pub scenarios: Vec<String>,
     /// Algorithms.
-    pub algos: Vec<String>,
+    pub algos: Vec<Algo>,
     /// Action distributions (default: each algorithm's preset).
     #[serde(default)]
-    pub dists: Vec<String>,
+    pub dists: Vec<DistKind>,
     /// Seeds.
     pub seeds: Vec<u64>,
     /// Named override sets (`key=value` as for `train --set`); default: one empty set "base".
@@ -84,8 +86,9 @@ pub struct Budget {
 #[derive(Clone, Debug, Serialize)]
 struct Cell {
     scenario: String,
-    algo: String,
-    dist: String,
+    algo: Algo,
+    /// `None`: the preset's.
+    dist: Option<DistKind>,
     overrides: String,
     seed: u64,
     steps: u64,
@@ -93,18 +96,26 @@ struct Cell {
 }
 
 impl Cell {
+    fn dist_name(&self) -> String {
+        self.dist.map_or_else(|| "preset".into(), |d| d.to_string())
+    }
+
     fn name(&self) -> String {
         format!(
             "{}__{}__{}__{}__s{}",
-            self.scenario, self.algo, self.dist, self.overrides, self.seed
+            self.scenario,
+            self.algo,
+            self.dist_name(),
+            self.overrides,
+            self.seed
         )
     }
 
     fn group(&self) -> GroupKey {
         (
             self.scenario.clone(),
-            self.algo.clone(),
-            self.dist.clone(),
+            self.algo.to_string(),
+            self.dist_name(),
             self.overrides.clone(),
         )
     }
@@ -153,10 +164,10 @@ impl Study {
     }
 
     fn cells(&self, max_steps: Option<u64>) -> Vec<Cell> {
-        let dists = if self.dists.is_empty() {
-            vec!["preset".to_string()]
+        let dists: Vec<Option<DistKind>> = if self.dists.is_empty() {
+            vec![None]
         } else {
-            self.dists.clone()
+            self.dists.iter().copied().map(Some).collect()
         };
         let overrides: Vec<String> = if self.overrides.is_empty() {
             vec!["base".into()]
@@ -178,8 +189,8 @@ impl Study {
                         for &seed in &self.seeds {
                             out.push(Cell {
                                 scenario: sc.clone(),
-                                algo: algo.clone(),
-                                dist: dist.clone(),
+                                algo: *algo,
+                                dist: *dist,
                                 overrides: o.clone(),
                                 seed,
                                 steps,
@@ -205,11 +216,11 @@ fn check_configs(study: &Study, cells: &[Cell]) -> Result<()> {
 fn cell_sets(study: &Study, c: &Cell) -> Vec<String> {
     let mut set = vec![
         format!("seed={}", c.seed),
-        format!("total_timesteps={}", c.steps),
-        format!("max_wall_secs={}", c.wall_secs),
+        format!("run.total_timesteps={}", c.steps),
+        format!("run.max_wall_secs={}", c.wall_secs),
     ];
-    if c.dist != "preset" {
-        set.push(format!("dist={}", c.dist));
+    if let Some(d) = c.dist {
+        set.push(format!("model.dist={d}"));
     }
     set.extend(
         study
@@ -224,7 +235,7 @@ fn cell_sets(study: &Study, c: &Cell) -> Vec<String> {
 fn cell_config(study: &Study, c: &Cell) -> Result<boxpush_learner::config::TrainConfig> {
     Ok(boxpush_learner::config::TrainConfig::resolve(
         Some(&c.scenario),
-        Some(&c.algo),
+        Some(c.algo),
         None,
         &cell_sets(study, c),
     )?)
@@ -255,20 +266,13 @@ fn train_cell(study: &Study, c: &Cell, dir: &Path) -> Result<()> {
         std::fs::remove_dir_all(dir).with_context(|| format!("clearing {}", dir.display()))?;
     }
     std::fs::create_dir_all(dir)?;
+    // The cell's config is resolved here, once; the training process loads it as it is.
+    let config = boxpush_learner::records::write_config(dir, &cell_config(study, c)?)?;
     let mut cmd = Command::new(exe);
-    cmd.args([
-        "train",
-        "--inline",
-        "--quiet",
-        "--scenario",
-        &c.scenario,
-        "--algo",
-        &c.algo,
-    ]);
-    for s in cell_sets(study, c) {
-        cmd.args(["--set", &s]);
-    }
-    cmd.arg("--run-dir").arg(dir);
+    cmd.args(["train", "--inline", "--quiet", "--config-json"])
+        .arg(&config)
+        .arg("--run-dir")
+        .arg(dir);
     if resume {
         cmd.arg("--resume");
     }

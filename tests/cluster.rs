@@ -377,7 +377,7 @@ fn an_actor_killed_mid_stream_does_not_stop_training() {
 fn the_learner_killed_and_resumed_keeps_its_counter_and_actors_reconnect() {
     let dir = tmp("kill-learner");
     let port = free_port();
-    let mut l = learner(port, &dir, &["--set", "checkpoint_interval=2"]);
+    let mut l = learner(port, &dir, &["--set", "run.checkpoint_interval=2"]);
     let mut a = actor(port, &dir, "a0");
     wait_until(60, "a checkpoint", || metrics(&dir).len() >= 5);
     l.kill9();
@@ -396,7 +396,11 @@ fn the_learner_killed_and_resumed_keeps_its_counter_and_actors_reconnect() {
     assert!(before_restart >= last);
     std::thread::sleep(std::time::Duration::from_millis(500));
     assert!(a.alive(), "the actor must survive the learner's death");
-    let _l2 = learner(port, &dir, &["--set", "checkpoint_interval=2", "--resume"]);
+    let _l2 = learner(
+        port,
+        &dir,
+        &["--set", "run.checkpoint_interval=2", "--resume"],
+    );
     wait_until(60, "training to resume", || {
         metrics(&dir).len() as u64 >= last + 4
     });
@@ -435,7 +439,7 @@ fn a_grouped_cluster_with_episodes_that_end_early_stays_in_lockstep() {
             "--algo",
             "grpo",
             "--set",
-            "group_size=4",
+            "rollout.group_size=4",
             "--set",
             "env.max_steps=50",
             // Boxes start within reach of their goals: a random policy delivers some, and
@@ -443,7 +447,7 @@ fn a_grouped_cluster_with_episodes_that_end_early_stays_in_lockstep() {
             "--set",
             "env.goal_tolerance=1.5",
             "--set",
-            "total_timesteps=18000",
+            "run.total_timesteps=18000",
         ],
     );
     // One rollout of the 8 envs is 8 × 50 = 400 slots: an update trains at most 400 valid
@@ -510,7 +514,7 @@ fn a_local_cluster_replays_its_seed() {
 
 #[test]
 fn pipelined_lockstep_trains_on_data_one_version_old() {
-    // `lockstep_lag=1`: actors collect the next chunk while the learner trains on the last, so
+    // `cluster.lockstep_lag=1`: actors collect the next chunk while the learner trains on the last, so
     // data is one version old, never more. The run's last update is the exception: at the end
     // of the budget the learner trains whatever its queue still holds (a chunk that arrived
     // behind the final batch is two versions old; seen once in CI as a closing 1.5).
@@ -520,7 +524,7 @@ fn pipelined_lockstep_trains_on_data_one_version_old() {
     // lag 0 and the other at 1 (0.5 throughout). What must hold is that the lag does not
     // drift (the first version of this mode drifted to 3–4) and that collection overlaps
     // training for at least one actor.
-    let lags = cluster_lags("lockstep-lag1", &["--set", "lockstep_lag=1"]);
+    let lags = cluster_lags("lockstep-lag1", &["--set", "cluster.lockstep_lag=1"]);
     let mean = lags.iter().sum::<f64>() / lags.len() as f64;
     let steady = &lags[2.min(lags.len())..lags.len().saturating_sub(1)];
     let steady_mean = steady.iter().sum::<f64>() / steady.len().max(1) as f64;
@@ -558,11 +562,11 @@ fn cluster_metrics(name: &str, extra: &[&str]) -> Vec<serde_json::Value> {
             "--scenario",
             "push-one",
             "--set",
-            "num_envs=8",
+            "rollout.num_envs=8",
             "--set",
-            "num_steps=32",
+            "rollout.num_steps=32",
             "--set",
-            "total_timesteps=12800",
+            "run.total_timesteps=12800",
         ])
         .args(extra)
         .env("RAYON_NUM_THREADS", "1")
@@ -579,7 +583,7 @@ fn cluster_metrics(name: &str, extra: &[&str]) -> Vec<serde_json::Value> {
     rows
 }
 
-/// `bench grpc` reports every row issue 10 names, each one measured: `act` and `act_stream` at
+/// `bench grpc` reports every row it names, each one measured: `act` and `act_stream` at
 /// 1/8/32 clients with and without batching, both at a quarter and a half of that load (open
 /// loop), the stack's floor, the control plane and ingest
 /// (a row without calls would be a broken client loop, not a figure).

@@ -142,13 +142,13 @@ fn train_fixture(run: &Path, algo: &str) {
             "--algo",
             algo,
             "--set",
-            "num_envs=4",
+            "rollout.num_envs=4",
             "--set",
-            "num_steps=32",
+            "rollout.num_steps=32",
             "--set",
-            "total_timesteps=2048",
+            "run.total_timesteps=2048",
             "--set",
-            "checkpoint_interval=4",
+            "run.checkpoint_interval=4",
             "--run-dir",
         ])
         .arg(run)
@@ -274,7 +274,7 @@ fn the_dashboard_lists_runs_draws_curves_and_updates_live_in_headless_chromium()
     );
     let ov = cdp.eval("document.querySelectorAll('#runs li[data-run=alpha] .cfg')[1].textContent");
     assert!(
-        ov.as_str().unwrap().contains("total_timesteps=2048"),
+        ov.as_str().unwrap().contains("run.total_timesteps=2048"),
         "{ov}"
     );
 

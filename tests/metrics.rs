@@ -231,11 +231,11 @@ fn train_with_actors_prints_where_metrics_are_served() {
             "--scenario",
             "push-one",
             "--set",
-            "num_envs=4",
+            "rollout.num_envs=4",
             "--set",
-            "num_steps=32",
+            "rollout.num_steps=32",
             "--set",
-            "total_timesteps=1024",
+            "run.total_timesteps=1024",
         ])
         .output()
         .unwrap();

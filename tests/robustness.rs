@@ -252,7 +252,7 @@ fn a_finished_run_ends_every_process_with_exit_code_zero() {
     let dir = tmp("finish");
     let port = free_port();
     let out = dir.join("learner.json");
-    let mut l = learner_with_summary(port, &dir, &["--set", "total_timesteps=200000"]);
+    let mut l = learner_with_summary(port, &dir, &["--set", "run.total_timesteps=200000"]);
     let mut a0 = actor(port, &dir, "a0");
     let mut a1 = actor(port, &dir, "a1");
     let st = wait_exit(&mut l, 300).expect("the learner did not finish its budget");
@@ -313,7 +313,7 @@ fn versions(log: &str) -> Vec<u64> {
 fn a_resume_needs_no_flags_and_never_reuses_a_weight_version() {
     let dir = tmp("resume-flags");
     let port = free_port();
-    let mut l = learner(port, &dir, &["--set", "checkpoint_interval=5"]);
+    let mut l = learner(port, &dir, &["--set", "run.checkpoint_interval=5"]);
     let a = actor(port, &dir, "a0");
     wait_until(60, "a checkpoint and more", || metrics(&dir).len() >= 12);
     l.kill9();
@@ -375,7 +375,7 @@ fn a_resume_needs_no_flags_and_never_reuses_a_weight_version() {
             "--scenario",
             "push-one",
             "--set",
-            "learning_rate=0.001",
+            "ppo.learning_rate=0.001",
         ])
         .output()
         .unwrap();

@@ -26,7 +26,7 @@ eval_episodes = 8
 steps = {steps}
 
 [overrides]
-small = ["num_envs=4", "num_steps=32", "checkpoint_interval=4"]
+small = ["rollout.num_envs=4", "rollout.num_steps=32", "run.checkpoint_interval=4"]
 "#
         ),
     )

@@ -50,24 +50,22 @@ pub type Policy = PolicyClient<InterceptedService<Channel, Bearer>>;
 impl Connect {
     async fn channel(&self) -> Result<(Channel, Bearer), ActorError> {
         let mut ep = Endpoint::from_shared(self.url.clone())
-            .map_err(|e| ActorError::Fatal {
-                msg: format!("bad URL `{}`: {e}", self.url),
+            .map_err(|e| ActorError::BadUrl {
+                url: self.url.clone(),
+                reason: e.to_string(),
             })?
             .connect_timeout(Duration::from_secs(5))
             .tcp_nodelay(true)
-            // The learner's windows (learner/src/server/transport.rs): a weights message is
-            // larger than HTTP/2's default 64 kB.
+            // The learner's windows (the server's transport): a weights message is larger
+            // than HTTP/2's default 64 kB.
             .initial_stream_window_size(4 << 20)
             .initial_connection_window_size(8 << 20)
             .http2_keep_alive_interval(Duration::from_secs(10))
             .keep_alive_timeout(Duration::from_secs(20));
         if self.tls_ca.is_some() || self.tls_identity.is_some() {
             if self.url.starts_with("http://") {
-                return Err(ActorError::Fatal {
-                    msg: format!(
-                        "TLS options were given but the URL `{}` is plain http://; use https://",
-                        self.url
-                    ),
+                return Err(ActorError::TlsOverPlainHttp {
+                    url: self.url.clone(),
                 });
             }
             let mut tls = ClientTlsConfig::new();
@@ -77,32 +75,27 @@ impl Connect {
             if let Some((cert, key)) = &self.tls_identity {
                 tls = tls.identity(Identity::from_pem(cert, key));
             }
-            ep = ep.tls_config(tls).map_err(|e| ActorError::Fatal {
-                msg: format!("bad TLS settings: {}", crate::error_chain(&e)),
+            ep = ep.tls_config(tls).map_err(|e| ActorError::TlsSettings {
+                reason: crate::error_chain(&e),
             })?;
         } else if self.url.starts_with("https://") {
-            return Err(ActorError::Fatal {
-                msg: format!(
-                    "`{}` is https:// but no --tls-ca was given to verify the learner with",
-                    self.url
-                ),
+            return Err(ActorError::HttpsWithoutCa {
+                url: self.url.clone(),
             });
         }
         let bearer = match &self.token {
             Some(t) => Some(
                 format!("Bearer {t}")
                     .parse()
-                    .map_err(|_| ActorError::Fatal {
-                        msg: "token is not valid ASCII metadata".into(),
-                    })?,
+                    .map_err(|_| ActorError::BadToken)?,
             ),
             None => None,
         };
         let channel = ep.connect().await.map_err(|e| {
             let chain = crate::error_chain(&e);
             if crate::is_certificate_problem(&chain) {
-                ActorError::Fatal {
-                    msg: crate::certificate_advice(&chain, self.tls_ca_path.as_deref()),
+                ActorError::Certificate {
+                    advice: crate::certificate_advice(&chain, self.tls_ca_path.as_deref()),
                 }
             } else {
                 ActorError::from(e)

@@ -2,34 +2,81 @@
 //!
 //! - [`client`]: connecting to the learner (TLS, mutual TLS, bearer token) and capped
 //!   exponential backoff.
-//! - [`worker`]: the actor loop: register, watch weights, collect chunks with the shared
-//!   rollout code, stream them with bounded buffering, reconnect on transient failures, stop
-//!   with a plain message on errors retrying cannot fix, exit cleanly when the run completes,
-//!   flush on shutdown.
+//! - [`run`]: the actor loop: register, watch weights, collect chunks with the shared rollout
+//!   code, stream them with ack-paced backpressure, re-register when the learner forgets the
+//!   session, reconnect on transient failures, stop with a plain message on errors retrying
+//!   cannot fix, exit cleanly when the run completes, flush on shutdown.
+//! - [`metrics`]: the actor's Prometheus series (the learner's are in the server crate).
 
 pub mod client;
-pub mod telemetry;
-pub mod worker;
+pub mod metrics;
+pub mod run;
 
-/// Errors of the actor process, sorted by what to do about them.
+/// Errors of the actor process. [`ActorError::is_transient`] sorts them by what to do: back
+/// off and retry, or stop with the message.
 #[derive(Debug, thiserror::Error)]
 pub enum ActorError {
-    /// Retrying cannot help (a refused token, a certificate that fails verification, another
-    /// protocol version, a scenario this actor cannot build): the actor stops, non-zero.
-    #[error("{msg}")]
-    Fatal { msg: String },
-    /// Anything a reconnect may fix (the learner is not up yet, restarting, overloaded).
-    #[error("{msg}")]
-    Transient { msg: String },
+    /// The learner refused the token.
+    #[error(
+        "the learner refused the actor's credentials ({detail}); pass the learner's token with --token or BOXPUSH_TOKEN"
+    )]
+    Unauthenticated { detail: String },
+    /// The learner refused the actor for a reason retrying cannot fix (another protocol
+    /// version, permission denied).
+    #[error("the learner refused the actor: {detail}")]
+    Refused { detail: String },
+    /// A TLS certificate failed verification, or the learner refused this client's.
+    #[error("{advice}")]
+    Certificate { advice: String },
+    /// The learner URL does not parse.
+    #[error("bad URL `{url}`: {reason}")]
+    BadUrl { url: String, reason: String },
+    /// TLS options with a plain `http://` URL.
+    #[error("TLS options were given but the URL `{url}` is plain http://; use https://")]
+    TlsOverPlainHttp { url: String },
+    /// An `https://` URL without a CA to verify the learner with.
+    #[error("`{url}` is https:// but no --tls-ca was given to verify the learner with")]
+    HttpsWithoutCa { url: String },
+    /// TLS settings the client library refused.
+    #[error("bad TLS settings: {reason}")]
+    TlsSettings { reason: String },
+    /// A token that cannot travel as gRPC metadata.
+    #[error("the token is not valid ASCII metadata")]
+    BadToken,
+    /// The learner's rollout config cannot be read by this build.
+    #[error("the learner sent a config this actor cannot read: {reason}")]
+    BadConfig { reason: String },
+    /// A gRPC call failed in a way a reconnect may fix (unavailable, overloaded, restarting).
+    #[error("{code:?}: {detail}")]
+    Rpc { code: tonic::Code, detail: String },
+    /// The connection could not be made or broke.
+    #[error("transport: {detail}")]
+    Transport { detail: String },
+    /// A stream of the session ended or went silent.
+    #[error("{what}")]
+    Disconnected { what: &'static str },
+    /// The learner forgot this session (it expired, or the learner restarted).
+    #[error("the learner does not know this session; registering again")]
+    UnknownSession,
+    /// The curriculum moved on: the actor registers again for the new stage's config.
+    #[error("curriculum moved to stage {stage}; registering again")]
+    StageChanged { stage: u32 },
     /// The actor's own side failed (its envs or its policy copy), not the learner.
-    #[error("actor failed locally: {msg}")]
-    Local { msg: String },
+    #[error("actor failed locally: {0}")]
+    Local(#[from] boxpush_policy::PolicyError),
 }
 
 impl ActorError {
     /// Whether backing off and retrying may help.
     pub fn is_transient(&self) -> bool {
-        matches!(self, Self::Transient { .. })
+        matches!(
+            self,
+            Self::Rpc { .. }
+                | Self::Transport { .. }
+                | Self::Disconnected { .. }
+                | Self::UnknownSession
+                | Self::StageChanged { .. }
+        )
     }
 }
 
@@ -39,49 +86,30 @@ impl From<tonic::Status> for ActorError {
         // A transport failure inside an RPC (a TLS alert from the server, say) is a bare
         // "transport error" Status whose cause is in its source chain.
         let chain = error_chain(&s);
-        let msg = chain.as_str();
+        let detail = chain.clone();
         match s.code() {
-            Code::Unauthenticated => Self::Fatal {
-                msg: format!(
-                    "the learner refused the actor's credentials ({msg}); pass the learner's token with --token or BOXPUSH_TOKEN"
-                ),
-            },
-            Code::PermissionDenied => Self::Fatal {
-                msg: format!("the learner refused the actor: {msg}"),
-            },
-            Code::FailedPrecondition => Self::Fatal {
-                msg: format!("the learner refused the actor: {msg}"),
-            },
+            Code::Unauthenticated => Self::Unauthenticated { detail },
+            Code::PermissionDenied | Code::FailedPrecondition => Self::Refused { detail },
             // A TLS handshake that the server rejected (mutual TLS without a client
             // certificate) surfaces as UNAVAILABLE/UNKNOWN with the rustls reason inside.
-            _ if is_certificate_problem(msg) => Self::Fatal {
-                msg: certificate_advice(msg, None),
+            _ if is_certificate_problem(&chain) => Self::Certificate {
+                advice: certificate_advice(&chain, None),
             },
-            _ => Self::Transient {
-                msg: format!("{:?}: {msg}", s.code()),
-            },
+            code => Self::Rpc { code, detail },
         }
     }
 }
 
 impl From<tonic::transport::Error> for ActorError {
     fn from(e: tonic::transport::Error) -> Self {
-        let msg = error_chain(&e);
-        if is_certificate_problem(&msg) {
-            Self::Fatal {
-                msg: certificate_advice(&msg, None),
+        let detail = error_chain(&e);
+        if is_certificate_problem(&detail) {
+            Self::Certificate {
+                advice: certificate_advice(&detail, None),
             }
         } else {
-            Self::Transient {
-                msg: format!("transport: {msg}"),
-            }
+            Self::Transport { detail }
         }
-    }
-}
-
-impl From<boxpush_policy::PolicyError> for ActorError {
-    fn from(e: boxpush_policy::PolicyError) -> Self {
-        Self::Local { msg: e.to_string() }
     }
 }
 

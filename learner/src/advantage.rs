@@ -8,10 +8,14 @@
 //!   continuous control using generalized advantage estimation", eq. 16), with cleanrl's
 //!   separation of *termination* (no bootstrap) from *truncation* (bootstrap from the real
 //!   final observation) — see Pardo et al. 2018, "Time limits in reinforcement learning".
-//! * [`normalize`]: per-minibatch advantage normalisation (cleanrl `norm_adv`).
-//! * [`group_relative`], [`step_relative`], [`fuse`], [`tgrpo`]: critic-free group-relative
-//!   advantages — GRPO (Shao et al. 2024, "DeepSeekMath", outcome supervision) and TGRPO's
-//!   step-level + trajectory-level fusion.
+//! * [`group_relative`], [`group_to_go`], [`step_to_go`], [`fuse`], [`tgrpo`]: critic-free
+//!   group-relative advantages — GRPO (Shao et al. 2024, "DeepSeekMath", outcome
+//!   supervision) and TGRPO's step-level + trajectory-level fusion ("Trajectory-wise Group
+//!   Relative Policy Optimization").
+//! * [`semi_mdp_gae`]: GAE over the options of the learned high level.
+//! * [`AdvantageEstimator`]: the one interface the update loop calls, with [`Gae`],
+//!   [`GroupRelative`] and [`TrajectoryStep`] behind it ([`estimator`] picks the
+//!   algorithm's).
 //! * [`RunningMeanStd`]: running statistics for value-target normalisation (OpenAI baselines'
 //!   `RunningMeanStd`, as used by MAPPO's value normaliser, Yu et al. 2022).
 
@@ -90,27 +94,6 @@ pub fn gae(
     Ok((adv, ret))
 }
 
-/// Normalises `x` in place to mean 0 and (sample) std 1: `(x − mean) / (std + 1e-8)`.
-///
-/// Uses the unbiased (n − 1) std, as cleanrl does with `torch.Tensor.std()` for its per-minibatch
-/// `norm_adv`. A slice shorter than 2 has no spread and is left unchanged.
-pub fn normalize(x: &mut [f32]) {
-    if x.len() < 2 {
-        return;
-    }
-    let n = x.len() as f64;
-    let mean = x.iter().map(|&v| f64::from(v)).sum::<f64>() / n;
-    let var = x
-        .iter()
-        .map(|&v| (f64::from(v) - mean).powi(2))
-        .sum::<f64>()
-        / (n - 1.0);
-    let denom = var.sqrt() + 1e-8;
-    for v in x.iter_mut() {
-        *v = ((f64::from(*v) - mean) / denom) as f32;
-    }
-}
-
 /// Mean and population std of an iterator of values.
 fn mean_pop_std(vals: impl Iterator<Item = f64> + Clone) -> (f64, f64) {
     let n = vals.clone().count() as f64;
@@ -184,17 +167,6 @@ fn per_step_z(values: &[Vec<f64>]) -> Vec<Vec<f32>> {
     out
 }
 
-/// TGRPO step-level advantage `S_{i,t}`: for `G` episodes of possibly different lengths,
-/// normalise `r_{i,t}` across the episodes still alive at step `t` (population std, same
-/// zero-variance guard as [`group_relative`]; a step where only one episode is alive gets 0).
-pub fn step_relative(rewards: &[Vec<f32>]) -> Vec<Vec<f32>> {
-    let values: Vec<Vec<f64>> = rewards
-        .iter()
-        .map(|ep| ep.iter().map(|&r| f64::from(r)).collect())
-        .collect();
-    per_step_z(&values)
-}
-
 /// TGRPO's fused advantage `A_{i,t} = α₁ · S_{i,t} + α₂ · T_i`.
 #[inline]
 pub fn fuse(step: f32, traj: f32, alpha1: f32, alpha2: f32) -> f32 {
@@ -209,9 +181,9 @@ pub fn fuse(step: f32, traj: f32, alpha1: f32, alpha2: f32) -> f32 {
 /// by their pooled std, so `S` has unit scale like `T_i` whatever the episode length and α₁,
 /// α₂ keep their meaning. A constant-reward group gives all zeros.
 ///
-/// Unlike [`step_relative`] (the z-score of the reward of step `t` across episodes, which is
-/// noise once the episodes' states have drifted apart, and credits an action only with the
-/// reward of its own step), an action here is credited with everything that followed it.
+/// Unlike a z-score of the reward of step `t` across episodes (noise once the episodes'
+/// states have drifted apart, and credit for an action's own step only), an action here is
+/// credited with everything that followed it.
 pub fn step_to_go(rewards: &[Vec<f32>], gamma: f32) -> Vec<Vec<f32>> {
     let all = rewards.iter().flatten().map(|&r| f64::from(r));
     if all.clone().count() == 0 {
@@ -245,7 +217,7 @@ pub enum TgrpoStep {
     Group,
 }
 
-/// TGRPO advantages for one group (seed 002): `A_{i,t} = α₁·S_{i,t} + α₂·T_i`, the step-level
+/// TGRPO advantages for one group: `A_{i,t} = α₁·S_{i,t} + α₂·T_i`, the step-level
 /// [`step_to_go`] (or [`group_to_go`], `step`) fused with the trajectory-level
 /// [`group_relative`] of each episode's undiscounted return `Σ_t r_{i,t}`. Output has the same
 /// ragged shape as `rewards`.
@@ -303,8 +275,10 @@ pub fn semi_mdp_gae(
     check_len("semi-MDP values", values.len(), decisions.len())?;
     let t_len = rewards.len();
     if decisions.windows(2).any(|w| w[0] >= w[1]) || decisions.last().is_some_and(|&d| d >= t_len) {
-        return Err(LearnerError::config(
-            "semi-MDP decisions must increase and lie within the chunk",
+        return Err(LearnerError::shape(
+            "semi-MDP decisions",
+            "increasing steps within the chunk",
+            format!("{decisions:?} in {t_len} steps"),
         ));
     }
     let (g, gl) = (f64::from(gamma), f64::from(gamma) * f64::from(gae_lambda));
@@ -345,6 +319,195 @@ pub fn semi_mdp_gae(
         next_adv = a;
     }
     Ok((adv, ret))
+}
+
+/// One chunk's learning signal as the estimators read it: every robot is a column, and
+/// element `(t, e, robot)` of a `[T, E, N]` array is at `(t · E + e) · N + robot`.
+#[derive(Clone, Copy, Debug)]
+pub struct ChunkRewards<'a> {
+    /// Steps `T`.
+    pub steps: usize,
+    /// Envs `E`.
+    pub envs: usize,
+    /// Robots `N`.
+    pub agents: usize,
+    /// Envs per group (GRPO/TGRPO): group `g` is envs `g·G .. (g+1)·G`.
+    pub group_size: usize,
+    /// `[T, E, N]`: each robot column's reward (already divided by the return scale when
+    /// reward scaling is on).
+    pub rewards: &'a [f32],
+    /// `[T, E]`: the episode ended because the task was done.
+    pub terminated: &'a [bool],
+    /// `[T, E]`: the episode ended at its step limit.
+    pub truncated: &'a [bool],
+    /// `[T, E]`: the step carries data (false where a grouped env waited for its group).
+    pub valid: &'a [bool],
+}
+
+/// The critic's values of a chunk: `V(s_t)` and `V(s_{t+1})` (the real final observation
+/// before an auto-reset at a truncation), both `[T, E, N]`.
+#[derive(Clone, Copy, Debug)]
+pub struct ChunkValues<'a> {
+    /// `V(s_t)`.
+    pub values: &'a [f32],
+    /// `V(s_{t+1})`.
+    pub next_values: &'a [f32],
+}
+
+/// How the update loop gets advantages: one interface, so the loop does not know which
+/// algorithm it trains.
+pub trait AdvantageEstimator: Send + Sync + std::fmt::Debug {
+    /// Whether [`AdvantageEstimator::estimate`] needs the critic's values.
+    fn uses_critic(&self) -> bool;
+
+    /// Advantages `[T, E, N]` of one chunk (0 on invalid steps).
+    fn estimate(&self, c: &ChunkRewards<'_>, v: Option<ChunkValues<'_>>) -> Result<Vec<f32>>;
+}
+
+/// GAE(γ, λ) on the critic, one column per robot ([`gae`]).
+#[derive(Clone, Copy, Debug)]
+pub struct Gae {
+    /// Discount.
+    pub gamma: f32,
+    /// λ.
+    pub lambda: f32,
+}
+
+impl AdvantageEstimator for Gae {
+    fn uses_critic(&self) -> bool {
+        true
+    }
+
+    fn estimate(&self, c: &ChunkRewards<'_>, v: Option<ChunkValues<'_>>) -> Result<Vec<f32>> {
+        let v =
+            v.ok_or_else(|| LearnerError::shape("GAE values", "the critic's values", "none"))?;
+        let n = c.agents;
+        let per_robot = |x: &[bool]| -> Vec<bool> {
+            x.iter().flat_map(|r| std::iter::repeat_n(*r, n)).collect()
+        };
+        let (adv, _returns) = gae(
+            c.rewards,
+            v.values,
+            v.next_values,
+            &per_robot(c.terminated),
+            &per_robot(c.truncated),
+            self.gamma,
+            self.lambda,
+            c.steps,
+            c.envs * n,
+        )?;
+        Ok(adv)
+    }
+}
+
+/// GRPO: each robot's episode compared with the same robot in the group's other episodes,
+/// by its whole return ([`group_relative`]) or step by step on the return to go
+/// ([`group_to_go`], `to_go`).
+#[derive(Clone, Copy, Debug)]
+pub struct GroupRelative {
+    /// Discount of the return to go.
+    pub gamma: f32,
+    /// Per-step baseline instead of the episode's.
+    pub to_go: bool,
+}
+
+impl AdvantageEstimator for GroupRelative {
+    fn uses_critic(&self) -> bool {
+        false
+    }
+
+    fn estimate(&self, c: &ChunkRewards<'_>, _: Option<ChunkValues<'_>>) -> Result<Vec<f32>> {
+        Ok(per_group(c, |eps| {
+            if self.to_go {
+                group_to_go(eps, self.gamma)
+            } else {
+                let returns: Vec<f32> = eps.iter().map(|r| r.iter().sum()).collect();
+                let a = group_relative(&returns);
+                eps.iter().zip(a).map(|(r, a)| vec![a; r.len()]).collect()
+            }
+        }))
+    }
+}
+
+/// TGRPO: step-level and trajectory-level group advantages fused ([`tgrpo`]).
+#[derive(Clone, Copy, Debug)]
+pub struct TrajectoryStep {
+    /// α1, the step-level weight.
+    pub alpha1: f32,
+    /// α2, the trajectory-level weight.
+    pub alpha2: f32,
+    /// Discount of the step-level term.
+    pub gamma: f32,
+    /// The step-level term.
+    pub step: TgrpoStep,
+}
+
+impl AdvantageEstimator for TrajectoryStep {
+    fn uses_critic(&self) -> bool {
+        false
+    }
+
+    fn estimate(&self, c: &ChunkRewards<'_>, _: Option<ChunkValues<'_>>) -> Result<Vec<f32>> {
+        Ok(per_group(c, |eps| {
+            tgrpo(eps, self.alpha1, self.alpha2, self.gamma, self.step)
+        }))
+    }
+}
+
+/// Runs a group estimator over every (group, robot): each env's episode is its valid steps
+/// (contiguous from t = 0), and the per-step advantages go back to those steps.
+fn per_group(c: &ChunkRewards<'_>, f: impl Fn(&[Vec<f32>]) -> Vec<Vec<f32>>) -> Vec<f32> {
+    let (steps, e, n) = (c.steps, c.envs, c.agents);
+    let g = c.group_size.max(1);
+    let episode = |env: usize, robot: usize| -> Vec<f32> {
+        (0..steps)
+            .filter(|&s| c.valid[s * e + env])
+            .map(|s| c.rewards[(s * e + env) * n + robot])
+            .collect()
+    };
+    let mut adv = vec![0.0; steps * e * n];
+    for group in 0..e / g {
+        for robot in 0..n {
+            let eps: Vec<Vec<f32>> = (group * g..(group + 1) * g)
+                .map(|env| episode(env, robot))
+                .collect();
+            let per_step = f(&eps);
+            for (k, env) in (group * g..(group + 1) * g).enumerate() {
+                let mut j = 0;
+                for s in 0..steps {
+                    if c.valid[s * e + env] {
+                        adv[(s * e + env) * n + robot] = per_step[k].get(j).copied().unwrap_or(0.0);
+                        j += 1;
+                    }
+                }
+            }
+        }
+    }
+    adv
+}
+
+/// The estimator of an algorithm's advantage kind.
+pub fn estimator(
+    kind: crate::algo::AdvantageKind,
+    p: &crate::config::PpoParams,
+) -> Box<dyn AdvantageEstimator> {
+    use crate::algo::AdvantageKind as K;
+    match kind {
+        K::Gae => Box::new(Gae {
+            gamma: p.gamma,
+            lambda: p.gae_lambda,
+        }),
+        K::GroupRelative => Box::new(GroupRelative {
+            gamma: p.gamma,
+            to_go: p.grpo_to_go,
+        }),
+        K::TrajectoryStep => Box::new(TrajectoryStep {
+            alpha1: p.tgrpo_alpha1,
+            alpha2: p.tgrpo_alpha2,
+            gamma: p.gamma,
+            step: p.tgrpo_step,
+        }),
+    }
 }
 
 /// Running per-feature mean and variance, merged batch by batch with the parallel
@@ -500,330 +663,4 @@ impl RunningMeanStd {
 }
 
 #[cfg(test)]
-#[allow(clippy::unwrap_used)]
-mod tests {
-    use super::*;
-
-    fn close(got: &[f32], want: &[f64], tol: f64) {
-        assert_eq!(got.len(), want.len(), "{got:?} vs {want:?}");
-        for (i, (g, w)) in got.iter().zip(want).enumerate() {
-            assert!(
-                (f64::from(*g) - w).abs() <= tol,
-                "index {i}: got {g}, want {w}"
-            );
-        }
-    }
-
-    /// T = 4, E = 2, γ = 0.9, λ = 0.8 (γλ = 0.72). Env 0 is truncated at t = 2 (bootstraps from
-    /// V(final obs) = 0.9, but the A recursion is cut); env 1 terminates at t = 1 (no bootstrap:
-    /// its next value 0.7 must be ignored).
-    ///
-    /// env 0 (v = .5 .4 .3 .2, next_v = .4 .3 .9 .6, r = 1 0 2 1):
-    ///   δ3 = 1 + .9·.6 − .2 = 1.34              A3 = 1.34
-    ///   δ2 = 2 + .9·.9 − .3 = 2.51 (trunc)      A2 = 2.51
-    ///   δ1 = 0 + .9·.3 − .4 = −0.13             A1 = −0.13 + .72·2.51 = 1.6772
-    ///   δ0 = 1 + .9·.4 − .5 = 0.86              A0 = 0.86 + .72·1.6772 = 2.067584
-    /// env 1 (v = 1 .8 .6 .5, next_v = .8 .7 .5 .1, r = 0 1 0 3):
-    ///   δ3 = 3 + .9·.1 − .5 = 2.59              A3 = 2.59
-    ///   δ2 = 0 + .9·.5 − .6 = −0.15             A2 = −0.15 + .72·2.59 = 1.7148
-    ///   δ1 = 1 + 0 − .8 = 0.2 (term)            A1 = 0.2
-    ///   δ0 = 0 + .9·.8 − 1 = −0.28              A0 = −0.28 + .72·0.2 = −0.136
-    /// returns = A + V.
-    #[test]
-    fn gae_hand_computed_with_termination_and_truncation() {
-        let rewards = [1.0, 0.0, 0.0, 1.0, 2.0, 0.0, 1.0, 3.0];
-        let values = [0.5, 1.0, 0.4, 0.8, 0.3, 0.6, 0.2, 0.5];
-        let next_values = [0.4, 0.8, 0.3, 0.7, 0.9, 0.5, 0.6, 0.1];
-        let term = [false, false, false, true, false, false, false, false];
-        let trunc = [false, false, false, false, true, false, false, false];
-        let (adv, ret) = gae(
-            &rewards,
-            &values,
-            &next_values,
-            &term,
-            &trunc,
-            0.9,
-            0.8,
-            4,
-            2,
-        )
-        .unwrap();
-        close(
-            &adv,
-            &[2.067584, -0.136, 1.6772, 0.2, 2.51, 1.7148, 1.34, 2.59],
-            1e-6,
-        );
-        close(
-            &ret,
-            &[2.567584, 0.864, 2.0772, 1.0, 2.81, 2.3148, 1.54, 3.09],
-            1e-6,
-        );
-        assert!(
-            gae(
-                &rewards,
-                &values,
-                &next_values,
-                &term,
-                &trunc[..7],
-                0.9,
-                0.8,
-                4,
-                2
-            )
-            .is_err()
-        );
-    }
-
-    #[test]
-    fn normalize_matches_cleanrl() {
-        // python3 -c "import numpy as np; x = np.array([1, 2, 3, 4.]);
-        //   print((x - x.mean()) / (x.std(ddof=1) + 1e-8))"
-        let mut x = [1.0, 2.0, 3.0, 4.0];
-        normalize(&mut x);
-        close(
-            &x,
-            &[
-                -1.1618949948622252,
-                -0.38729833162074173,
-                0.38729833162074173,
-                1.1618949948622252,
-            ],
-            1e-6,
-        );
-        let mut one = [5.0];
-        normalize(&mut one);
-        assert_eq!(one, [5.0]);
-    }
-
-    #[test]
-    fn grpo_to_go_by_hand() {
-        // γ = 1: returns-to-go [3, 2] and [1, 0] and [2]; at t = 0 the group is {3, 1, 2}
-        // (mean 2, population std sqrt(2/3)); at t = 1 it is {2, 0} (mean 1, std 1); the third
-        // episode has ended.
-        let a = group_to_go(&[vec![1.0, 2.0], vec![1.0, 0.0], vec![2.0]], 1.0);
-        let s = (2.0f64 / 3.0).sqrt();
-        assert!((f64::from(a[0][0]) - 1.0 / s).abs() < 1e-6, "{a:?}");
-        assert!((f64::from(a[1][0]) + 1.0 / s).abs() < 1e-6, "{a:?}");
-        assert!(a[2][0].abs() < 1e-6, "{a:?}");
-        assert_eq!((a[0][1], a[1][1]), (1.0, -1.0));
-        // γ = 0.5 discounts: to-go of [0, 2] is [1, 2]; of [0, 0] is [0, 0].
-        let b = group_to_go(&[vec![0.0, 2.0], vec![0.0, 0.0]], 0.5);
-        assert_eq!(b, vec![vec![1.0, 1.0], vec![-1.0, -1.0]]);
-        // A group whose members all scored the same carries no signal.
-        assert_eq!(
-            group_to_go(&[vec![1.0], vec![1.0]], 1.0),
-            vec![vec![0.0], vec![0.0]]
-        );
-    }
-
-    #[test]
-    fn grpo_group_relative_with_zero_variance_guard() {
-        // mean 2.5, population std sqrt(1.25) = 1.118034
-        close(
-            &group_relative(&[1.0, 2.0, 3.0, 4.0]),
-            &[
-                -1.3416407864998738,
-                -0.4472135954999579,
-                0.4472135954999579,
-                1.3416407864998738,
-            ],
-            1e-6,
-        );
-        assert_eq!(group_relative(&[2.0, 2.0, 2.0]), vec![0.0; 3]);
-        assert_eq!(group_relative(&[7.0]), vec![0.0]);
-        assert!(group_relative(&[]).is_empty());
-    }
-
-    /// Group of three ragged episodes: [1 2 3], [3 2], [2 2 0 5].
-    /// t0: {1, 3, 2} mean 2, std sqrt(2/3) → −1.224745, 1.224745, 0
-    /// t1: {2, 2, 2} zero variance → 0, 0, 0
-    /// t2: {3, 0} (episode 1 ended) mean 1.5, std 1.5 → 1, −1
-    /// t3: {5} alone → 0
-    /// Returns 6, 5, 9: mean 20/3, std 1.699673 → T = −0.392232, −0.980581, 1.372813.
-    ///
-    /// Step-to-go (γ = 1): all nine rewards have mean 20/9 and std 1.314684; normalised, they
-    /// are summed from the end of each episode and divided by the pooled std of those sums.
-    /// Fused with α₁ = 0.5, α₂ = 1: A = 0.5·S + T (numpy reproduces all numbers below).
-    #[test]
-    fn tgrpo_step_and_trajectory_advantages() {
-        let eps = vec![
-            vec![1.0, 2.0, 3.0],
-            vec![3.0, 2.0],
-            vec![2.0, 2.0, 0.0, 5.0],
-        ];
-        let s = step_relative(&eps);
-        close(&s[0], &[-1.224744871391589, 0.0, 1.0], 1e-6);
-        close(&s[1], &[1.224744871391589, 0.0], 1e-6);
-        close(&s[2], &[0.0, 0.0, -1.0, 0.0], 1e-6);
-        let s = step_to_go(&eps, 1.0);
-        close(
-            &s[0],
-            &[-0.7388254006660927, 0.6156878338884103, 0.8619629674437745],
-            1e-6,
-        );
-        close(&s[1], &[0.6156878338884103, -0.2462751335553643], 1e-6);
-        close(
-            &s[2],
-            &[
-                0.12313756677768184,
-                0.36941270033304613,
-                0.6156878338884103,
-                3.0784391694420523,
-            ],
-            1e-6,
-        );
-        let d = step_to_go(&eps, 0.9);
-        close(
-            &d[2],
-            &[
-                -0.20723032327583776,
-                0.029187369475469953,
-                0.29187369475470076,
-                2.9187369475470084,
-            ],
-            1e-6,
-        );
-        assert!(
-            step_to_go(&[vec![1.0, 1.0], vec![1.0]], 0.9)
-                .iter()
-                .flatten()
-                .all(|x| *x == 0.0)
-        );
-        let a = tgrpo(&eps, 0.5, 1.0, 1.0, TgrpoStep::ToGo);
-        close(
-            &a[0],
-            &[
-                -0.7616449706094146,
-                -0.0843883533321631,
-                0.038749213445519015,
-            ],
-            1e-6,
-        );
-        close(&a[1], &[-0.6727367587467152, -1.1037182424686025], 1e-6);
-        close(
-            &a[2],
-            &[
-                1.434381729356129,
-                1.5575192961338111,
-                1.680656862911493,
-                2.912032530688314,
-            ],
-            1e-6,
-        );
-        assert_eq!(fuse(2.0, 3.0, 0.5, 2.0), 7.0);
-        assert!(step_relative(&[]).is_empty());
-        // `group` step term, by hand (γ = 1): returns-to-go [3, 2] and [1, 0] z-score to
-        // [1, 1] and [−1, −1] step by step; returns 3 and 1 to T = [1, −1]; with α₁ = 0.5,
-        // α₂ = 2: [2.5, 2.5] and [−2.5, −2.5]. A third, shorter episode [4] (to-go 4) joins
-        // step 0 only: to-go {3, 1, 4} → mean 8/3, pop std √(14/9); returns {3, 1, 4} too.
-        let g = tgrpo(
-            &[vec![1.0, 2.0], vec![1.0, 0.0]],
-            0.5,
-            2.0,
-            1.0,
-            TgrpoStep::Group,
-        );
-        close(&g[0], &[2.5, 2.5], 1e-6);
-        close(&g[1], &[-2.5, -2.5], 1e-6);
-        let g = tgrpo(
-            &[vec![1.0, 2.0], vec![1.0, 0.0], vec![4.0]],
-            0.5,
-            2.0,
-            1.0,
-            TgrpoStep::Group,
-        );
-        let (m, sd) = (8.0 / 3.0, (14.0f64 / 9.0).sqrt());
-        let z = |x: f64| (x - m) / sd;
-        close(&g[0], &[2.5 * z(3.0), 0.5 + 2.0 * z(3.0)], 1e-6);
-        close(&g[1], &[2.5 * z(1.0), -0.5 + 2.0 * z(1.0)], 1e-6);
-        close(&g[2], &[2.5 * z(4.0)], 1e-6);
-    }
-
-    /// T = 6, decisions at 0, 2 and 5, an episode ending at step 3, γ = 0.9, λ = 0.5:
-    /// rewards [1, 2, 3, 4, 5, 6], values at the decisions [0.5, 1.0, 2.0], last value 10.
-    /// Option 2 (step 5, to T): G = 6, δ = 6 + 0.9·10 − 2 = 13, A = 13.
-    /// Option 1 (steps 2–3, ends with its episode at 3): G = 3 + 0.9·4 = 6.6, δ = 6.6 − 1 =
-    /// 5.6, not chained: A = 5.6.
-    /// Option 0 (steps 0–1, then decision 1): G = 1 + 0.9·2 = 2.8, τ = 2,
-    /// δ = 2.8 + 0.81·1 − 0.5 = 3.11, A = 3.11 + 0.45²·5.6 = 4.244.
-    #[test]
-    fn semi_mdp_gae_hand_computed() {
-        let r = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0];
-        let done = [false, false, false, true, false, false];
-        let (a, ret) =
-            semi_mdp_gae(&r, &done, &[0, 2, 5], &[0.5, 1.0, 2.0], 10.0, 0.9, 0.5).unwrap();
-        close(&a, &[4.244, 5.6, 13.0], 1e-5);
-        close(&ret, &[4.744, 6.6, 15.0], 1e-5);
-        // With λ = 1 and one decision per step and no episode end this is GAE(γ, 1).
-        let (a1, _) = semi_mdp_gae(
-            &[1.0, 1.0],
-            &[false, false],
-            &[0, 1],
-            &[0.0, 0.0],
-            0.0,
-            0.5,
-            1.0,
-        )
-        .unwrap();
-        close(&a1, &[1.5, 1.0], 1e-6);
-        assert!(semi_mdp_gae(&r, &done, &[2, 1], &[0.0, 0.0], 0.0, 0.9, 0.5).is_err());
-        assert!(semi_mdp_gae(&r, &done, &[6], &[0.0], 0.0, 0.9, 0.5).is_err());
-    }
-
-    #[test]
-    fn running_mean_std_parallel_update_and_round_trip() {
-        let a: Vec<f32> = (0..10).map(|i| (i as f32) * 0.7 - 2.0).collect(); // 5 rows × 2
-        let b: Vec<f32> = (0..6).map(|i| (i as f32).sin() * 3.0 + 1.0).collect(); // 3 rows × 2
-        let mut split = RunningMeanStd::new(2);
-        split.update(&a).unwrap();
-        split.update(&b).unwrap();
-        let mut joint = RunningMeanStd::new(2);
-        joint.update(&[a.clone(), b.clone()].concat()).unwrap();
-        for k in 0..2 {
-            assert!((split.mean()[k] - joint.mean()[k]).abs() < 1e-12);
-            assert!((split.var()[k] - joint.var()[k]).abs() < 1e-12);
-            // Against the plain statistics of the 8 rows (the 1e-4 prior is negligible).
-            let col: Vec<f64> = [a.clone(), b.clone()]
-                .concat()
-                .iter()
-                .skip(k)
-                .step_by(2)
-                .map(|&v| f64::from(v))
-                .collect();
-            let m = col.iter().sum::<f64>() / 8.0;
-            let var = col.iter().map(|v| (v - m).powi(2)).sum::<f64>() / 8.0;
-            assert!(
-                (joint.mean()[k] - m).abs() < 1e-4,
-                "{} vs {m}",
-                joint.mean()[k]
-            );
-            assert!(
-                (joint.var()[k] - var).abs() < 1e-3,
-                "{} vs {var}",
-                joint.var()[k]
-            );
-        }
-        let mut x = b.clone();
-        joint.normalize(&mut x).unwrap();
-        joint.denormalize(&mut x).unwrap();
-        close(
-            &x,
-            &b.iter().map(|&v| f64::from(v)).collect::<Vec<_>>(),
-            1e-5,
-        );
-        assert!(joint.update(&[1.0, 2.0, 3.0]).is_err());
-
-        let v = joint.to_vec();
-        assert_eq!(v.len(), 2 + 4 * 2);
-        let back = RunningMeanStd::from_vec(&v).unwrap();
-        assert!((back.count() - joint.count()).abs() <= 1e-13 * joint.count());
-        for k in 0..2 {
-            assert!((back.mean()[k] - joint.mean()[k]).abs() <= 1e-13 * joint.mean()[k].abs());
-            assert!((back.var()[k] - joint.var()[k]).abs() <= 1e-13 * joint.var()[k]);
-        }
-        assert!(RunningMeanStd::from_vec(&v[..5]).is_err());
-        let json = serde_json::to_string(&joint).unwrap();
-        let back: RunningMeanStd = serde_json::from_str(&json).unwrap();
-        assert!((back.mean()[1] - joint.mean()[1]).abs() < 1e-12);
-    }
-}
+mod tests;

@@ -14,6 +14,7 @@ use crate::error::LearnerError;
 
 /// Algorithm names accepted by `--algo`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 #[serde(rename_all = "lowercase")]
 pub enum Algo {
     /// Independent PPO: each robot's critic sees only its own observation (de Witt et al. 2020).
@@ -24,9 +25,11 @@ pub enum Algo {
     Gppo,
     /// HetGPPO: the same graph layers with per-robot parameters (Bettini et al. 2023).
     Hetgppo,
-    /// GRPO: critic-less, group-relative episode advantages, KL to a reference (Shao et al. 2024; seed 003).
+    /// GRPO: critic-less, group-relative episode advantages, KL to a reference (Shao et al.
+    /// 2024, "DeepSeekMath").
     Grpo,
-    /// TGRPO: fused step- and trajectory-level group advantages, KL to a reference (seed 002).
+    /// TGRPO: fused step- and trajectory-level group advantages, KL to a reference
+    /// ("Trajectory-wise Group Relative Policy Optimization").
     Tgrpo,
 }
 
@@ -147,11 +150,9 @@ impl FromStr for Algo {
             .iter()
             .copied()
             .find(|a| a.name() == s)
-            .ok_or_else(|| {
-                LearnerError::config(format!(
-                    "unknown algorithm `{s}`; valid algorithms: {}",
-                    ALL_ALGOS.map(|a| a.name()).join(", ")
-                ))
+            .ok_or_else(|| LearnerError::UnknownAlgo {
+                name: s.to_string(),
+                valid: ALL_ALGOS.map(|a| a.name()).join(", "),
             })
     }
 }

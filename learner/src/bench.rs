@@ -12,16 +12,16 @@ use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 use crate::config::TrainConfig;
-use crate::dist::DistKind;
 use crate::error::Result;
-use crate::model::NetSpec;
 use crate::ppo::Learner;
+use boxpush_policy::dist::DistKind;
+use boxpush_policy::model::NetSpec;
 
 /// Shapes of a `bench update`.
 #[derive(Clone, Debug)]
 pub struct UpdateBench {
     /// `ippo`, `mappo`, … (the critic and advantage parts matter).
-    pub algo: String,
+    pub algo: crate::algo::Algo,
     /// Observation length.
     pub obs_dim: usize,
     /// Action length.
@@ -73,20 +73,23 @@ pub struct UpdateBenchReport {
 pub fn bench_update(b: &UpdateBench) -> Result<UpdateBenchReport> {
     let mut cfg = TrainConfig::resolve(
         Some("push-one"),
-        Some(&b.algo),
+        Some(b.algo),
         None,
         &[
-            format!("hidden=[{0},{0}]", b.hidden),
-            format!("update_epochs={}", b.epochs),
-            format!("num_minibatches={}", (b.batch / b.minibatch.max(1)).max(1)),
-            format!("dist={}", b.dist),
-            "obs_norm=false".into(),
-            "reward_scale=false".into(),
-            "decoupled=false".into(),
+            format!("model.hidden=[{0},{0}]", b.hidden),
+            format!("ppo.update_epochs={}", b.epochs),
+            format!(
+                "ppo.num_minibatches={}",
+                (b.batch / b.minibatch.max(1)).max(1)
+            ),
+            format!("model.dist={}", b.dist),
+            "model.obs_norm=false".into(),
+            "ppo.reward_scale=false".into(),
+            "ppo.decoupled=false".into(),
         ],
     )?;
-    cfg.num_envs = 1;
-    cfg.num_steps = b.batch;
+    cfg.rollout.num_envs = 1;
+    cfg.rollout.num_steps = b.batch;
     let spec = NetSpec {
         agents: 1,
         obs_dim: b.obs_dim,
@@ -156,7 +159,7 @@ pub fn bench_update(b: &UpdateBench) -> Result<UpdateBenchReport> {
     }
     let mb = (b.batch / b.minibatch.max(1)).max(1);
     Ok(UpdateBenchReport {
-        algo: b.algo.clone(),
+        algo: b.algo.to_string(),
         dist: b.dist.to_string(),
         obs_dim: b.obs_dim,
         act_dim: b.act_dim,

@@ -12,8 +12,8 @@ use serde::{Deserialize, Serialize};
 use crate::advantage::RunningMeanStd;
 use crate::config::TrainConfig;
 use crate::error::{LearnerError, Result};
-use crate::model::{NetSpec, named_vars};
 use crate::ppo::Learner;
+use boxpush_policy::model::{NetSpec, named_vars};
 
 /// Everything but the tensors.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -136,7 +136,9 @@ pub fn resolve(path: &Path) -> Result<PathBuf> {
             best = Some(p);
         }
     }
-    best.ok_or_else(|| LearnerError::config(format!("no checkpoint found in {}", dir.display())))
+    best.ok_or_else(|| LearnerError::NoCheckpoint {
+        dir: dir.display().to_string(),
+    })
 }
 
 /// Reads a checkpoint's metadata and tensors.
@@ -144,61 +146,18 @@ pub fn load(path: &Path) -> Result<(CheckpointMeta, HashMap<String, Tensor>)> {
     let path = resolve(path)?;
     let js = path.with_extension("json");
     let mut raw: serde_json::Value = serde_json::from_slice(&std::fs::read(&js).map_err(io(&js))?)?;
-    fill_config_defaults(&mut raw)?;
+    // The config is read as a saved config: older checkpoints' flat keys are migrated, and
+    // keys they predate take their scenario's preset values.
+    let config = TrainConfig::from_saved(
+        raw.get_mut("config")
+            .map(serde_json::Value::take)
+            .unwrap_or_default(),
+    )?;
+    raw["config"] = serde_json::to_value(&config)?;
     let meta: CheckpointMeta = serde_json::from_value(raw)?;
     let bytes = std::fs::read(&path).map_err(io(&path))?;
     let tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)?;
     Ok((meta, tensors))
-}
-
-/// Fills training-config keys that a checkpoint written by an older build lacks with the
-/// defaults of its scenario and algorithm, so older checkpoints keep loading (keys the build
-/// does not know still fail: configs are `deny_unknown_fields`).
-fn fill_config_defaults(meta: &mut serde_json::Value) -> Result<()> {
-    let Some(cfg) = meta.get_mut("config") else {
-        return Ok(());
-    };
-    let (Some(scenario), Some(algo)) = (
-        cfg.get("scenario").and_then(|v| v.as_str()),
-        cfg.get("algo").and_then(|v| v.as_str()),
-    ) else {
-        return Ok(());
-    };
-    let preset = TrainConfig::preset(scenario, algo.parse()?)?;
-    let mut full = serde_json::to_value(&preset)?;
-    overlay(&mut full, cfg.take());
-    // `hierarchy.joint` and a default teacher came after the per-robot draws without one: a
-    // checkpoint that does not record them was trained without them (a resumed run would
-    // otherwise resolve them to the new defaults).
-    if let Some(h) = full.get_mut("hierarchy").and_then(|h| h.as_object_mut()) {
-        for (key, off) in [
-            ("joint", serde_json::json!(false)),
-            ("teacher_coef", 0.0.into()),
-        ] {
-            if h.get(key).is_none_or(serde_json::Value::is_null) {
-                h.insert(key.into(), off);
-            }
-        }
-    }
-    *cfg = full;
-    Ok(())
-}
-
-/// Recursively writes `top`'s values over `base` (objects merge key by key).
-fn overlay(base: &mut serde_json::Value, top: serde_json::Value) {
-    match (base, top) {
-        (serde_json::Value::Object(b), serde_json::Value::Object(t)) => {
-            for (k, v) in t {
-                match b.get_mut(&k) {
-                    Some(slot) => overlay(slot, v),
-                    None => {
-                        b.insert(k, v);
-                    }
-                }
-            }
-        }
-        (slot, v) => *slot = v,
-    }
 }
 
 /// Checks that a checkpoint fits a scenario's shapes, with an error naming both.
@@ -207,17 +166,15 @@ pub fn check_compatible(meta: &CheckpointMeta, spec: &NetSpec) -> Result<()> {
         || meta.obs_dim != spec.obs_dim
         || meta.state_dim != spec.state_dim
     {
-        return Err(LearnerError::shape(
-            "checkpoint vs scenario",
-            format!(
-                "agents={} obs_dim={} state_dim={} (scenario)",
-                spec.agents, spec.obs_dim, spec.state_dim
-            ),
-            format!(
-                "agents={} obs_dim={} state_dim={} (checkpoint)",
-                meta.agents, meta.obs_dim, meta.state_dim
-            ),
-        ));
+        return Err(LearnerError::Incompatible {
+            path: "the checkpoint".into(),
+            agents: meta.agents,
+            obs_dim: meta.obs_dim,
+            state_dim: meta.state_dim,
+            want_agents: spec.agents,
+            want_obs: spec.obs_dim,
+            want_state: spec.state_dim,
+        });
     }
     Ok(())
 }
@@ -236,7 +193,10 @@ pub fn restore(
     for (name, var) in named_vars(&learner.model.varmap, "") {
         let t = tensors
             .get(&name)
-            .ok_or_else(|| LearnerError::config(format!("checkpoint is missing `{name}`")))?;
+            .ok_or_else(|| LearnerError::MissingTensor {
+                path: path.display().to_string(),
+                tensor: name.clone(),
+            })?;
         if t.dims() != var.dims() {
             return Err(LearnerError::shape(
                 format!("checkpoint `{name}`"),
@@ -255,7 +215,10 @@ pub fn restore(
         for (name, var) in h.named_vars() {
             let t = tensors
                 .get(&name)
-                .ok_or_else(|| LearnerError::config(format!("checkpoint is missing `{name}`")))?;
+                .ok_or_else(|| LearnerError::MissingTensor {
+                    path: path.display().to_string(),
+                    tensor: name.clone(),
+                })?;
             var.set(t)?;
         }
         let hl: Vec<(String, Tensor)> = tensors

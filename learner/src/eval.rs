@@ -6,14 +6,14 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use boxpush_sim::policy::ScriptedPolicy;
+use boxpush_sim::scripted::ScriptedPolicy;
 use boxpush_sim::{VecEnv, VecEnvConfig};
 
 use crate::checkpoint;
 use crate::error::{LearnerError, Result};
-use crate::model::import;
 use boxpush_policy::agent::{Agent, build_agent, low_level_spec};
 use boxpush_policy::hierarchy::Plan;
+use boxpush_policy::model::import;
 
 /// Evaluation result (`--json`).
 #[derive(Clone, Debug, Serialize, serde::Deserialize)]
@@ -81,11 +81,8 @@ pub fn load_policy(
     let path = checkpoint::resolve(path)?;
     let (meta, _) = checkpoint::load(&path)?;
     let mut env_cfg = meta.config.env.clone();
-    env_cfg
-        .apply_overrides(overrides)
-        .map_err(|e| LearnerError::config(e.to_string()))?;
-    let scenario = boxpush_sim::scenarios::build(&meta.config.scenario, env_cfg)
-        .map_err(|e| LearnerError::config(e.to_string()))?;
+    env_cfg.apply_overrides(overrides)?;
+    let scenario = boxpush_sim::scenarios::build(&meta.config.scenario, env_cfg)?;
     let spec = low_level_spec(scenario.spec(), &meta.config.hierarchy)?;
     checkpoint::check_compatible(&meta, &spec)?;
     let (varmap, agent) =
@@ -131,8 +128,7 @@ pub fn evaluate(
             group_size: 1,
             threads: 1,
         },
-    )
-    .map_err(|e| LearnerError::config(e.to_string()))?;
+    )?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut done = Vec::new();
     let mut plans = vec![Plan::default(); env.num_envs()];
@@ -143,8 +139,7 @@ pub fn evaluate(
                 env.set_targets(i, t);
             }
         }
-        env.step(&st.actions)
-            .map_err(|e| LearnerError::config(e.to_string()))?;
+        env.step(&st.actions)?;
         for (i, plan) in plans.iter_mut().enumerate() {
             if env.terminated[i] || env.truncated[i] {
                 *plan = Plan::default();
@@ -153,7 +148,7 @@ pub fn evaluate(
         done.extend(env.drain_episodes());
     }
     done.truncate(episodes);
-    let sm = boxpush_sim::rollout::summarize(&done);
+    let sm = boxpush_sim::summarize(&done);
     Ok(EvalReport {
         checkpoint: path.display().to_string(),
         scenario: meta.config.scenario.clone(),

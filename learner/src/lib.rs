@@ -1,45 +1,42 @@
-//! boxpush-learner: the PPO-family learning core, written on candle.
+//! boxpush-learner: training, written on candle, with no network code.
 //!
-//! Inference (networks, distributions, the actor, the rollout worker) lives in
-//! `boxpush-policy`, which actors link instead of this crate; it is re-exported here as
-//! [`nets`], [`dist`], [`special`] and [`rollout`] for convenience. Module map:
+//! Inference (networks, distributions, the actor, the rollout worker) is `boxpush-policy`,
+//! which actors link instead of this crate; the learner process's gRPC service is
+//! `boxpush-server`. Module map:
 //!
-//! - [`error`]: the crate's error enum [`LearnerError`] and [`Result`] alias.
-//! - [`advantage`]: host-side GAE, advantage normalisation, GRPO/TGRPO group-relative
-//!   advantages and a running mean/std for value normalisation.
-//! - [`loss`]: PPO clipped surrogate, (clipped / Huber) value loss, global gradient-norm
-//!   clipping and explained variance.
-//! - [`optim`]: Adam with checkpointable state (candle-nn's AdamW hides its moments).
-//! - [`model`]: the critic, built from the policy crate's trunk, and the actor+critic model.
+//! - [`config`]: the training config, nested by concern, resolved once from the presets
+//!   (`learner/presets/*.toml`), a TOML file and `--set section.key=value`.
 //! - [`algo`]: the six algorithms as presets of the core's parts.
-//! - [`config`]: the training config (cleanrl names), TOML and `--set` resolution.
-//! - [`ppo`]: the one update loop.
-//! - [`high`]: the learned high level of the hierarchy (semi-MDP PPO on box choices).
+//! - [`advantage`]: GAE, group-relative and TGRPO advantages behind one trait, semi-MDP GAE
+//!   and running statistics.
+//! - [`loss`]: the clipped surrogate, the (clipped / Huber) value loss, global gradient-norm
+//!   clipping and explained variance.
+//! - [`optim`]: Adam with checkpointable state.
+//! - [`critic`]: the critic, and the actor+critic model that is trained.
+//! - [`ppo`]: the update: batch assembly, the one epoch/minibatch loop, the worker pool.
+//! - [`high_level`]: the learned high level of the hierarchy, trained by the same loop.
+//! - [`train`]: the training driver ([`train::Trainer`]) and inline training.
 //! - [`checkpoint`]: safetensors checkpoints with optimiser state and counters.
 //! - [`records`]: run folders (config.json, metrics.jsonl, timings.jsonl).
-//! - [`train`]: the training driver over a trajectory sink and a weight source.
-//! - [`eval`]: evaluation of a checkpoint.
-//! - [`bench`]: the PPO update alone on synthetic data (`boxpush bench update`).
-//! - [`telemetry`]: the learner's Prometheus series (`metrics` facade).
-//! - [`server`]: the learner process's gRPC server (Policy, Learner ingest, transport, lifecycle).
+//! - [`eval`]: deterministic or sampled evaluation of a checkpoint.
+//! - [`bench`]: the update alone on synthetic data (`boxpush bench update`).
+//! - [`error`]: the crate's error type, [`LearnerError`].
 
 pub mod advantage;
 pub mod algo;
 pub mod bench;
 pub mod checkpoint;
 pub mod config;
+pub mod critic;
 pub mod error;
 pub mod eval;
-pub mod high;
+pub mod high_level;
 pub mod loss;
-pub mod model;
 pub mod optim;
 pub mod ppo;
 pub mod records;
-pub mod server;
-pub mod telemetry;
 pub mod train;
 
-pub use boxpush_policy::{dist, nets, rollout, special};
+pub use boxpush_policy::nets;
 
 pub use error::{LearnerError, Result};

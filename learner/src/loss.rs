@@ -141,7 +141,7 @@ pub fn value_loss(
 /// `norm > max_norm`. Vars without a gradient are skipped; list each var once.
 ///
 /// # Errors
-/// [`LearnerError::NonFinite`] if the norm is NaN or infinite — the caller should skip the
+/// a non-finite-value error ([`LearnerError::non_finite`]) if the norm is NaN or infinite — the caller should skip the
 /// optimiser step rather than write NaNs into the parameters (the grads are left untouched).
 pub fn clip_grad_norm(vars: &[Var], grads: &mut GradStore, max_norm: f32) -> Result<f32> {
     let mut sq = Vec::with_capacity(vars.len());
@@ -322,7 +322,7 @@ mod tests {
         let mut g = loss(&[f32::NAN, 0.0, 0.0], &[0.0, 4.0]).backward().unwrap();
         assert!(matches!(
             clip_grad_norm(&vars, &mut g, 1.0),
-            Err(LearnerError::NonFinite { .. })
+            Err(e) if e.non_finite_what().is_some()
         ));
     }
 

@@ -68,7 +68,7 @@ impl Adam {
         let mut seen = std::collections::HashSet::new();
         for (name, _) in &params {
             if !seen.insert(name.as_str()) {
-                return Err(LearnerError::config(format!(
+                return Err(LearnerError::optimizer(format!(
                     "duplicate parameter name {name:?}"
                 )));
             }
@@ -76,7 +76,9 @@ impl Adam {
         if !(cfg.lr >= 0.0 && (0.0..1.0).contains(&cfg.beta1) && (0.0..1.0).contains(&cfg.beta2))
             || cfg.eps <= 0.0
         {
-            return Err(LearnerError::config(format!("invalid Adam config {cfg:?}")));
+            return Err(LearnerError::optimizer(format!(
+                "invalid Adam config {cfg:?}"
+            )));
         }
         let m = params
             .iter()
@@ -187,7 +189,7 @@ impl Adam {
             out.push((v_key(name), v.clone()));
         }
         let step = i64::try_from(self.step)
-            .map_err(|_| LearnerError::config("Adam step count overflows i64"))?;
+            .map_err(|_| LearnerError::optimizer("Adam step count overflows i64"))?;
         out.push((STEP_KEY.to_string(), Tensor::new(&[step], &dev)?));
         Ok(out)
     }
@@ -204,7 +206,7 @@ impl Adam {
             .filter(|(k, _)| k.starts_with("adam."))
             .map(|(k, t)| (k.as_str(), t))
             .collect();
-        let missing = |key: &str| LearnerError::config(format!("optimizer state lacks {key:?}"));
+        let missing = |key: &str| LearnerError::optimizer(format!("optimizer state lacks {key:?}"));
         let step = map.get(STEP_KEY).ok_or_else(|| missing(STEP_KEY))?;
         let step = step.flatten_all()?.to_dtype(DType::I64)?.to_vec1::<i64>()?;
         let step = match step.as_slice() {
@@ -234,7 +236,7 @@ impl Adam {
         }
         let known = 2 * self.params.len() + 1;
         if map.len() != known {
-            return Err(LearnerError::config(format!(
+            return Err(LearnerError::optimizer(format!(
                 "optimizer state has {} adam.* entries, expected {known} for these parameters",
                 map.len()
             )));

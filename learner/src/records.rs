@@ -35,6 +35,16 @@ pub fn git_commit() -> String {
         .unwrap_or_else(|| "unknown".into())
 }
 
+/// Writes a run folder's `config.json` (the resolved config and the commit) and returns its
+/// path: what a run's child processes and later readers load ([`TrainConfig::from_saved`]).
+pub fn write_config(root: &Path, cfg: &TrainConfig) -> Result<PathBuf> {
+    std::fs::create_dir_all(root).map_err(io(root))?;
+    let config = serde_json::json!({ "config": cfg, "git_commit": git_commit() });
+    let path = root.join("config.json");
+    std::fs::write(&path, serde_json::to_vec_pretty(&config)?).map_err(io(&path))?;
+    Ok(path)
+}
+
 impl RunDir {
     /// Creates (or, when resuming, reopens) a run folder and writes `config.json`. When resuming
     /// from a checkpoint taken at update `U`, rows for updates after `U` are removed: those
@@ -60,9 +70,7 @@ impl RunDir {
                 }
             }
         }
-        let config = serde_json::json!({ "config": cfg, "git_commit": git_commit() });
-        let path = root.join("config.json");
-        std::fs::write(&path, serde_json::to_vec_pretty(&config)?).map_err(io(&path))?;
+        write_config(root, cfg)?;
         let append = |name: &str| -> Result<File> {
             let p = root.join(name);
             OpenOptions::new()

@@ -1,4 +1,4 @@
-//! The training driver. Rollout workers (`boxpush_policy::worker`) and the learner talk
+//! The training driver. Rollout workers (`boxpush_policy::rollout`) and the learner talk
 //! through two small traits, a `TrajectorySink` and a `WeightSource`; inline training connects
 //! them with an in-process `LocalLink`, and the distributed system swaps in gRPC without
 //! touching the loop.
@@ -18,10 +18,10 @@ use boxpush_sim::{EpisodeStats, Scenario, Trajectory};
 use crate::checkpoint;
 use crate::config::TrainConfig;
 use crate::error::{LearnerError, Result};
-use crate::model::NetSpec;
-use crate::ppo::Learner;
+use crate::ppo::{Learner, PhaseTimes};
 use crate::records::RunDir;
-pub use boxpush_policy::worker::{LocalLink, TrajectorySink, WeightSource, Worker};
+use boxpush_policy::model::NetSpec;
+pub use boxpush_policy::rollout::{LocalLink, TrajectorySink, WeightSource, Worker};
 
 /// Options of a training run that are not hyperparameters.
 #[derive(Clone, Debug, Default)]
@@ -67,9 +67,9 @@ impl EpisodeWindow {
     }
 
     /// Means over the window.
-    pub fn summary(&self) -> boxpush_sim::rollout::Summary {
+    pub fn summary(&self) -> boxpush_sim::Summary {
         let v: Vec<EpisodeStats> = self.eps.iter().copied().collect();
-        boxpush_sim::rollout::summarize(&v)
+        boxpush_sim::summarize(&v)
     }
 
     /// Number of episodes in the window.
@@ -201,7 +201,7 @@ impl Progress {
     }
 
     /// Reports progress.
-    pub fn update(&mut self, steps: u64, sps: f64, w: &boxpush_sim::rollout::Summary, update: u64) {
+    pub fn update(&mut self, steps: u64, sps: f64, w: &boxpush_sim::Summary, update: u64) {
         let msg = format!(
             "SPS {sps:.0} boxes {:.2} success {:.2} return {:.1}",
             w.boxes_delivered_frac, w.success_rate, w.mean_return
@@ -229,12 +229,12 @@ pub fn scenario_for(cfg: &TrainConfig) -> Result<(Arc<dyn Scenario>, NetSpec)> {
 }
 
 /// The config a resumed run trains with: the run's own (from its latest checkpoint) with the
-/// safe `overrides` applied; `flags` are the CLI's `(name, value)` choices, which must match.
-/// `None` when `run_dir` has no checkpoint yet (a resume of a run that never checkpointed
-/// starts from scratch).
+/// safe `overrides` applied; `flags` are the CLI's choices, which must match. `None` when
+/// `run_dir` has no checkpoint yet (a resume of a run that never checkpointed starts from
+/// scratch).
 pub fn resume_config(
     run_dir: &std::path::Path,
-    flags: &[(&str, Option<&str>)],
+    flags: crate::config::ResumeFlags<'_>,
     overrides: &[String],
 ) -> Result<Option<TrainConfig>> {
     let Ok(path) = checkpoint::resolve(run_dir) else {
@@ -259,8 +259,8 @@ pub fn make_learner(cfg: &TrainConfig, opts: &RunOptions) -> Result<(Learner, u6
         return Ok((learner, meta.episodes));
     }
     let mut learner = Learner::new(cfg.clone(), spec)?;
-    if !cfg.init_from.is_empty() {
-        warm_start(&mut learner, std::path::Path::new(&cfg.init_from))?;
+    if !cfg.run.init_from.is_empty() {
+        warm_start(&mut learner, std::path::Path::new(&cfg.run.init_from))?;
     }
     Ok((learner, 0))
 }
@@ -274,8 +274,8 @@ pub fn warm_start(learner: &mut Learner, path: &std::path::Path) -> Result<()> {
     let path = checkpoint::resolve(path)?;
     let (meta, tensors) = checkpoint::load(&path)?;
     let (mut copied, mut skipped) = (0usize, Vec::new());
-    for (name, var) in crate::model::named_vars(&learner.model.varmap, "") {
-        if crate::model::is_buffer(&name) {
+    for (name, var) in boxpush_policy::model::named_vars(&learner.model.varmap, "") {
+        if boxpush_policy::model::is_buffer(&name) {
             continue;
         }
         match tensors.get(&name) {
@@ -287,10 +287,9 @@ pub fn warm_start(learner: &mut Learner, path: &std::path::Path) -> Result<()> {
         }
     }
     if copied == 0 {
-        return Err(LearnerError::config(format!(
-            "--init-from {}: no tensor matches this run's network (different algorithm, sizes or encoder?)",
-            path.display()
-        )));
+        return Err(LearnerError::NothingToWarmStart {
+            path: path.display().to_string(),
+        });
     }
     if let (Some(st), Some(saved)) = (learner.obs_stats.as_mut(), meta.obs_stats.as_ref())
         && st.mean.len() == saved.mean.len()
@@ -337,9 +336,39 @@ pub struct Trainer {
     pub last_checkpoint: Option<PathBuf>,
     /// Updates refused for non-finite values.
     pub refused: u64,
-    /// Chunks rejected by [`Learner::check`].
-    pub rejected_chunks: u64,
     progress: Progress,
+    observer: Option<Observer>,
+}
+
+/// A callback on every update ([`Trainer::observe`]).
+type Observer = Box<dyn FnMut(&UpdateReport<'_>) + Send>;
+
+/// What one update did, handed to the [`Trainer::observe`] callback (the learner process
+/// records it as Prometheus series).
+#[derive(Debug)]
+pub struct UpdateReport<'a> {
+    /// Env steps trained on so far.
+    pub env_steps: u64,
+    /// Updates applied so far.
+    pub updates: u64,
+    /// Episodes finished so far.
+    pub episodes: u64,
+    /// Version of the weights after the update.
+    pub version: u64,
+    /// Whether this update was refused (non-finite).
+    pub refused: bool,
+    /// Env steps per second of this process.
+    pub sps: f64,
+    /// Episode statistics over the stats window.
+    pub window: &'a boxpush_sim::Summary,
+    /// The update's phase times.
+    pub times: &'a PhaseTimes,
+    /// Collecting (or waiting for) the batch, milliseconds.
+    pub rollout_ms: f64,
+    /// The whole update, milliseconds.
+    pub update_ms: f64,
+    /// Policy lag of every trained chunk, in versions.
+    pub lags: &'a [u64],
 }
 
 impl Trainer {
@@ -351,12 +380,12 @@ impl Trainer {
             Some(d) => Some(RunDir::open(d, &learner.cfg, resumed_at)?),
             None => None,
         };
-        let mut window = EpisodeWindow::new(learner.cfg.stats_window);
+        let mut window = EpisodeWindow::new(learner.cfg.run.stats_window);
         window.total = episodes;
         let wall_offset = records.as_ref().map_or(0.0, RunDir::last_wall_s);
         Ok(Self {
             wall_offset,
-            progress: Progress::new(learner.cfg.total_timesteps, opts.quiet),
+            progress: Progress::new(learner.cfg.run.total_timesteps, opts.quiet),
             start_steps: learner.env_steps,
             learner,
             window,
@@ -365,14 +394,19 @@ impl Trainer {
             steady_from: None,
             last_checkpoint: None,
             refused: 0,
-            rejected_chunks: 0,
+            observer: None,
         })
+    }
+
+    /// Calls `f` after every update (applied or refused) with what it did.
+    pub fn observe(&mut self, f: impl FnMut(&UpdateReport<'_>) + Send + 'static) {
+        self.observer = Some(Box::new(f));
     }
 
     /// Whether the step budget (or the wall-time budget, when one is set) is used up.
     pub fn done(&self) -> bool {
-        let wall = self.learner.cfg.max_wall_secs;
-        self.learner.env_steps >= self.learner.cfg.total_timesteps
+        let wall = self.learner.cfg.run.max_wall_secs;
+        self.learner.env_steps >= self.learner.cfg.run.total_timesteps
             || (wall > 0.0 && self.wall_s() >= wall)
     }
 
@@ -411,28 +445,7 @@ impl Trainer {
         mut applied: impl FnMut(&Learner) -> Result<()>,
     ) -> Result<crate::ppo::UpdateStats> {
         let version = self.learner.version;
-        let mut passed = Vec::with_capacity(batch.len());
-        for t in batch {
-            let check = self.learner.check(t);
-            if let Err(reason) = &check {
-                self.rejected_chunks += 1;
-                tracing::warn!(%reason, actor = %t.actor_id, "chunk rejected");
-            }
-            passed.push(check.is_ok());
-        }
-        // A chunk is megabytes: copied only when some are left out.
-        let kept: Vec<Trajectory>;
-        let ok: &[Trajectory] = if passed.iter().all(|p| *p) {
-            batch
-        } else {
-            kept = batch
-                .iter()
-                .zip(&passed)
-                .filter(|(_, p)| **p)
-                .map(|(t, _)| t.clone())
-                .collect();
-            &kept
-        };
+        let ok = batch;
         let t1 = Instant::now();
         let (stats, times) = self.learner.update(ok)?;
         let update_ms = t1.elapsed().as_secs_f64() * 1e3;
@@ -456,19 +469,21 @@ impl Trainer {
             .iter()
             .map(|t| version.saturating_sub(t.policy_version))
             .collect();
-        crate::telemetry::update(&crate::telemetry::UpdateRecord {
-            env_steps: l.env_steps,
-            updates: l.updates,
-            episodes: self.window.total,
-            version: l.version,
-            refused: stats.refused.is_some(),
-            sps,
-            window: &w,
-            times: &times,
-            rollout_ms,
-            update_ms,
-            lags: &lags,
-        });
+        if let Some(observe) = self.observer.as_mut() {
+            observe(&UpdateReport {
+                env_steps: l.env_steps,
+                updates: l.updates,
+                episodes: self.window.total,
+                version: l.version,
+                refused: stats.refused.is_some(),
+                sps,
+                window: &w,
+                times: &times,
+                rollout_ms,
+                update_ms,
+                lags: &lags,
+            });
+        }
         if let Some(r) = self.records.as_mut() {
             let mut row = metrics_row(l, &self.window, &stats, sps);
             row["time/wall_s"] = json!(self.wall_offset + self.start.elapsed().as_secs_f64());
@@ -483,7 +498,7 @@ impl Trainer {
                 "optimizer_step": times.optimizer_step,
                 "ref_forward": times.ref_forward,
             }))?;
-            let every = l.cfg.checkpoint_interval;
+            let every = l.cfg.run.checkpoint_interval;
             if stats.refused.is_none() && every > 0 && l.updates.is_multiple_of(every) {
                 match checkpoint::save(&r.checkpoints(), l, self.window.total) {
                     Ok(p) => self.last_checkpoint = Some(p),
@@ -503,7 +518,7 @@ impl Trainer {
             return;
         };
         let w = self.window.summary();
-        if self.window.len() >= cfg.stats_window && w.boxes_delivered_frac >= st.advance_at {
+        if self.window.len() >= cfg.run.stats_window && w.boxes_delivered_frac >= st.advance_at {
             let next = cfg
                 .curriculum
                 .get(self.learner.stage + 1)
@@ -517,7 +532,7 @@ impl Trainer {
             );
             self.learner.stage += 1;
             let total = self.window.total;
-            self.window = EpisodeWindow::new(cfg.stats_window);
+            self.window = EpisodeWindow::new(cfg.run.stats_window);
             self.window.total = total;
         }
     }

@@ -1,5 +1,6 @@
 //! End-to-end tests of the learning core in one process: it learns, it checkpoints and resumes
-//! exactly, and it refuses bad data and non-finite updates without touching the weights.
+//! exactly, and it refuses non-finite updates without touching the weights. (The rules a chunk
+//! from the wire must pass are the server's admission, tested there.)
 #![allow(clippy::unwrap_used)]
 
 use std::path::PathBuf;
@@ -8,9 +9,9 @@ use boxpush_learner::algo::ALL_ALGOS;
 use boxpush_learner::checkpoint;
 use boxpush_learner::config::TrainConfig;
 use boxpush_learner::eval::evaluate;
-use boxpush_learner::model::export;
 use boxpush_learner::ppo::Learner;
 use boxpush_learner::train::{LocalLink, RunOptions, Worker, scenario_for, train_inline};
+use boxpush_policy::model::export;
 use boxpush_sim::Trajectory;
 
 fn tmp(name: &str) -> PathBuf {
@@ -21,7 +22,7 @@ fn tmp(name: &str) -> PathBuf {
 
 fn cfg(scenario: &str, algo: &str, set: &[&str]) -> TrainConfig {
     let set: Vec<String> = set.iter().map(|s| s.to_string()).collect();
-    TrainConfig::resolve(Some(scenario), Some(algo), None, &set).unwrap()
+    TrainConfig::resolve(Some(scenario), Some(algo.parse().unwrap()), None, &set).unwrap()
 }
 
 fn collect(
@@ -43,7 +44,7 @@ fn ippo_learns_push_one() {
     let c = cfg(
         "push-one",
         "ippo",
-        &["total_timesteps=800000", "checkpoint_interval=0"],
+        &["run.total_timesteps=800000", "run.checkpoint_interval=0"],
     );
     let summary = train_inline(
         c,
@@ -101,7 +102,11 @@ fn ippo_learns_push_one() {
 
 #[test]
 fn checkpoint_round_trip_gives_identical_actions_and_updates() {
-    let c = cfg("pair-large", "mappo", &["num_envs=8", "num_steps=16"]);
+    let c = cfg(
+        "pair-large",
+        "mappo",
+        &["rollout.num_envs=8", "rollout.num_steps=16"],
+    );
     let (scenario, spec) = scenario_for(&c).unwrap();
     let mut learner = Learner::new(c.clone(), spec.clone()).unwrap();
     let mut worker = Worker::new(&c.rollout(), scenario, 0, "t").unwrap();
@@ -146,7 +151,11 @@ fn resume_continues_the_update_counter_and_records() {
     let c = cfg(
         "push-one",
         "ippo",
-        &["num_envs=8", "num_steps=16", "checkpoint_interval=1"],
+        &[
+            "rollout.num_envs=8",
+            "rollout.num_steps=16",
+            "run.checkpoint_interval=1",
+        ],
     );
     let opts = RunOptions {
         run_dir: Some(dir.clone()),
@@ -183,11 +192,11 @@ fn non_finite_updates_are_refused_and_the_weights_kept() {
         // Reward scaling and value normalisation would divide absurd rewards back to unit
         // scale; the refusal path is what this test exercises.
         &[
-            "num_envs=4",
-            "num_steps=8",
-            "max_bad_updates=2",
-            "reward_scale=false",
-            "value_norm=false",
+            "rollout.num_envs=4",
+            "rollout.num_steps=8",
+            "run.max_bad_updates=2",
+            "ppo.reward_scale=false",
+            "ppo.value_norm=false",
         ],
     );
     let (scenario, spec) = scenario_for(&c).unwrap();
@@ -204,45 +213,27 @@ fn non_finite_updates_are_refused_and_the_weights_kept() {
     {
         *r = f32::MAX;
     }
-    assert!(learner.check(&batch[0]).is_ok());
     let before = export(&learner.model.varmap, "").unwrap();
     let (stats, _) = learner.update(&batch).unwrap();
     assert!(stats.refused.is_some(), "{stats:?}");
     assert_eq!(export(&learner.model.varmap, "").unwrap(), before);
     assert_eq!(learner.updates, 0);
     learner.update(&batch).unwrap();
-    // The third refusal in a row exceeds max_bad_updates=2: a clear error, weights still intact.
+    // The third refusal in a row exceeds run.max_bad_updates=2: a clear error, weights still intact.
     let err = learner.update(&batch).err().unwrap().to_string();
     assert!(err.contains("consecutive"), "{err}");
     assert_eq!(export(&learner.model.varmap, "").unwrap(), before);
 }
 
+/// A run paid with the team reward does not need the task reward's array: the update trains
+/// on a chunk whose decisions carry none.
 #[test]
-fn bad_chunks_are_rejected_with_a_reason() {
-    let c = cfg("pair-large", "ippo", &["num_envs=2", "num_steps=4"]);
-    let (scenario, spec) = scenario_for(&c).unwrap();
-    let learner = Learner::new(c.clone(), spec).unwrap();
-    let mut worker = Worker::new(&c.rollout(), scenario, 0, "t").unwrap();
-    let mut link = LocalLink::default();
-    let good = collect(&c, &learner, &mut worker, &mut link).remove(0);
-    assert!(learner.check(&good).is_ok());
-    let mut nan = good.clone();
-    nan.obs[3] = f32::NAN;
-    assert!(learner.check(&nan).unwrap_err().contains("not finite"));
-    let mut shape = good.clone();
-    shape.obs.pop();
-    assert!(learner.check(&shape).unwrap_err().contains("obs has"));
-    let mut dims = good;
-    dims.obs_dim += 1;
-    assert!(learner.check(&dims).unwrap_err().contains("shape mismatch"));
-}
-
-/// A learned high level trained on the task reward refuses a chunk whose decisions carry none
-/// (it used to fall back to the team reward without a word); a run paid with the team reward
-/// does not need it, and the update trains on such a chunk.
-#[test]
-fn a_learned_high_levels_chunk_must_carry_the_reward_it_trains_on() {
-    let set = ["num_envs=2", "num_steps=8", "hierarchy.kind=learned"];
+fn a_team_paid_high_level_trains_without_the_task_reward() {
+    let set = [
+        "rollout.num_envs=2",
+        "rollout.num_steps=8",
+        "hierarchy.kind=learned",
+    ];
     let c = cfg("warehouse", "ippo", &set);
     let (scenario, spec) = scenario_for(&c).unwrap();
     let learner = Learner::new(c.clone(), spec.clone()).unwrap();
@@ -251,36 +242,31 @@ fn a_learned_high_levels_chunk_must_carry_the_reward_it_trains_on() {
     let good = collect(&c, &learner, &mut worker, &mut link).remove(0);
     assert!(!good.high.rows.is_empty(), "the chunk holds decisions");
     assert_eq!(good.high.rewards.len(), good.rewards.len());
-    assert!(learner.check(&good).is_ok());
-    let mut none = good.clone();
+    let mut none = good;
     none.high.rewards.clear();
-    let e = learner.check(&none).unwrap_err();
-    assert!(e.contains("high.rewards") && e.contains("task"), "{e}");
     let team = cfg(
         "warehouse",
         "ippo",
         &[set[0], set[1], set[2], "hierarchy.high_reward=team"],
     );
     let mut team_learner = Learner::new(team, spec).unwrap();
-    assert!(team_learner.check(&none).is_ok());
-    team_learner.update(&[none]).unwrap();
+    let (s, _) = team_learner.update(&[none]).unwrap();
+    assert!(s.refused.is_none() && s.high.unwrap().decisions > 0);
 }
 
 /// With a teacher (`hierarchy.teacher_coef`), every decision carries the scripted assigner's
-/// choices; a chunk without them, or with a teacher choice that is no choice or a box the
-/// decision could not pick, is refused; and the imitation term pulls the high level toward the
-/// teacher: on a batch whose task reward is 0 everywhere, updates raise the policy's
-/// probability of the teacher's choices and lower the cross-entropy the stats report.
+/// choices, and the imitation term pulls the high level toward the teacher: on a batch whose
+/// task reward is 0 everywhere, updates raise the policy's probability of the teacher's
+/// choices and lower the cross-entropy the stats report.
 #[test]
-fn a_teacher_is_carried_checked_and_imitated() {
-    use boxpush_learner::ppo::{ChunkBounds, check_chunk_bounded};
+fn a_teacher_is_carried_and_imitated() {
     let set = [
-        "num_envs=2",
-        "num_steps=64",
+        "rollout.num_envs=2",
+        "rollout.num_steps=64",
         "hierarchy.kind=learned",
         "hierarchy.decide_every=4",
         "hierarchy.teacher_coef=1",
-        "update_epochs=4",
+        "ppo.update_epochs=4",
     ];
     let c = cfg("warehouse", "ippo", &set);
     let (scenario, spec) = scenario_for(&c).unwrap();
@@ -291,28 +277,6 @@ fn a_teacher_is_carried_checked_and_imitated() {
     let h = &good.high;
     assert!(!h.rows.is_empty(), "the chunk holds decisions");
     assert_eq!(h.teacher.len(), h.actions.len());
-    assert!(learner.check(&good).is_ok());
-    let b = ChunkBounds::default();
-    assert!(check_chunk_bounded(&spec, &c, &b, None, &good).is_ok());
-    let mut none = good.clone();
-    none.high.teacher.clear();
-    let e = learner.check(&none).unwrap_err();
-    assert!(
-        e.contains("high.teacher") && e.contains("teacher_coef"),
-        "{e}"
-    );
-    let mut far = good.clone();
-    far.high.teacher[0] = 99.0;
-    let e = check_chunk_bounded(&spec, &c, &b, None, &far).unwrap_err();
-    assert!(e.contains("high.teacher[0]"), "{e}");
-    // A box the first decision's observation marks as not choosable.
-    let boxes = c.env.small_boxes + c.env.large_boxes;
-    let own = h.dim - boxes * boxpush_policy::hierarchy::HL_PER_BOX;
-    let mut hidden = good.clone();
-    hidden.high.obs[own] = 0.0;
-    hidden.high.teacher[0] = 0.0;
-    let e = check_chunk_bounded(&spec, &c, &b, None, &hidden).unwrap_err();
-    assert!(e.contains("not choosable"), "{e}");
     // Imitation alone: no task reward, so the surrogate has nothing to say.
     let mut quiet = good.clone();
     quiet.high.rewards.iter_mut().for_each(|r| *r = 0.0);
@@ -356,60 +320,28 @@ fn a_teacher_is_carried_checked_and_imitated() {
     );
     assert_eq!(off.hierarchy.teacher_weight(), 0.0);
     let off_learner = Learner::new(off.clone(), spec).unwrap();
-    assert!(off_learner.check(&none).is_ok());
     let mut w = Worker::new(&off.rollout(), scenario_for(&off).unwrap().0, 0, "t").unwrap();
     let plain = collect(&off, &off_learner, &mut w, &mut link).remove(0);
     assert!(plain.high.teacher.is_empty());
 }
 
-/// A wide honest Normal policy's actions pass ingest's bounds (they scale with the std of
-/// the version that sampled them); the same action under a narrow policy, or one far past
-/// any std, is refused; a Beta policy's actions must stay in the box.
+/// The std admission bounds a Normal chunk's actions by is the policy's own: exp of its
+/// log-std per dimension; a Beta policy has none.
 #[test]
-fn action_bounds_follow_the_behaviour_policys_std() {
-    use boxpush_learner::ppo::{ChunkBounds, check_chunk_bounded};
-    let c = cfg("pair-large", "ippo", &["num_envs=2", "num_steps=4"]);
-    let (scenario, spec) = scenario_for(&c).unwrap();
-    let learner = Learner::new(c.clone(), spec.clone()).unwrap();
-    // The initial std is exp(init_log_std) per dimension.
+fn the_action_std_is_the_normal_policys_own() {
+    let c = cfg(
+        "pair-large",
+        "ippo",
+        &["rollout.num_envs=2", "rollout.num_steps=4"],
+    );
+    let (_, spec) = scenario_for(&c).unwrap();
+    let learner = Learner::new(c, spec.clone()).unwrap();
     let std = learner.action_std().unwrap().unwrap();
     assert_eq!(std.len(), spec.action_dim);
     for s in &std {
         assert!((s - (-0.5f32).exp()).abs() < 1e-6, "{s}");
     }
-    let mut worker = Worker::new(&c.rollout(), scenario, 0, "t").unwrap();
-    let mut link = LocalLink::default();
-    let mut t = collect(&c, &learner, &mut worker, &mut link).remove(0);
-    let b = ChunkBounds::default();
-    assert!(check_chunk_bounded(&spec, &c, &b, Some(&std), &t).is_ok());
-    // −11.36: what a transport policy of std 2 sampled (refused by the old fixed ±10).
-    t.actions[0] = -11.36;
-    // Refused under std 0.01: the bound is 1 + 10 + 8·0.01 = 11.08 (by hand).
-    assert_eq!((spec.low[0], spec.high[0]), (-1.0, 1.0));
-    let narrow = vec![0.01; spec.action_dim];
-    let e = check_chunk_bounded(&spec, &c, &b, Some(&narrow), &t).unwrap_err();
-    assert!(e.contains("stds of policy version"), "{e}");
-    assert!(e.contains("std 0.01"), "{e}");
-    // Accepted under std 0.05: 1 + 10 + 8·0.05 = 11.4.
-    let five = vec![0.05; spec.action_dim];
-    assert!(check_chunk_bounded(&spec, &c, &b, Some(&five), &t).is_ok());
-    let wide = vec![2.0; spec.action_dim];
-    assert!(check_chunk_bounded(&spec, &c, &b, Some(&wide), &t).is_ok());
-    t.actions[0] = -1e6;
-    assert!(check_chunk_bounded(&spec, &c, &b, Some(&wide), &t).is_err());
-    // Without a known std the fixed slack alone applies.
-    t.actions[0] = -11.5;
-    assert!(check_chunk_bounded(&spec, &c, &b, None, &t).is_err());
-    t.actions[0] = -10.9;
-    assert!(check_chunk_bounded(&spec, &c, &b, None, &t).is_ok());
-    // Beta: inside the box up to 1e-3, whatever std is passed.
-    let beta = cfg(
-        "pair-large",
-        "ippo",
-        &["num_envs=2", "num_steps=4", "dist=beta"],
-    );
-    t.actions[0] = spec.low[0] - 0.01;
-    assert!(check_chunk_bounded(&spec, &beta, &b, Some(&wide), &t).is_err());
+    let beta = cfg("pair-large", "ippo", &["model.dist=beta"]);
     let beta_learner = Learner::new(beta, spec).unwrap();
     assert!(beta_learner.action_std().unwrap().is_none());
 }
@@ -419,10 +351,10 @@ fn action_bounds_follow_the_behaviour_policys_std() {
 #[test]
 fn the_log_std_cap_binds_wherever_the_policy_uses_it() {
     use candle_core::{Device, Tensor};
-    let c = cfg("pair-large", "ippo", &["max_log_std=0.0"]);
+    let c = cfg("pair-large", "ippo", &["model.max_log_std=0.0"]);
     let (_, spec) = scenario_for(&c).unwrap();
     let learner = Learner::new(c.clone(), spec.clone()).unwrap();
-    let var = boxpush_learner::model::named_vars(&learner.model.varmap, "actor.log_std")
+    let var = boxpush_policy::model::named_vars(&learner.model.varmap, "actor.log_std")
         .remove(0)
         .1;
     // The parameter grows past the cap (as an entropy bonus makes it do)...
@@ -461,15 +393,10 @@ fn the_log_std_cap_binds_wherever_the_policy_uses_it() {
     assert!(ls[0] <= 0.0 && ls[0] > -0.1, "{ls:?}");
     assert!((ls[1] + 2.0).abs() < 0.1 && ls[1] != -2.0, "{ls:?}");
     // Out-of-range caps are refused when the config is loaded.
-    for bad in ["max_log_std=-1.0", "max_log_std=21.0"] {
+    for bad in ["model.max_log_std=-1.0", "model.max_log_std=21.0"] {
         let set = vec![bad.to_string()];
-        let e = boxpush_learner::config::TrainConfig::resolve(
-            Some("pair-large"),
-            Some("ippo"),
-            None,
-            &set,
-        )
-        .unwrap_err();
+        let e = boxpush_learner::config::TrainConfig::resolve(Some("pair-large"), None, None, &set)
+            .unwrap_err();
         assert!(e.to_string().contains("max_log_std"), "{e}");
     }
 }
@@ -482,11 +409,11 @@ fn every_algorithm_and_distribution_runs_an_update() {
                 "pair-large",
                 algo.name(),
                 &[
-                    "num_envs=4",
-                    "num_steps=8",
-                    &format!("dist={dist}"),
+                    "rollout.num_envs=4",
+                    "rollout.num_steps=8",
+                    &format!("model.dist={dist}"),
                     "env.max_steps=20",
-                    "group_size=2",
+                    "rollout.group_size=2",
                 ],
             );
             let (scenario, spec) = scenario_for(&c).unwrap();
@@ -513,15 +440,20 @@ fn every_algorithm_and_distribution_runs_an_update() {
 
 #[test]
 fn config_errors_name_the_valid_choices() {
-    let e = TrainConfig::resolve(None, Some("ppo2"), None, &[])
+    let e = TrainConfig::resolve(None, None, None, &["algo=ppo2".into()])
         .unwrap_err()
         .to_string();
     assert!(e.contains("ippo") && e.contains("tgrpo"), "{e}");
-    let e = TrainConfig::resolve(None, None, Some("learning_rat = 0.1\n"), &[])
-        .unwrap_err()
-        .to_string();
+    let e = TrainConfig::resolve(
+        None,
+        None,
+        Some(("t.toml", "[ppo]\nlearning_rat = 0.1\n")),
+        &[],
+    )
+    .unwrap_err()
+    .to_string();
     assert!(e.contains("learning_rate"), "{e}");
-    let e = TrainConfig::resolve(None, None, None, &["dist=gamma".into()])
+    let e = TrainConfig::resolve(None, None, None, &["model.dist=gamma".into()])
         .unwrap_err()
         .to_string();
     assert!(e.contains("normal") || e.contains("beta"), "{e}");
@@ -533,22 +465,34 @@ fn config_errors_name_the_valid_choices() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("agents"), "{e}");
-    // A TOML file and --set compose, --set winning.
+    // A TOML file and --set compose, --set winning; a file's old flat key still works.
     let c = TrainConfig::resolve(
         None,
         None,
-        Some("learning_rate = 0.001\n[env]\nmax_steps = 50\n"),
-        &["learning_rate=0.002".into()],
+        Some(("t.toml", "learning_rate = 0.001\n[env]\nmax_steps = 50\n")),
+        &["ppo.learning_rate=0.002".into()],
     )
     .unwrap();
-    assert_eq!(c.learning_rate, 0.002);
+    assert_eq!(c.ppo.learning_rate, 0.002);
     assert_eq!(c.env.max_steps, 50);
+    let c = TrainConfig::resolve(
+        None,
+        None,
+        Some(("t.toml", "[ppo]\nlearning_rate = 0.001\n")),
+        &[],
+    )
+    .unwrap();
+    assert_eq!(c.ppo.learning_rate, 0.001);
 }
 
 #[test]
 fn a_checkpoint_for_another_scenario_shape_is_refused_clearly() {
     let dir = tmp("mismatch");
-    let c = cfg("push-one", "ippo", &["num_envs=2", "num_steps=4"]);
+    let c = cfg(
+        "push-one",
+        "ippo",
+        &["rollout.num_envs=2", "rollout.num_steps=4"],
+    );
     train_inline(
         c,
         &RunOptions {
@@ -577,16 +521,20 @@ fn train_small(dir: &std::path::Path, c: TrainConfig) -> boxpush_learner::train:
     .unwrap()
 }
 
-const SMALL: [&str; 3] = ["num_envs=4", "num_steps=32", "checkpoint_interval=0"];
+const SMALL: [&str; 3] = [
+    "rollout.num_envs=4",
+    "rollout.num_steps=32",
+    "run.checkpoint_interval=0",
+];
 
 #[test]
 fn init_from_copies_every_matching_tensor_and_is_recorded() {
     let a = tmp("init-a");
     let mut set = SMALL.to_vec();
-    set.push("total_timesteps=1024");
+    set.push("run.total_timesteps=1024");
     train_small(&a, cfg("push-one", "ippo", &set));
     let from = format!(
-        "init_from={}",
+        "run.init_from={}",
         serde_json::to_string(a.to_str().unwrap()).unwrap()
     );
     let mut set_b = SMALL.to_vec();
@@ -621,7 +569,7 @@ fn init_from_copies_every_matching_tensor_and_is_recorded() {
     // The run records where it started from.
     let b = tmp("init-b");
     let mut set_run = set_b.clone();
-    set_run.push("total_timesteps=256");
+    set_run.push("run.total_timesteps=256");
     train_small(&b, cfg("push-one", "ippo", &set_run));
     let rec: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(b.join("config.json")).unwrap()).unwrap();
@@ -644,9 +592,15 @@ advance_at = 1.0
     let set: Vec<String> = SMALL
         .iter()
         .map(|s| s.to_string())
-        .chain(["total_timesteps=8192".to_string()])
+        .chain(["run.total_timesteps=8192".to_string()])
         .collect();
-    let c = TrainConfig::resolve(Some("push-one"), Some("ippo"), Some(toml), &set).unwrap();
+    let c = TrainConfig::resolve(
+        Some("push-one"),
+        None,
+        Some(("curriculum.toml", toml)),
+        &set,
+    )
+    .unwrap();
     let dir = tmp("curriculum");
     train_small(&dir, c);
     let rows: Vec<serde_json::Value> = std::fs::read_to_string(dir.join("metrics.jsonl"))
@@ -673,7 +627,12 @@ advance_at = 1.0
     assert_eq!(rec["config"]["curriculum"][0]["name"], "near");
     // A stage whose overrides are not scenario keys is refused when the config is loaded.
     let bad = toml.replace("min_goal_distance=0.3", "no_such_key=1");
-    let e = TrainConfig::resolve(Some("push-one"), Some("ippo"), Some(&bad), &set);
+    let e = TrainConfig::resolve(
+        Some("push-one"),
+        None,
+        Some(("curriculum.toml", &bad)),
+        &set,
+    );
     assert!(
         e.is_err(),
         "a bad stage override must be rejected at load time"
@@ -686,7 +645,7 @@ fn the_learned_hierarchy_trains_its_high_level_and_evaluates_as_one_policy() {
     for joint in [false, true] {
         let dir = tmp(&format!("learned-hl-{joint}"));
         let mut set = SMALL.to_vec();
-        set.push("total_timesteps=512");
+        set.push("run.total_timesteps=512");
         set.push("hierarchy.kind=learned");
         let j = format!("hierarchy.joint={joint}");
         set.push(&j);
@@ -736,8 +695,8 @@ fn the_learned_hierarchy_trains_its_high_level_and_evaluates_as_one_policy() {
 fn a_wall_time_budget_ends_the_run_with_a_checkpoint() {
     let dir = tmp("wall");
     let mut set = SMALL.to_vec();
-    set.push("total_timesteps=1000000000");
-    set.push("max_wall_secs=1.5");
+    set.push("run.total_timesteps=1000000000");
+    set.push("run.max_wall_secs=1.5");
     let s = train_small(&dir, cfg("push-one", "ippo", &set));
     assert!(s.env_steps < 1_000_000_000);
     assert!(s.wall_s >= 1.5, "stopped before its budget: {}", s.wall_s);
@@ -745,20 +704,25 @@ fn a_wall_time_budget_ends_the_run_with_a_checkpoint() {
     let rows = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
     let last: serde_json::Value = serde_json::from_str(rows.lines().last().unwrap()).unwrap();
     assert!(last["time/wall_s"].as_f64().unwrap() >= 1.4, "{last}");
-    let e = TrainConfig::resolve(Some("push-one"), None, None, &["max_wall_secs=-1".into()]);
+    let e = TrainConfig::resolve(
+        Some("push-one"),
+        None,
+        None,
+        &["run.max_wall_secs=-1".into()],
+    );
     assert!(e.unwrap_err().to_string().contains("max_wall_secs"));
 }
 
 #[test]
 fn warehouse_defaults_are_the_documented_ones() {
     let c = cfg("warehouse", "ippo", &[]);
-    assert_eq!(c.dist, boxpush_learner::dist::DistKind::Beta);
+    assert_eq!(c.model.dist, boxpush_policy::dist::DistKind::Beta);
     assert_eq!(
         c.hierarchy.kind,
         boxpush_policy::hierarchy::HierarchyKind::Scripted
     );
     assert_eq!(c.env.reward.credit, boxpush_sim::config::Credit::Target);
-    assert!(c.anneal_lr, "the warehouse anneals its learning rate");
+    assert!(c.ppo.anneal_lr, "the warehouse anneals its learning rate");
     // Each kind of high level re-decides at its own period unless told otherwise, and the
     // resolved config records the number (docs/results.md, "decision period").
     assert_eq!(c.hierarchy.decide_every, Some(25));
@@ -772,7 +736,7 @@ fn warehouse_defaults_are_the_documented_ones() {
     assert_eq!(k.hierarchy.decide_every, Some(25));
     let zero = TrainConfig::resolve(
         Some("warehouse"),
-        Some("ippo"),
+        None,
         None,
         &["hierarchy.decide_every=0".into()],
     );
@@ -805,11 +769,11 @@ fn warehouse_defaults_are_the_documented_ones() {
         (vec!["hierarchy.joint=true"], "joint"),
     ] {
         let set: Vec<String> = bad.iter().map(|s| s.to_string()).collect();
-        let e = TrainConfig::resolve(Some("warehouse"), Some("ippo"), None, &set);
+        let e = TrainConfig::resolve(Some("warehouse"), None, None, &set);
         assert!(e.unwrap_err().to_string().contains(named), "{bad:?}");
     }
     assert!(
-        c.max_wall_secs > 0.0 && c.max_wall_secs <= 900.0,
+        c.run.max_wall_secs > 0.0 && c.run.max_wall_secs <= 900.0,
         "the README run fits 15 minutes"
     );
     // warehouse-het shares them; other scenarios keep theirs.
@@ -820,16 +784,20 @@ fn warehouse_defaults_are_the_documented_ones() {
         p.hierarchy.kind,
         boxpush_policy::hierarchy::HierarchyKind::None
     );
-    assert_eq!(p.max_wall_secs, 0.0);
+    assert_eq!(p.run.max_wall_secs, 0.0);
     // pair-large's and transport's critic presets carry the entropy bonus that keeps their
     // std from collapsing (docs/results.md, "No regression", "Transport"), with budgets of
     // 5 M and 6 M steps; the grouped ones keep their own settings.
     for (s, steps) in [("pair-large", 5_000_000), ("transport", 6_000_000)] {
         let c = cfg(s, "mappo", &[]);
-        assert_eq!((c.ent_coef, c.total_timesteps), (0.01, steps), "{s}");
-        assert_eq!(cfg(s, "grpo", &[]).ent_coef, 0.0, "{s}");
+        assert_eq!(
+            (c.ppo.ent_coef, c.run.total_timesteps),
+            (0.01, steps),
+            "{s}"
+        );
+        assert_eq!(cfg(s, "grpo", &[]).ppo.ent_coef, 0.0, "{s}");
     }
-    assert_eq!(cfg("push-one", "ippo", &[]).ent_coef, 0.0);
+    assert_eq!(cfg("push-one", "ippo", &[]).ppo.ent_coef, 0.0);
 }
 
 /// A minibatch split into data-parallel shards gives the update a single pass gives (to f32
@@ -839,22 +807,22 @@ fn warehouse_defaults_are_the_documented_ones() {
 #[test]
 fn sharded_minibatches_give_the_single_pass_update() {
     for (scenario, algo, extra) in [
-        ("pair-large", "mappo", "dist=beta"),
-        ("pair-large", "ippo", "dist=normal"),
-        ("pair-large", "tgrpo", "dist=beta"),
+        ("pair-large", "mappo", "model.dist=beta"),
+        ("pair-large", "ippo", "model.dist=normal"),
+        ("pair-large", "tgrpo", "model.dist=beta"),
     ] {
         let weights = |shards: usize| -> (Vec<f32>, Vec<f32>) {
             let c = cfg(
                 scenario,
                 algo,
                 // 32 × 32 steps × 2 robots in 2 minibatches: 1,024 robot rows each, room
-                // for 2 shards (one per 512 rows; 3 asked for gives 2).
+                // for 3 shards or more (one per 256 rows).
                 &[
-                    "num_envs=32",
-                    "num_steps=32",
-                    "num_minibatches=2",
+                    "rollout.num_envs=32",
+                    "rollout.num_steps=32",
+                    "ppo.num_minibatches=2",
                     extra,
-                    &format!("update_shards={shards}"),
+                    &format!("ppo.update_shards={shards}"),
                 ],
             );
             let (sc, spec) = scenario_for(&c).unwrap();
@@ -870,7 +838,7 @@ fn sharded_minibatches_give_the_single_pass_update() {
                 losses.extend([s.approx_kl]);
             }
             let mut all = Vec::new();
-            for (_, v) in boxpush_learner::model::named_vars(&learner.model.varmap, "") {
+            for (_, v) in boxpush_policy::model::named_vars(&learner.model.varmap, "") {
                 all.extend(
                     v.as_tensor()
                         .flatten_all()

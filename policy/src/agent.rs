@@ -111,14 +111,14 @@ impl Agent {
         let h = Hierarchy::new(hierarchy, env)?;
         match (hierarchy.kind, &high) {
             (HierarchyKind::Learned, None) => {
-                return Err(PolicyError::config(
-                    "hierarchy = learned needs its high-level policy",
-                ));
+                return Err(PolicyError::HighLevel {
+                    reason: "hierarchy = learned needs its high-level policy",
+                });
             }
             (HierarchyKind::None | HierarchyKind::Scripted, Some(_)) => {
-                return Err(PolicyError::config(
-                    "a high-level policy was given but hierarchy is not learned",
-                ));
+                return Err(PolicyError::HighLevel {
+                    reason: "a high-level policy was given but hierarchy is not learned",
+                });
             }
             _ => {}
         }

@@ -1,8 +1,6 @@
-//! The policy crate's error type.
-//!
-//! One enum so callers can tell apart a bug in tensor plumbing ([`PolicyError::Shape`]), a
-//! diverging network ([`PolicyError::NonFinite`]) and a bad config or bad weights
-//! ([`PolicyError::Config`]) without parsing strings.
+//! The inference crate's error type: one variant per cause, with named fields. It is also the
+//! home of the tensor, shape, weights and simulator failures that training shares (the
+//! learner wraps this enum rather than repeating its variants).
 
 use thiserror::Error;
 
@@ -21,25 +19,49 @@ pub enum PolicyError {
         got: String,
     },
 
-    /// A NaN or infinity where a finite value is required (e.g. a diverged gradient norm).
+    /// A NaN or infinity where a finite value is required.
     #[error("non-finite value in {what}")]
     NonFinite { what: String },
 
-    /// An invalid configuration value or name.
-    #[error("invalid configuration: {msg}")]
-    Config { msg: String },
-
-    /// An I/O failure, with the path it concerned.
-    #[error("i/o error on {path}: {source}")]
-    Io {
-        path: String,
-        #[source]
-        source: std::io::Error,
+    /// A name that is not one of a closed set of choices.
+    #[error("unknown {what} `{name}`; valid: {valid}")]
+    UnknownChoice {
+        what: &'static str,
+        name: String,
+        valid: String,
     },
 
-    /// A (de)serialisation failure of JSON metadata.
-    #[error("json: {0}")]
-    Json(#[from] serde_json::Error),
+    /// The scenario's observation lacks a block the network or the hierarchy reads.
+    #[error("the observation has no `{name}` block")]
+    MissingBlock { name: String },
+
+    /// A scenario this network or hierarchy cannot serve.
+    #[error("unsupported scenario: {reason}")]
+    UnsupportedScenario { reason: String },
+
+    /// Two distributions (or a distribution and a parameter) of different families.
+    #[error("{op}: {left} and {right} are different families")]
+    FamilyMismatch {
+        op: &'static str,
+        left: String,
+        right: String,
+    },
+
+    /// A layer that cannot be built (zero width, no groups).
+    #[error("cannot build layer: {reason}")]
+    Layer { reason: String },
+
+    /// Weights that lack a tensor the policy needs.
+    #[error("weights are missing `{name}`")]
+    MissingWeights { name: String },
+
+    /// A learned high level without its policy, or a high-level policy without a learned level.
+    #[error("{reason}")]
+    HighLevel { reason: &'static str },
+
+    /// A hierarchy setting that cannot run.
+    #[error("`{key}`: {reason}")]
+    InvalidSetting { key: &'static str, reason: String },
 
     /// The simulator refused a config or a step.
     #[error("simulator: {0}")]
@@ -58,11 +80,6 @@ impl PolicyError {
             expected: expected.to_string(),
             got: got.to_string(),
         }
-    }
-
-    /// Shorthand for [`PolicyError::Config`].
-    pub fn config(msg: impl Into<String>) -> Self {
-        Self::Config { msg: msg.into() }
     }
 
     /// Shorthand for [`PolicyError::NonFinite`].

@@ -14,13 +14,10 @@
 //! - [`obs_norm`]: observation statistics that travel with the weights.
 //! - [`hierarchy`]: the box-assignment layer (who pushes which box) and its target block.
 //! - [`agent`]: the whole policy (assignment layer + actor): observations in, actions out.
-//! - [`config`]: [`RolloutConfig`], the actor's view of a run.
-//! - [`rollout`]: the rollout collector shared by inline training and actor processes.
-//! - [`worker`]: a rollout worker and the sink/source traits it talks through.
+//! - [`rollout`]: [`RolloutConfig`] (the actor's view of a run), the rollout collector and
+//!   the rollout worker shared by inline training and actor processes.
 
 pub mod agent;
-pub mod assign;
-pub mod config;
 pub mod dist;
 pub mod error;
 pub mod hierarchy;
@@ -29,7 +26,6 @@ pub mod nets;
 pub mod obs_norm;
 pub mod rollout;
 pub mod special;
-pub mod worker;
 
-pub use config::RolloutConfig;
 pub use error::{PolicyError, Result};
+pub use rollout::RolloutConfig;

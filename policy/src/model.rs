@@ -71,9 +71,9 @@ impl NetSpec {
             if spec.action_low[i * a..(i + 1) * a] != low[..]
                 || spec.action_high[i * a..(i + 1) * a] != high[..]
             {
-                return Err(PolicyError::config(
-                    "robots with different action bounds are not supported by the shared action head",
-                ));
+                return Err(PolicyError::UnsupportedScenario {
+                    reason: "robots with different action bounds are not supported by the shared action head".into(),
+                });
             }
         }
         let find = |name: &str| {
@@ -81,7 +81,7 @@ impl NetSpec {
                 .iter()
                 .find(|s| s.name == name)
                 .map(|s| s.offset)
-                .ok_or_else(|| PolicyError::config(format!("observation has no `{name}` block")))
+                .ok_or_else(|| PolicyError::MissingBlock { name: name.into() })
         };
         Ok(Self {
             agents: spec.agents,
@@ -640,9 +640,13 @@ impl HighLevelActor {
         let t = Tensor::from_slice(obs, obs.len(), &Device::Cpu)?;
         match self.dist(&t)? {
             ActionDist::Categorical(c) => Ok(c.log_probs().flatten_all()?.to_vec1()?),
-            _ => Err(PolicyError::config(
-                "the high level's choices are categorical",
-            )),
+            other => Err(PolicyError::FamilyMismatch {
+                op: "the high level's choices",
+                left: "categorical".into(),
+                right: other
+                    .kind()
+                    .map_or_else(|| "categorical".to_string(), |k| k.to_string()),
+            }),
         }
     }
 
@@ -680,8 +684,7 @@ pub fn export(varmap: &VarMap, prefix: &str) -> Result<Vec<u8>> {
         .into_iter()
         .map(|(k, v)| (k, v.as_tensor().clone()))
         .collect();
-    safetensors::tensor::serialize(tensors, None)
-        .map_err(|e| PolicyError::config(format!("safetensors: {e}")))
+    Ok(safetensors::tensor::serialize(tensors, None)?)
 }
 
 /// Loads safetensors bytes into the matching variables of `varmap`. Every variable under
@@ -694,7 +697,7 @@ pub fn import(varmap: &VarMap, prefix: &str, bytes: &[u8]) -> Result<()> {
     for (name, var) in &vars {
         let t = tensors
             .get(name)
-            .ok_or_else(|| PolicyError::config(format!("weights are missing `{name}`")))?;
+            .ok_or_else(|| PolicyError::MissingWeights { name: name.clone() })?;
         if t.dims() != var.dims() {
             return Err(PolicyError::shape(
                 format!("weights `{name}`"),

@@ -1,18 +1,74 @@
-//! The rollout collector: runs a `VecEnv` with a local copy of the policy and records
-//! [`Trajectory`] chunks. Inline training and actor processes use exactly this code.
+//! Rollouts: what a worker needs to know about a run ([`RolloutConfig`]), the collector that
+//! runs a `VecEnv` with a local copy of the policy and records [`Trajectory`] chunks, and the
+//! rollout [`Worker`] with the two small traits it talks through (a [`TrajectorySink`] for
+//! chunks, a [`WeightSource`] for weights). Inline training connects them with an in-process
+//! [`LocalLink`]; actor processes plug in gRPC without touching the worker.
+//!
+//! The learner derives the [`RolloutConfig`] from its training config and sends it to actors in
+//! `RegisterResponse.actor_config_json`; actors never see the learner's own hyperparameters.
 
+use std::collections::VecDeque;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
+use candle_nn::VarMap;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
 
 use boxpush_sim::trajectory::Bootstrap;
-use boxpush_sim::{Scenario, Trajectory, VecEnv, VecEnvConfig};
+use boxpush_sim::{Scenario, ScenarioConfig, Trajectory, VecEnv, VecEnvConfig};
 
-use crate::agent::Agent;
+use crate::agent::{Agent, build_agent, low_level_spec};
 use crate::error::Result;
-use crate::hierarchy::Plan;
+use crate::hierarchy::{HierarchyConfig, Plan};
+use crate::model::{Arch, NetSpec, import};
+
+/// The actor's view of a run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RolloutConfig {
+    /// Registered scenario name.
+    pub scenario: String,
+    /// Curriculum stage this config belongs to (chunks carry it; the learner refuses chunks
+    /// of another stage).
+    pub stage: u32,
+    /// The scenario's full config.
+    pub env: ScenarioConfig,
+    /// Policy architecture (what the weights fit).
+    pub arch: Arch,
+    /// Envs per worker.
+    pub num_envs: usize,
+    /// Steps per env per chunk.
+    pub steps: usize,
+    /// Envs per group (GRPO/TGRPO group reset); 1 otherwise.
+    pub group_size: usize,
+    /// Run seed; workers derive their env and sampling seeds from it and their index.
+    pub seed: u64,
+    /// Env-stepping threads per worker.
+    pub threads: usize,
+    /// The box-assignment layer.
+    pub hierarchy: HierarchyConfig,
+    /// Lockstep: after sending a chunk, wait (briefly) for the weights that chunk trains, so
+    /// every chunk is made by the newest policy (see the training config's `cluster.lockstep`).
+    #[serde(default)]
+    pub lockstep: bool,
+    /// With `lockstep`: how many versions a chunk may lag the weights that train it. 0 waits
+    /// for the weights trained on the last chunk before collecting the next; 1 collects the
+    /// next chunk while the learner trains on the last (a lag of exactly one version, which
+    /// decoupled PPO corrects, with collection and training overlapped).
+    #[serde(default)]
+    pub lockstep_lag: u64,
+}
+
+impl RolloutConfig {
+    /// Builds the scenario and the low-level actor's network spec this config describes.
+    pub fn scenario(&self) -> Result<(Arc<dyn Scenario>, NetSpec)> {
+        let scenario = boxpush_sim::scenarios::build(&self.scenario, self.env.clone())?;
+        let spec = low_level_spec(scenario.spec(), &self.hierarchy)?;
+        Ok((scenario, spec))
+    }
+}
 
 /// Owns the envs and the sampling RNG of one rollout worker.
 pub struct Collector {
@@ -199,5 +255,131 @@ impl Collector {
         t.last_obs = last;
         t.last_state = self.env.state.clone();
         Ok(t)
+    }
+}
+
+/// Where rollout workers send chunks.
+pub trait TrajectorySink {
+    /// Hands over one chunk.
+    fn submit(&mut self, traj: Trajectory) -> Result<()>;
+}
+
+/// Where rollout workers get weights.
+pub trait WeightSource {
+    /// The newest weights if they changed since the last call: `(version, safetensors bytes)`.
+    fn latest(&mut self) -> Result<Option<(u64, Vec<u8>)>>;
+}
+
+/// A rollout worker: envs plus a local policy copy.
+pub struct Worker {
+    collector: Collector,
+    varmap: VarMap,
+    agent: Agent,
+    /// Version of the weights the local policy runs.
+    pub version: u64,
+    /// Curriculum stage of the envs.
+    pub stage: u32,
+    steps: usize,
+    id: String,
+    lockstep: bool,
+    lockstep_lag: u64,
+}
+
+impl Worker {
+    /// Builds a worker for `cfg`; `index` offsets its env seeds so workers never share envs.
+    pub fn new(
+        cfg: &RolloutConfig,
+        scenario: Arc<dyn Scenario>,
+        index: u64,
+        id: &str,
+    ) -> Result<Self> {
+        let (varmap, agent) = build_agent(&cfg.arch, scenario.spec(), &cfg.hierarchy)?;
+        let seed = cfg
+            .seed
+            .wrapping_mul(1_000_003)
+            .wrapping_add(index * 100_000);
+        let mut collector =
+            Collector::new(scenario, cfg.num_envs, cfg.group_size, seed, cfg.threads)?;
+        collector.stage = cfg.stage;
+        Ok(Self {
+            collector,
+            varmap,
+            agent,
+            version: 0,
+            stage: cfg.stage,
+            steps: cfg.steps,
+            id: id.to_string(),
+            lockstep: cfg.lockstep,
+            lockstep_lag: cfg.lockstep_lag,
+        })
+    }
+
+    /// Whether the run asks actors to wait for the weights each chunk trains.
+    pub fn lockstep(&self) -> bool {
+        self.lockstep
+    }
+
+    /// With lockstep, how many versions a chunk may lag the weights that train it.
+    pub fn lockstep_lag(&self) -> u64 {
+        self.lockstep_lag
+    }
+
+    /// Collects one chunk with the current local policy and submits it.
+    pub fn collect_into(&mut self, sink: &mut dyn TrajectorySink) -> Result<()> {
+        let t = self
+            .collector
+            .collect(&self.agent, self.steps, self.version, &self.id)?;
+        sink.submit(t)
+    }
+
+    /// Applies new weights if there are any. Bad weights are refused and the old ones kept.
+    pub fn sync(&mut self, weights: &mut dyn WeightSource) -> Result<()> {
+        if let Some((v, bytes)) = weights.latest()? {
+            import(&self.varmap, "", &bytes)?;
+            self.version = v;
+        }
+        Ok(())
+    }
+
+    /// See [`Collector::set_stop_flag`].
+    pub fn set_stop_flag(&mut self, flag: Arc<AtomicBool>) {
+        self.collector.set_stop_flag(flag);
+    }
+
+    /// The local policy.
+    pub fn agent(&self) -> &Agent {
+        &self.agent
+    }
+}
+
+/// In-process link between a worker and the learner.
+#[derive(Default)]
+pub struct LocalLink {
+    queue: VecDeque<Trajectory>,
+    weights: Option<(u64, Vec<u8>)>,
+}
+
+impl LocalLink {
+    /// Publishes weights for the worker.
+    pub fn publish(&mut self, version: u64, bytes: Vec<u8>) {
+        self.weights = Some((version, bytes));
+    }
+
+    /// Takes every queued chunk.
+    pub fn take(&mut self) -> Vec<Trajectory> {
+        self.queue.drain(..).collect()
+    }
+}
+
+impl TrajectorySink for LocalLink {
+    fn submit(&mut self, traj: Trajectory) -> Result<()> {
+        self.queue.push_back(traj);
+        Ok(())
+    }
+}
+
+impl WeightSource for LocalLink {
+    fn latest(&mut self) -> Result<Option<(u64, Vec<u8>)>> {
+        Ok(self.weights.take())
     }
 }

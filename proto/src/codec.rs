@@ -3,9 +3,8 @@
 //! [`pb::ActResponse`].
 //!
 //! prost encodes and decodes a packed `repeated float` one element at a time, and its decoder
-//! grows the vector by pushes without reserving: a warehouse chunk (1.6 MB, 400 k floats) took
-//! ≈ 2 ms to decode on the learner's critical path and 3 % of an actor to encode, and an `Act`
-//! request's observations were 7 % of a policy server's CPU. Here those arrays are written as
+//! grows the vector by pushes without reserving, which shows in profiles of the learner (a
+//! warehouse chunk is 400 k floats), the actors and a policy server. Here those arrays are written as
 //! one slice each and read into a vector reserved to size; the bytes on the wire are standard
 //! protobuf (each array one packed field), so any client built from the .proto reads and
 //! writes them. Every other field, and every other message, goes through prost unchanged.
@@ -116,15 +115,29 @@ fn encode_as<M: Bulk, T: 'static>(item: T, buf: &mut impl BufMut) -> Result<(), 
     same::<T, M>(item).map(|m| encode_bulk(m, buf))
 }
 
+/// Why a message did not decode.
+#[derive(Debug, thiserror::Error)]
+pub enum DecodeError {
+    /// Not a valid protobuf message of the type.
+    #[error(transparent)]
+    Protobuf(#[from] prost::DecodeError),
+    /// A packed float field whose length is past the message or not a multiple of 4.
+    #[error("a packed float field is truncated or not a whole number of floats")]
+    PackedFloats,
+}
+
 /// Decodes an `M` in bulk if `U` is one (`None` if it is not).
-fn decode_as<M: Bulk, U: 'static>(buf: &mut DecodeBuf<'_>) -> Option<Result<U, String>> {
+fn decode_as<M: Bulk, U: 'static>(buf: &mut DecodeBuf<'_>) -> Option<Result<U, DecodeError>> {
     if TypeId::of::<U>() != TypeId::of::<M>() {
         return None;
     }
     let bytes = buf.copy_to_bytes(buf.remaining());
-    Some(decode_bulk::<M>(bytes).and_then(|m| {
-        same::<M, U>(m).map_err(|_| "the codec confused two message types".to_string())
-    }))
+    // `U` is `M` (checked above), so the cast cannot fail.
+    Some(
+        decode_bulk::<M>(bytes)
+            .map(|m| same::<M, U>(m).ok())
+            .transpose()?,
+    )
 }
 
 impl<T: Message + 'static> Encoder for BulkEncoder<T> {
@@ -151,7 +164,7 @@ impl<U: Message + Default + 'static> Decoder for BulkDecoder<U> {
         let decoded = decode_as::<pb::TrajectoryChunk, U>(buf)
             .or_else(|| decode_as::<pb::ActRequest, U>(buf))
             .or_else(|| decode_as::<pb::ActResponse, U>(buf))
-            .unwrap_or_else(|| U::decode(buf).map_err(|e| e.to_string()));
+            .unwrap_or_else(|| U::decode(buf).map_err(DecodeError::from));
         decoded
             .map(Some)
             .map_err(|e| Status::internal(format!("decoding a message: {e}")))
@@ -192,7 +205,7 @@ fn put_f32s(v: &[f32], buf: &mut impl BufMut) {
 
 /// Reads an `M`: the big arrays' packed fields in bulk, every other field by prost. A message
 /// whose arrays come unpacked (legal protobuf, one key per element) is decoded by prost alone.
-pub fn decode_bulk<M: Bulk>(bytes: Bytes) -> Result<M, String> {
+pub fn decode_bulk<M: Bulk>(bytes: Bytes) -> Result<M, DecodeError> {
     let mut rest: Vec<u8> = Vec::new();
     let mut big: Vec<(u32, Vec<f32>)> = M::default()
         .arrays()
@@ -202,28 +215,27 @@ pub fn decode_bulk<M: Bulk>(bytes: Bytes) -> Result<M, String> {
     let mut cur: &[u8] = &bytes;
     while cur.has_remaining() {
         let start = bytes.len() - cur.len();
-        let (tag, wire) = decode_key(&mut cur).map_err(|e| e.to_string())?;
+        let (tag, wire) = decode_key(&mut cur)?;
         match big.iter_mut().find(|(t, _)| *t == tag) {
             Some((_, v)) if wire == WireType::LengthDelimited => read_packed(&mut cur, v)?,
-            Some(_) => return M::decode(bytes.clone()).map_err(|e| e.to_string()),
+            Some(_) => return Ok(M::decode(bytes.clone())?),
             None => {
-                skip_field(wire, tag, &mut cur, DecodeContext::default())
-                    .map_err(|e| e.to_string())?;
+                skip_field(wire, tag, &mut cur, DecodeContext::default())?;
                 rest.extend_from_slice(&bytes[start..bytes.len() - cur.len()]);
             }
         }
     }
-    let mut m = M::decode(rest.as_slice()).map_err(|e| e.to_string())?;
+    let mut m = M::decode(rest.as_slice())?;
     for ((_, dst), (_, v)) in m.arrays().into_iter().zip(big) {
         *dst = v;
     }
     Ok(m)
 }
 
-fn read_packed(cur: &mut &[u8], v: &mut Vec<f32>) -> Result<(), String> {
-    let len = decode_varint(cur).map_err(|e| e.to_string())?;
+fn read_packed(cur: &mut &[u8], v: &mut Vec<f32>) -> Result<(), DecodeError> {
+    let len = decode_varint(cur)?;
     if len > cur.len() as u64 || len % 4 != 0 {
-        return Err("a packed float field is truncated or not a whole number of floats".into());
+        return Err(DecodeError::PackedFloats);
     }
     let (data, tail) = cur.split_at(len as usize);
     v.reserve(data.len() / 4);

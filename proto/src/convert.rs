@@ -1,4 +1,6 @@
-//! Conversions between wire messages and crate types.
+//! Conversions between wire messages and crate types: `TryFrom` both ways, so generated types
+//! stop at the crates that speak gRPC (server, actor). A conversion only maps fields; whether
+//! a chunk's arrays agree with its dims and with the run is the server's admission's to say.
 
 use boxpush_sim::scenario::NUM_COMPONENTS;
 use boxpush_sim::trajectory::Bootstrap;
@@ -76,18 +78,52 @@ pub fn chunk_from_owned(t: Trajectory, session: &str, chunk_id: u64) -> pb::Traj
     }
 }
 
-impl TryFrom<pb::TrajectoryChunk> for Trajectory {
-    type Error = String;
+/// Why a wire message does not convert to a crate type.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum ConvertError {
+    /// An episode summary with more reward components than the simulator reports.
+    #[error("episode summary {index} has {got} reward components; the simulator reports {max}")]
+    Components {
+        index: usize,
+        got: usize,
+        max: usize,
+    },
+    /// A count that does not fit this machine's `usize`.
+    #[error("{field} = {value} does not fit in memory")]
+    TooLarge { field: &'static str, value: u64 },
+}
 
-    /// Moves the arrays (no copies) and checks every length and value ([`Trajectory::validate`]).
-    fn try_from(c: pb::TrajectoryChunk) -> Result<Self, String> {
-        let t = Trajectory {
-            steps: c.steps as usize,
-            envs: c.envs as usize,
-            agents: c.agents as usize,
-            obs_dim: c.obs_dim as usize,
-            state_dim: c.state_dim as usize,
-            action_dim: c.action_dim as usize,
+fn size(field: &'static str, v: u32) -> Result<usize, ConvertError> {
+    usize::try_from(v).map_err(|_| ConvertError::TooLarge {
+        field,
+        value: u64::from(v),
+    })
+}
+
+impl TryFrom<pb::TrajectoryChunk> for Trajectory {
+    type Error = ConvertError;
+
+    /// Moves the arrays (no copies). The arrays are not checked against the dims here.
+    fn try_from(c: pb::TrajectoryChunk) -> Result<Self, ConvertError> {
+        if let Some((index, e)) = c
+            .episodes
+            .iter()
+            .enumerate()
+            .find(|(_, e)| e.components.len() > NUM_COMPONENTS)
+        {
+            return Err(ConvertError::Components {
+                index,
+                got: e.components.len(),
+                max: NUM_COMPONENTS,
+            });
+        }
+        Ok(Trajectory {
+            steps: size("steps", c.steps)?,
+            envs: size("envs", c.envs)?,
+            agents: size("agents", c.agents)?,
+            obs_dim: size("obs_dim", c.obs_dim)?,
+            state_dim: size("state_dim", c.state_dim)?,
+            action_dim: size("action_dim", c.action_dim)?,
             obs: c.obs,
             state: c.state,
             actions: c.actions,
@@ -123,7 +159,7 @@ impl TryFrom<pb::TrajectoryChunk> for Trajectory {
                     teacher: h.teacher,
                 })
                 .unwrap_or_default(),
-            group_size: c.group_size as usize,
+            group_size: size("group_size", c.group_size)?,
             policy_version: c.policy_version,
             stage: c.stage,
             actor_id: c.actor_id,
@@ -148,9 +184,7 @@ impl TryFrom<pb::TrajectoryChunk> for Trajectory {
                     }
                 })
                 .collect(),
-        };
-        t.validate()?;
-        Ok(t)
+        })
     }
 }
 
@@ -212,11 +246,10 @@ mod tests {
         let back = Trajectory::try_from(c.clone()).unwrap();
         assert_eq!(back, t);
         let mut bad = c;
-        bad.obs[1] = f32::INFINITY;
-        assert!(
-            Trajectory::try_from(bad)
-                .unwrap_err()
-                .contains("not finite")
-        );
+        bad.episodes[0].components = vec![0.0; NUM_COMPONENTS + 1];
+        assert!(matches!(
+            Trajectory::try_from(bad),
+            Err(ConvertError::Components { index: 0, .. })
+        ));
     }
 }

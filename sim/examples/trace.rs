@@ -2,7 +2,7 @@
 //! `cargo run --release -p boxpush-sim --example trace -- pair-large 3`. A debugging aid for the
 //! scripted baseline.
 #![allow(clippy::unwrap_used)]
-use boxpush_sim::policy::Baseline;
+use boxpush_sim::scripted::Baseline;
 use boxpush_sim::{VecEnv, VecEnvConfig, scenarios};
 fn main() {
     let args: Vec<String> = std::env::args().collect();

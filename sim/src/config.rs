@@ -1,4 +1,5 @@
-//! Typed scenario configuration and `--set key=value` overrides.
+//! The simulator's config: the typed scenario configuration and `--set key=value` overrides.
+//! (The training config, which holds one of these under `env`, is the learner's.)
 //!
 //! One struct, [`ScenarioConfig`], describes every scenario; the named scenarios are presets of
 //! it (see `scenarios/`). Overrides go through serde: the config is turned into a JSON tree, the
@@ -97,7 +98,7 @@ pub enum ApproachTo {
     PushPoint,
 }
 
-/// Weights of the reward components of seed 001. Each component is also reported on its own.
+/// Weights of the box-pushing study's reward components. Each component is also reported on its own.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RewardConfig {
@@ -110,7 +111,7 @@ pub struct RewardConfig {
     /// α of R_explore (occlusion-based contact heuristic, see `scenarios::boxpush`).
     pub explore: f32,
     /// Weight of R_approach: potential-based shaping (Ng et al. 1999) on each robot's distance to
-    /// its nearest undelivered box, per metre of progress. Not in seed 001; without it a robot
+    /// its nearest undelivered box, per metre of progress. Not in the study; without it a robot
     /// that never touches a box sees no signal but the time cost.
     pub approach: f32,
     /// What R_approach measures the distance to.
@@ -239,25 +240,37 @@ impl ScenarioConfig {
 
     /// Checks that the config describes a world that can exist, before anything runs.
     pub fn validate(&self) -> Result<()> {
-        let bad = |msg: String| Err(SimError::InvalidConfig { msg });
+        let bad = |key: &str, reason: String| {
+            Err(SimError::InvalidValue {
+                key: key.to_string(),
+                reason,
+            })
+        };
         if self.agents == 0 {
-            return bad("agents must be at least 1".into());
+            return bad("agents", "must be at least 1".into());
         }
         if self.agents > 32 {
-            return bad(format!("agents = {} exceeds the limit of 32", self.agents));
+            return bad("agents", format!("{} exceeds the limit of 32", self.agents));
         }
         if self.boxes() == 0 {
-            return bad("the scenario needs at least one box".into());
+            return bad(
+                "small_boxes",
+                "the scenario needs at least one box (small_boxes + large_boxes)".into(),
+            );
         }
         if self.boxes() > 64 {
-            return bad(format!("{} boxes exceed the limit of 64", self.boxes()));
+            return bad(
+                "small_boxes",
+                format!("{} boxes exceed the limit of 64", self.boxes()),
+            );
         }
         let pos = |name: &str, v: f32| -> Result<()> {
             if v.is_finite() && v > 0.0 {
                 Ok(())
             } else {
-                Err(SimError::InvalidConfig {
-                    msg: format!("{name} must be positive and finite, got {v}"),
+                Err(SimError::InvalidValue {
+                    key: name.to_string(),
+                    reason: format!("must be positive and finite, got {v}"),
                 })
             }
         };
@@ -265,8 +278,9 @@ impl ScenarioConfig {
             if v.is_finite() && v >= 0.0 {
                 Ok(())
             } else {
-                Err(SimError::InvalidConfig {
-                    msg: format!("{name} must be non-negative and finite, got {v}"),
+                Err(SimError::InvalidValue {
+                    key: name.to_string(),
+                    reason: format!("must be non-negative and finite, got {v}"),
                 })
             }
         };
@@ -277,7 +291,10 @@ impl ScenarioConfig {
         pos("goal_tolerance", self.goal_tolerance)?;
         nonneg("min_goal_distance", self.min_goal_distance)?;
         if self.substeps == 0 || self.max_steps == 0 {
-            return bad("substeps and max_steps must be at least 1".into());
+            return bad(
+                "substeps",
+                "substeps and max_steps must be at least 1".into(),
+            );
         }
         for (name, b) in [
             ("small_box", &self.small_box),
@@ -309,27 +326,36 @@ impl ScenarioConfig {
             // in one substep by more than its diameter, or it could pass through another robot.
             let travel = r.max_speed * self.dt / self.substeps as f32;
             if travel > 2.0 * r.radius {
-                return bad(format!(
-                    "{p}.max_speed × dt / substeps = {travel} m exceeds the diameter of {p} ({}): a robot \
+                return bad(
+                    &format!("{p}.max_speed"),
+                    format!(
+                        "{p}.max_speed × dt / substeps = {travel} m exceeds the diameter of {p} ({}): a robot \
                      could pass through objects in one substep; raise substeps or lower max_speed",
-                    2.0 * r.radius
-                ));
+                        2.0 * r.radius
+                    ),
+                );
             }
         }
         if !self.goals.is_empty() && self.goals.len() != self.boxes() {
-            return bad(format!(
-                "goals lists {} positions but the scenario has {} boxes",
-                self.goals.len(),
-                self.boxes()
-            ));
+            return bad(
+                "goals",
+                format!(
+                    "goals lists {} positions but the scenario has {} boxes",
+                    self.goals.len(),
+                    self.boxes()
+                ),
+            );
         }
         let (hw, hh) = (self.arena.width / 2.0, self.arena.height / 2.0);
         for (b, g) in self.goals.iter().enumerate() {
             if !(g[0].abs() < hw && g[1].abs() < hh) {
-                return bad(format!(
-                    "goal {b} at ({}, {}) is outside the arena (|x| < {hw}, |y| < {hh})",
-                    g[0], g[1]
-                ));
+                return bad(
+                    "goals",
+                    format!(
+                        "goal {b} at ({}, {}) is outside the arena (|x| < {hw}, |y| < {hh})",
+                        g[0], g[1]
+                    ),
+                );
             }
         }
         // Area check: boxes and robots (with clearance) must fit in well under the arena area,
@@ -342,18 +368,21 @@ impl ScenarioConfig {
         }
         let area = self.arena.width * self.arena.height;
         if need > 0.5 * area {
-            return bad(format!(
-                "{} boxes and {} robots need about {need:.2} m² but the {}x{} arena only fits {:.2} m² of objects",
-                self.boxes(),
-                self.agents,
-                self.arena.width,
-                self.arena.height,
-                0.5 * area
-            ));
+            return bad(
+                "arena",
+                format!(
+                    "{} boxes and {} robots need about {need:.2} m² but the {}x{} arena only fits {:.2} m² of objects",
+                    self.boxes(),
+                    self.agents,
+                    self.arena.width,
+                    self.arena.height,
+                    0.5 * area
+                ),
+            );
         }
         let biggest = self.small_box.size.max(self.large_box.size);
         if biggest * std::f32::consts::SQRT_2 + 0.1 >= self.arena.width.min(self.arena.height) {
-            return bad("a box does not fit in the arena".into());
+            return bad("arena", "a box does not fit in the arena".into());
         }
         Ok(())
     }

@@ -19,9 +19,20 @@ pub enum SimError {
     /// A `--set` argument without `=`.
     #[error("malformed override `{arg}`: expected key=value")]
     MalformedOverride { arg: String },
-    /// A config that parses but describes an impossible world.
-    #[error("invalid scenario config: {msg}")]
-    InvalidConfig { msg: String },
+    /// A config value that parses but describes an impossible world.
+    #[error("invalid scenario config `{key}`: {reason}")]
+    InvalidValue { key: String, reason: String },
+    /// No start state can be drawn: the objects do not fit the arena.
+    #[error(
+        "could not place {boxes} boxes and {agents} robots (with goals at least min_goal_distance={min_goal_distance} from their boxes) in a {width}x{height} arena; use fewer or smaller objects or a larger arena"
+    )]
+    Unplaceable {
+        boxes: usize,
+        agents: usize,
+        min_goal_distance: f32,
+        width: f32,
+        height: f32,
+    },
     /// An action vector of the wrong length.
     #[error("action has {got} values, expected {expected} ({agents} agents x {dim} dims)")]
     ActionShape {
@@ -39,9 +50,12 @@ pub enum SimError {
         dim: usize,
         value: f32,
     },
-    /// Rendering output failed.
-    #[error("render: {msg}")]
-    Render { msg: String },
+    /// A render to a file type that is not .svg or .gif.
+    #[error("unsupported render output `{ext}`; use .svg or .gif")]
+    RenderFormat { ext: String },
+    /// The GIF encoder failed.
+    #[error("gif: {reason}")]
+    Gif { reason: String },
     /// I/O while writing a render.
     #[error("io: {0}")]
     Io(#[from] std::io::Error),

@@ -7,18 +7,17 @@
 //! - [`scenario`]: the [`Scenario`] trait, [`EnvSpec`] and reward breakdown.
 //! - [`scenarios`]: the registry of named scenarios and the box-pushing task.
 //! - [`vec_env`]: B seeded envs with auto-reset, group reset and optional threads.
-//! - [`policy`]: scripted baselines (`random`, `zero`, `heuristic`).
-//! - [`rollout`]: runs a policy for E episodes and reports success and speed.
+//! - [`scripted`]: scripted baselines (`random`, `zero`, `heuristic`), and running one for E
+//!   episodes with a report of success and speed.
 //! - [`render`]: animated SVG / GIF of one episode.
 //! - [`trajectory`]: the time-major rollout record shared by actor, wire and learner.
 
 pub mod config;
 pub mod error;
-pub mod policy;
 pub mod render;
-pub mod rollout;
 pub mod scenario;
 pub mod scenarios;
+pub mod scripted;
 pub mod trajectory;
 pub mod vec_env;
 pub mod world;
@@ -27,4 +26,4 @@ pub use config::{Drive, ScenarioConfig};
 pub use error::{Result, SimError};
 pub use scenario::{EnvSpec, Info, REWARD_COMPONENTS, RewardBreakdown, Scenario};
 pub use trajectory::{HighLevelSteps, Trajectory};
-pub use vec_env::{EpisodeStats, VecEnv, VecEnvConfig};
+pub use vec_env::{EpisodeStats, Summary, VecEnv, VecEnvConfig, summarize};

@@ -4,8 +4,8 @@ use std::path::Path;
 use std::sync::Arc;
 
 use crate::error::{Result, SimError};
-use crate::policy::ScriptedPolicy;
 use crate::scenario::Scenario;
+use crate::scripted::ScriptedPolicy;
 use crate::vec_env::{VecEnv, VecEnvConfig};
 
 /// One robot or box at one instant.
@@ -108,11 +108,8 @@ pub fn write(rec: &Recording, path: &Path) -> Result<()> {
     match path.extension().and_then(|e| e.to_str()) {
         Some("svg") => Ok(std::fs::write(path, to_svg(rec))?),
         Some("gif") => gif(rec, path),
-        other => Err(SimError::Render {
-            msg: format!(
-                "unsupported output `{}`; use .svg or .gif",
-                other.unwrap_or("")
-            ),
+        other => Err(SimError::RenderFormat {
+            ext: other.unwrap_or("").to_string(),
         }),
     }
 }
@@ -233,10 +230,13 @@ fn gif(rec: &Recording, path: &Path) -> Result<()> {
         0xd0, 0x7a, 0x2f, 0x2f, 0xa3, 0x6b, 0xc2, 0x3b, 0x7a, 0x5b, 0x5b, 0x5b,
     ];
     let file = std::fs::File::create(path)?;
-    let mut enc = gif::Encoder::new(file, W, h, &palette)
-        .map_err(|e| SimError::Render { msg: e.to_string() })?;
+    let mut enc = gif::Encoder::new(file, W, h, &palette).map_err(|e| SimError::Gif {
+        reason: e.to_string(),
+    })?;
     enc.set_repeat(gif::Repeat::Infinite)
-        .map_err(|e| SimError::Render { msg: e.to_string() })?;
+        .map_err(|e| SimError::Gif {
+            reason: e.to_string(),
+        })?;
     let to_px = |p: [f32; 2]| ((p[0] + hw) * px, (hh - p[1]) * px);
     for f in &rec.frames {
         let mut buf = vec![0u8; W as usize * h as usize];
@@ -336,8 +336,9 @@ fn gif(rec: &Recording, path: &Path) -> Result<()> {
         }
         let mut frame = gif::Frame::from_indexed_pixels(W, h, buf, None);
         frame.delay = (rec.dt * 100.0).round() as u16;
-        enc.write_frame(&frame)
-            .map_err(|e| SimError::Render { msg: e.to_string() })?;
+        enc.write_frame(&frame).map_err(|e| SimError::Gif {
+            reason: e.to_string(),
+        })?;
     }
     Ok(())
 }

@@ -16,6 +16,7 @@ use std::sync::Arc;
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
 
 use crate::error::{Result, SimError};
 use crate::scenario::{EnvSpec, Info, NUM_COMPONENTS, Scenario};
@@ -149,18 +150,21 @@ impl VecEnv {
         k: usize,
     ) -> Result<Self> {
         if k == 0 {
-            return Err(SimError::InvalidConfig {
-                msg: "envs per world must be at least 1".into(),
+            return Err(SimError::InvalidValue {
+                key: "envs_per_world".into(),
+                reason: "must be at least 1".into(),
             });
         }
         if cfg.num_envs == 0 {
-            return Err(SimError::InvalidConfig {
-                msg: "num_envs must be at least 1".into(),
+            return Err(SimError::InvalidValue {
+                key: "num_envs".into(),
+                reason: "must be at least 1".into(),
             });
         }
         if cfg.group_size == 0 || !cfg.num_envs.is_multiple_of(cfg.group_size) {
-            return Err(SimError::InvalidConfig {
-                msg: format!(
+            return Err(SimError::InvalidValue {
+                key: "group_size".into(),
+                reason: format!(
                     "num_envs ({}) must be a positive multiple of group_size ({})",
                     cfg.num_envs, cfg.group_size
                 ),
@@ -571,4 +575,44 @@ fn finish_one(
             / (info.boxes - info.large).max(1) as f32,
         components: s.comps,
     })
+}
+
+/// Means over a set of finished episodes.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct Summary {
+    /// Mean undiscounted team return.
+    pub mean_return: f32,
+    /// Fraction of episodes that delivered every box.
+    pub success_rate: f32,
+    /// Mean fraction of boxes delivered.
+    pub boxes_delivered_frac: f32,
+    /// Mean fraction of large boxes delivered.
+    pub large_delivered_frac: f32,
+    /// Mean fraction of small boxes delivered.
+    pub small_delivered_frac: f32,
+    /// Mean episode length.
+    pub mean_episode_steps: f32,
+    /// Mean return per reward component (see `REWARD_COMPONENTS`).
+    pub components: [f32; NUM_COMPONENTS],
+}
+
+/// Summarises finished episodes.
+pub fn summarize(eps: &[EpisodeStats]) -> Summary {
+    let k = eps.len().max(1) as f32;
+    let mut comps = [0.0; NUM_COMPONENTS];
+    for e in eps {
+        for (c, v) in comps.iter_mut().zip(e.components) {
+            *c += v / k;
+        }
+    }
+    let mean = |f: fn(&EpisodeStats) -> f32| eps.iter().map(f).sum::<f32>() / k;
+    Summary {
+        mean_return: mean(|e| e.ret),
+        success_rate: eps.iter().filter(|e| e.success).count() as f32 / k,
+        boxes_delivered_frac: mean(|e| e.delivered_frac),
+        large_delivered_frac: mean(|e| e.large_frac),
+        small_delivered_frac: mean(|e| e.small_frac),
+        mean_episode_steps: mean(|e| e.length as f32),
+        components: comps,
+    }
 }

@@ -517,7 +517,7 @@ impl Shard {
             let p = &r.params;
             match p.drive {
                 Drive::Holonomic => {
-                    // The action is a force in a disc of radius max_force (seed 001: ‖u‖ ≤ u_max).
+                    // The action is a force in a disc of radius max_force (the box-pushing study: ‖u‖ ≤ u_max).
                     let mut f = Vector::new(a0, a1);
                     let n = f.length();
                     if n > 1.0 {
@@ -648,8 +648,8 @@ impl World {
 /// One round of an FNV-1a-style hash over a whole 64-bit word: xor, multiply by the FNV
 /// prime, then fold the high half down (the multiply only carries bits upward). Each round is
 /// a bijection of the state for a given word, so two trajectories that differ in one word
-/// always hash differently. Byte-wise FNV-1a (eight multiplies a word) was 3 % of an actor's
-/// time: every env hashes its state at every step.
+/// always hash differently. Byte-wise FNV-1a would take eight multiplies a word, and every env
+/// hashes its state at every step.
 pub fn fnv(h: &mut u64, word: u64) {
     *h = (*h ^ word).wrapping_mul(0x0000_0100_0000_01b3);
     *h ^= *h >> 32;

@@ -1,9 +1,9 @@
 //! VecEnv, determinism, reward bookkeeping, scripted baselines and bad input.
 #![allow(clippy::unwrap_used)]
 
-use boxpush_sim::policy::Baseline;
-use boxpush_sim::rollout::rollout;
 use boxpush_sim::scenarios::{self, REGISTRY};
+use boxpush_sim::scripted::Baseline;
+use boxpush_sim::scripted::rollout;
 use boxpush_sim::{SimError, VecEnv, VecEnvConfig};
 
 fn cfg(envs: usize, seed: u64) -> VecEnvConfig {
@@ -21,7 +21,7 @@ fn run(
     episodes: usize,
     seed: u64,
     overrides: &[&str],
-) -> boxpush_sim::rollout::RolloutReport {
+) -> boxpush_sim::scripted::RolloutReport {
     let s = scenarios::make(name, overrides).unwrap();
     let mut p = policy.parse::<Baseline>().unwrap().build(seed);
     rollout(s, p.as_mut(), episodes, cfg(16, seed)).unwrap()
@@ -278,16 +278,16 @@ fn bad_configs_get_clear_errors() {
         .unwrap()
         .to_string();
     assert!(e.contains("agents"), "{e}");
-    for bad in [
-        "agents=0",
-        "large_box.mass=-1",
-        "small_boxes=200",
-        "goals=[[9,9],[0,0],[0,0],[0,0],[0,0],[0,0]]",
-        "dt=0",
+    for (bad, key) in [
+        ("agents=0", "agents"),
+        ("large_box.mass=-1", "large_box.mass"),
+        ("small_boxes=200", "small_boxes"),
+        ("goals=[[9,9],[0,0],[0,0],[0,0],[0,0],[0,0]]", "goals"),
+        ("dt=0", "dt"),
     ] {
         let r = scenarios::make("warehouse", &[bad]);
         assert!(
-            matches!(r, Err(SimError::InvalidConfig { .. })),
+            matches!(&r, Err(SimError::InvalidValue { key: k, .. }) if k == key),
             "{bad}: {:?}",
             r.err()
         );

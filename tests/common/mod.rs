@@ -120,11 +120,11 @@ pub const FAST: &[&str] = &[
     "--scenario",
     "push-one",
     "--set",
-    "num_envs=4",
+    "rollout.num_envs=4",
     "--set",
-    "num_steps=32",
+    "rollout.num_steps=32",
     "--set",
-    "total_timesteps=100000000",
+    "run.total_timesteps=100000000",
     "--quiet",
 ];
 

@@ -1,7 +1,7 @@
 //! A fast, differentiable `tanh`.
 //!
-//! candle's CPU `tanh` calls glibc's scalar `tanhf` (through `expm1f`), which profiling showed
-//! was about 30 % of a whole PPO training step on this 2-core machine. This op evaluates the
+//! candle's CPU `tanh` calls glibc's scalar `tanhf` (through `expm1f`), which dominated a PPO
+//! training step's profile for this project's small networks. This op evaluates the
 //! same rational approximation Eigen (and so TensorFlow) uses for f32 `tanh`
 //! (`generic_fast_tanh_float`: a 13/6-degree odd/even polynomial ratio on [-7.9, 7.9]), which
 //! is accurate to a few ulp and compiles to straight-line FMA code. The backward pass reuses the

@@ -2,7 +2,7 @@
 //!
 //! The release build targets baseline x86-64 (SSE2, 4 lanes), which a static binary for any
 //! x86-64 machine needs. These loops are the hot part of the networks outside the matmuls
-//! (the bias-`tanh` pass alone was 6 % of a warehouse cluster's CPU in a profile), so each is
+//! (the bias-`tanh` pass runs over every hidden activation, forward and backward), so each is
 //! also compiled for AVX2 and AVX-512 and the widest the CPU has is picked at run time
 //! (`multiversion`). The maths is the same in every version: plain multiplies and adds in the
 //! same order, no fused multiply-add, so every version gives bit-identical results.
@@ -42,7 +42,7 @@ pub fn row_sum_into(acc: &mut [f32], v: &[f32]) {
 
 /// `g ⊙ (1 − y²)`, as a new vector (`g` and `y` have the same length). Collecting an exact-size
 /// iterator writes each slot once: no zero-fill first (candle's own ops zero-fill their
-/// outputs, and that `memset` was 2.3 % of a warehouse learner's CPU for this kernel alone).
+/// outputs).
 #[multiversion(targets = "simd")]
 pub fn tanh_grad(g: &[f32], y: &[f32]) -> Vec<f32> {
     assert_eq!(g.len(), y.len(), "tanh-grad lengths");

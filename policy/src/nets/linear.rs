@@ -41,9 +41,9 @@ impl GroupedLinear {
     /// Builds (or fetches) the layer's variables under `vb`.
     pub fn new(vb: VarBuilder, cfg: GroupedLinearConfig) -> Result<Self> {
         if cfg.groups == 0 || cfg.in_dim == 0 || cfg.out_dim == 0 {
-            return Err(PolicyError::config(format!(
-                "degenerate linear layer {cfg:?}"
-            )));
+            return Err(PolicyError::Layer {
+                reason: format!("degenerate linear layer {cfg:?}"),
+            });
         }
         let fresh = !vb.contains_tensor("weight");
         let shape = (cfg.groups, cfg.in_dim, cfg.out_dim);

@@ -3,7 +3,7 @@
 //! In candle, `x · W` then a broadcast `+ b` then `tanh` is three graph nodes, each with its
 //! own output buffer, and in the backward pass every node's gradient is accumulated into a
 //! freshly zeroed buffer before it is used; candle 0.11 also sums the bias gradient over the
-//! batch axis with a per-element index loop (a quarter of a whole PPO update in a profile).
+//! batch axis with a per-element index loop, slow enough to dominate a small network's update.
 //! This op is one node: the forward pass adds the bias and applies `tanh` in place on the
 //! matmul's output, and the backward pass computes `dz = dy ⊙ (1 − y²)`, `dW = xᵀ · dz`,
 //! `db = Σ_M dz` (row by row) and `dx = dz · Wᵀ`, the last only when `x` needs a gradient (a
@@ -12,7 +12,7 @@
 //! All three products go through [`matmul`]: the same gemm call that candle's CPU matmul
 //! makes, with the same strides and threads (so the same bits), into an output buffer that
 //! is not zero-filled first. gemm writes every element of a destination it is told not to
-//! read; candle zero-fills it anyway, and that memset was 4.7 % of a warehouse learner's CPU.
+//! read; candle zero-fills it anyway, a memset per product that shows in profiles.
 
 use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Shape, Tensor};
@@ -56,8 +56,8 @@ fn matmul(
         candle_core::bail!("matmul: a layout reaches past its storage");
     }
     // candle's thread count, read once: candle's own matmul reads `RAYON_NUM_THREADS` from the
-    // environment on every call (a lock and a scan of the environment, ~1 % of a policy
-    // server), and the process sets it once at start-up.
+    // environment on every call (a lock and a scan of the environment), and the process sets
+    // it once at start-up.
     static THREADS: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
     let parallelism = match *THREADS.get_or_init(candle_core::utils::get_num_threads) {
         t if t > 1 => gemm::Parallelism::Rayon(t),

@@ -1,4 +1,5 @@
-//! The box-pushing task of seed 001, used by every registered scenario.
+//! The box-pushing task of "Hierarchical and Heterogeneous MARL for Coordinated Multi-Robot
+//! Box-Pushing" (the box-pushing study), used by every registered scenario.
 //!
 //! # Observation (per robot; relative vectors are world-frame, in metres)
 //! | block | floats | meaning |
@@ -26,7 +27,7 @@
 //! cos/sin 4θ (2), large flag, delivered flag, robots touching / agents; then elapsed-time
 //! fraction (1).
 //!
-//! # Reward (team, seed 001)
+//! # Reward (team, the box-pushing study's)
 //! `R = w_dist·R_dist + β·R_coop + γ·R_goal + α·R_explore + w_approach·R_approach − time`, where R_dist is the decrease
 //! of Σ_b‖y_b − g_b‖, R_coop counts large boxes touched by ≥ 2 robots, R_goal counts boxes
 //! delivered this step (paid once), and R_explore is an **occlusion-based contact heuristic**
@@ -34,7 +35,7 @@
 //! `max(0, cos∠(box − robot, goal − box))`, i.e. 1 when it pushes from the side occluded from the
 //! goal and 0 when it pushes from the side or the front. Summed over robots, it rewards distinct
 //! robots spreading over the useful face of boxes, without rewarding pushing the wrong way.
-//! R_approach (not in seed 001) is potential-based shaping on each robot's distance to its
+//! R_approach (not in the study) is potential-based shaping on each robot's distance to its
 //! target box (or, without a box assignment, its nearest undelivered box): it only adds
 //! Φ(s′) − Φ(s)-style progress, so it cannot change which policy is optimal (Ng et al. 1999),
 //! but it gives a robot that has not yet touched a box a signal other than the time cost.
@@ -100,18 +101,16 @@ impl BoxPush {
     /// Validates `cfg`, checks that start states can be drawn, and derives the spec.
     pub fn new(name: &str, cfg: ScenarioConfig) -> Result<Self> {
         cfg.validate()?;
-        let fallback = Layout::sample(&cfg, &mut ChaCha8Rng::seed_from_u64(0)).ok_or_else(|| {
-            SimError::InvalidConfig {
-                msg: format!(
-                    "could not place {} boxes and {} robots (with goals at least min_goal_distance={} from their boxes) in a {}x{} arena; use fewer or smaller objects or a larger arena",
-                    cfg.boxes(),
-                    cfg.agents,
-                    cfg.min_goal_distance,
-                    cfg.arena.width,
-                    cfg.arena.height
-                ),
-            }
-        })?;
+        let fallback =
+            Layout::sample(&cfg, &mut ChaCha8Rng::seed_from_u64(0)).ok_or_else(|| {
+                SimError::Unplaceable {
+                    boxes: cfg.boxes(),
+                    agents: cfg.agents,
+                    min_goal_distance: cfg.min_goal_distance,
+                    width: cfg.arena.width,
+                    height: cfg.arena.height,
+                }
+            })?;
         let n = cfg.agents;
         let m = cfg.boxes();
         let mut obs_layout = Vec::new();

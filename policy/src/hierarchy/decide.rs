@@ -1,0 +1,336 @@
+//! Who pushes which box: the scripted assignment (Kuhn–Munkres on costs), the learned
+//! level's pairing rule and joint decision, and the slot solver both kinds share.
+
+use super::assign::Solver;
+use super::*;
+
+impl Hierarchy {
+    /// Completes the pairs of a learned decision (`pair_large`): for each large box (in box
+    /// order) that exactly one robot chose, the nearest robot not on a large box, robots with
+    /// no box first, is put on it too. Returns, per robot, whether its choice was overridden.
+    pub fn pair_up(&self, view: &TeamView, assignment: &mut [i32]) -> Vec<bool> {
+        let mut forced = vec![false; assignment.len()];
+        let is_large = |b: i32| {
+            usize::try_from(b)
+                .ok()
+                .and_then(|b| view.boxes.get(b).copied().flatten())
+                .is_some_and(|v| v.large)
+        };
+        for b in 0..self.boxes {
+            let Some(v) = view.boxes[b].filter(|v| v.large) else {
+                continue;
+            };
+            if assignment.iter().filter(|&&a| a == b as i32).count() != 1 {
+                continue;
+            }
+            // Robots with no box first, then the nearest.
+            let key = |k: usize| (assignment[k] >= 0, dist(view.robots[k], v.pos));
+            let partner = (0..assignment.len())
+                .filter(|&j| !is_large(assignment[j]))
+                .min_by(|&i, &j| key(i).0.cmp(&key(j).0).then(key(i).1.total_cmp(&key(j).1)));
+            if let Some(j) = partner {
+                assignment[j] = b as i32;
+                forced[j] = true;
+            }
+        }
+        forced
+    }
+
+    /// Advances `plan` by one step: decides with the scripted assigner when a decision is due
+    /// (returns true then), else ages it.
+    pub fn step_scripted(&self, view: &TeamView, plan: &mut Plan) -> bool {
+        if self.needs_decision(view, plan) {
+            let keep = if view.episode_start {
+                Vec::new()
+            } else {
+                plan.assignment.clone()
+            };
+            let a = self.scripted_assign(view, &keep);
+            self.commit(view, plan, a);
+            true
+        } else {
+            plan.age += 1;
+            false
+        }
+    }
+
+    /// Length of the learned high level's observation per robot: its own block, then per box
+    /// (in box order) [`HL_PER_BOX`] floats: choosable, rel pos (2), goal rel. to box (2),
+    /// large, path blocked, distance to goal, other robots on it now / N, mine now.
+    pub fn hl_dim(&self) -> usize {
+        self.own + self.boxes * HL_PER_BOX
+    }
+
+    /// Choices of the learned high level: every box, then "none" (index `boxes`).
+    pub fn hl_choices(&self) -> usize {
+        self.boxes + 1
+    }
+
+    /// Offset, within the high-level observation, of box `b`'s "choosable" flag (the action
+    /// mask of choice `b`).
+    pub fn hl_mask_offset(&self, b: usize) -> usize {
+        self.own + b * HL_PER_BOX
+    }
+
+    /// The learned high level's observation of every robot of one env, `[N, hl_dim]`, given the
+    /// current plan (which boxes robots are on before this decision).
+    pub fn hl_obs(&self, raw: &[f32], view: &TeamView, plan: &Plan, out: &mut [f32]) {
+        let (od, hd) = (self.obs_dim, self.hl_dim());
+        let targets = plan.targets();
+        let n = self.agents as f32;
+        for i in 0..self.agents {
+            let dst = &mut out[i * hd..(i + 1) * hd];
+            dst.fill(0.0);
+            dst[..self.own].copy_from_slice(&raw[i * od..i * od + self.own]);
+            let me = view.robots[i];
+            for b in 0..self.boxes {
+                let Some(v) = view.boxes[b] else { continue };
+                let others = targets
+                    .iter()
+                    .enumerate()
+                    .filter(|&(j, t)| j != i && *t == Some(b))
+                    .count() as f32;
+                let o = self.own + b * HL_PER_BOX;
+                dst[o..o + HL_PER_BOX].copy_from_slice(&[
+                    1.0,
+                    v.pos[0] - me[0],
+                    v.pos[1] - me[1],
+                    v.goal[0] - v.pos[0],
+                    v.goal[1] - v.pos[1],
+                    if v.large { 1.0 } else { 0.0 },
+                    if self.blocked(view, b) { 1.0 } else { 0.0 },
+                    dist(v.pos, v.goal),
+                    others / n,
+                    if targets.get(i).copied().flatten() == Some(b) {
+                        1.0
+                    } else {
+                        0.0
+                    },
+                ]);
+            }
+        }
+    }
+
+    /// Whether box `b`'s straight path to its goal passes through another visible box (their
+    /// footprints, inflated by a robot's width, overlap along the way).
+    pub fn blocked(&self, view: &TeamView, b: usize) -> bool {
+        let Some(v) = view.boxes[b] else { return false };
+        let (p, g) = (v.pos, v.goal);
+        let d = [g[0] - p[0], g[1] - p[1]];
+        let len2 = d[0] * d[0] + d[1] * d[1];
+        if len2 < 1e-6 {
+            return false;
+        }
+        let size = |k: usize| self.sizes.get(k).copied().unwrap_or(0.5);
+        (0..self.boxes).any(|k| {
+            let Some(o) = view.boxes[k].filter(|_| k != b) else {
+                return false;
+            };
+            let t = (((o.pos[0] - p[0]) * d[0] + (o.pos[1] - p[1]) * d[1]) / len2).clamp(0.0, 1.0);
+            let closest = [p[0] + t * d[0], p[1] + t * d[1]];
+            let clear = std::f32::consts::FRAC_1_SQRT_2 * (size(b) + size(k)) + 0.15;
+            t > 0.0 && dist(closest, o.pos) < clear
+        })
+    }
+
+    /// The scripted assignment for `view`; `current` (possibly empty) earns the keep bonus.
+    pub fn scripted_assign(&self, view: &TeamView, current: &[i32]) -> Vec<i32> {
+        let n = self.agents;
+        let visible: Vec<usize> = (0..self.boxes)
+            .filter(|&b| view.boxes[b].is_some())
+            .collect();
+        if visible.is_empty() {
+            return vec![-1; n];
+        }
+        let cost_of = |i: usize, b: usize, share: f32| -> f32 {
+            let v = view.boxes[b].map_or(
+                BoxView {
+                    pos: [0.0; 2],
+                    vel: [0.0; 2],
+                    goal: [0.0; 2],
+                    orient: [1.0, 0.0],
+                    large: false,
+                },
+                |v| v,
+            );
+            let keep = if current.get(i).copied() == Some(b as i32) {
+                self.cfg.keep_bonus
+            } else {
+                0.0
+            };
+            dist(view.robots[i], v.pos) + self.cfg.goal_weight * dist(v.pos, v.goal) * share - keep
+        };
+        let mut assign = self.assign_slots(view, cost_of, |_| IDLE_COST, false);
+        self.fill_idle(view, &mut assign, |_, _| true);
+        assign
+    }
+
+    /// Robots left idle (−1) help push the nearest large box that is being worked on (or,
+    /// with none, the nearest box at all): more force never hurts. `allowed(i, b)` says
+    /// whether robot `i` may be put on box `b`.
+    pub fn fill_idle(
+        &self,
+        view: &TeamView,
+        assign: &mut [i32],
+        allowed: impl Fn(usize, usize) -> bool,
+    ) {
+        let visible: Vec<usize> = (0..self.boxes)
+            .filter(|&b| view.boxes[b].is_some())
+            .collect();
+        let worked: Vec<usize> = assign
+            .iter()
+            .filter_map(|&b| usize::try_from(b).ok())
+            .filter(|&b| view.boxes[b].is_some_and(|v| v.large))
+            .collect();
+        for (i, slot) in assign.iter_mut().enumerate() {
+            if *slot >= 0 {
+                continue;
+            }
+            let pool: &[usize] = if worked.is_empty() { &visible } else { &worked };
+            if let Some(&b) = pool.iter().filter(|&&b| allowed(i, b)).min_by(|&&a, &&b| {
+                let da = view.boxes[a].map_or(f32::INFINITY, |v| dist(view.robots[i], v.pos));
+                let db = view.boxes[b].map_or(f32::INFINITY, |v| dist(view.robots[i], v.pos));
+                da.total_cmp(&db)
+            }) {
+                *slot = b as i32;
+            }
+        }
+    }
+
+    /// The learned high level's joint decision (`hierarchy.joint`): the assignment of robots
+    /// to box slots that maximises the summed scores, under the scripted level's rules (one
+    /// robot per small box, exactly two per large box taken on, any robot may take "none").
+    /// `scores` is `[N, boxes + 1]`, robot-major: a robot's log-probability of each choice,
+    /// plus Gumbel noise when sampling (perturb-and-MAP), so that with no rules at all this is
+    /// each robot's own draw. A choice scored at or below [`MASKED_SCORE`] is never made.
+    /// Returns the box per robot, −1 for none. As in the scripted level, a robot on none then
+    /// helps ([`Hierarchy::fill_idle`]): the choice "none" means "help where help is needed".
+    pub fn joint_assign(&self, view: &TeamView, scores: &[f32]) -> Vec<i32> {
+        let c = self.hl_choices();
+        debug_assert_eq!(scores.len(), self.agents * c);
+        let score = |i: usize, b: usize| scores[i * c + b];
+        let cost = |i: usize, b: usize, _share: f32| {
+            let s = score(i, b);
+            if s > MASKED_SCORE { -s } else { FORBIDDEN_COST }
+        };
+        let mut assign = self.assign_slots(view, cost, |i| -score(i, self.boxes), true);
+        // A forbidden slot is only taken when nothing else fits; it is "none" then.
+        for (i, a) in assign.iter_mut().enumerate() {
+            if let Ok(b) = usize::try_from(*a)
+                && score(i, b) <= MASKED_SCORE
+            {
+                *a = -1;
+            }
+        }
+        assign
+    }
+
+    /// The optimal assignment (Kuhn–Munkres) of robots to box slots, the machinery of both
+    /// deciders: one slot per visible small box, two per large box taken on (every subset of
+    /// the 10 nearest large boxes is tried, and a taken box with one robot is a bad plan), and
+    /// idle slots. `cost(i, b, share)` is robot `i`'s cost of a slot on box `b` (`share` 0.5 on
+    /// a large box, 1 on a small one), `idle(i)` that of an idle slot; `idle_for_all` gives
+    /// every robot its own idle slot, else idle slots only fill up to one slot per robot.
+    /// Returns the box per robot, −1 for idle.
+    fn assign_slots(
+        &self,
+        view: &TeamView,
+        cost: impl Fn(usize, usize, f32) -> f32,
+        idle: impl Fn(usize) -> f32,
+        idle_for_all: bool,
+    ) -> Vec<i32> {
+        let n = self.agents;
+        let visible: Vec<usize> = (0..self.boxes)
+            .filter(|&b| view.boxes[b].is_some())
+            .collect();
+        let large: Vec<usize> = visible
+            .iter()
+            .copied()
+            .filter(|&b| view.boxes[b].is_some_and(|v| v.large))
+            .collect();
+        let small: Vec<usize> = visible
+            .iter()
+            .copied()
+            .filter(|&b| view.boxes[b].is_some_and(|v| !v.large))
+            .collect();
+        // Large boxes beyond the 10 nearest to the team are not considered for pairing
+        // (2^10 subsets is the most we try).
+        let large: Vec<usize> = large.into_iter().take(10).collect();
+        // Every robot's cost of every kind of slot, once: the subsets below share them. The
+        // costs are in thousandths, truncated, as the solver takes integers, and negated: the
+        // solver maximises.
+        let scaled = |c: f32| -((c * 1000.0) as i64);
+        let (nl, ns) = (large.len(), small.len());
+        let mut pair_cost = Vec::with_capacity(n * nl);
+        let mut small_cost = Vec::with_capacity(n * ns);
+        for i in 0..n {
+            pair_cost.extend(large.iter().map(|&b| scaled(cost(i, b, 0.5))));
+            small_cost.extend(small.iter().map(|&b| scaled(cost(i, b, 1.0))));
+        }
+        let idle_cost: Vec<i64> = (0..n).map(|i| scaled(idle(i))).collect();
+        /// A slot: the k-th large box, the k-th small box, or idle.
+        #[derive(Clone, Copy)]
+        enum Slot {
+            Pair(usize),
+            Small(usize),
+            Idle,
+        }
+        let mut slots: Vec<Slot> = Vec::new();
+        let mut per_box = vec![0usize; self.boxes];
+        let mut best: Option<(f32, Vec<i32>)> = None;
+        let mut solver = Solver::default();
+        let mut weights = Vec::new();
+        for subset in 0u32..(1 << nl) {
+            let paired = subset.count_ones() as usize;
+            if 2 * paired > n {
+                continue;
+            }
+            // Slots: two per paired large box, one per small box, idle slots to fill up.
+            slots.clear();
+            for k in (0..nl).filter(|k| subset & (1 << k) != 0) {
+                slots.extend([Slot::Pair(k), Slot::Pair(k)]);
+            }
+            slots.extend((0..ns).map(Slot::Small));
+            let idle_slots = if idle_for_all {
+                n
+            } else {
+                n.saturating_sub(slots.len())
+            };
+            slots.extend(std::iter::repeat_n(Slot::Idle, idle_slots));
+            weights.clear();
+            for i in 0..n {
+                weights.extend(slots.iter().map(|s| match *s {
+                    Slot::Pair(k) => pair_cost[i * nl + k],
+                    Slot::Small(k) => small_cost[i * ns + k],
+                    Slot::Idle => idle_cost[i],
+                }));
+            }
+            if n > slots.len() {
+                continue;
+            }
+            let (total, cols) = solver.solve(n, slots.len(), &weights);
+            let total = -total;
+            let box_of = |c: usize| match slots[c] {
+                Slot::Pair(k) => large[k] as i32,
+                Slot::Small(k) => small[k] as i32,
+                Slot::Idle => -1,
+            };
+            // A paired box with only one robot (its twin slot went unused) cannot move: make
+            // that a bad plan rather than a cheap one.
+            per_box.fill(0);
+            for &c in cols {
+                if let Ok(b) = usize::try_from(box_of(c)) {
+                    per_box[b] += 1;
+                }
+            }
+            let broken = (0..nl)
+                .filter(|&k| subset & (1 << k) != 0 && per_box[large[k]] < 2)
+                .count() as f32;
+            let total = total as f32 / 1000.0 + broken * IDLE_COST;
+            if best.as_ref().is_none_or(|(t, _)| total < *t) {
+                best = Some((total, cols.iter().map(|&c| box_of(c)).collect()));
+            }
+        }
+        best.map_or_else(|| vec![-1; n], |(_, a)| a)
+    }
+}

@@ -1,0 +1,264 @@
+//! Tests of the hierarchy: the team view, the scripted and joint assignments, pairing, the
+//! teacher's schedule and the low-level view.
+#![allow(clippy::unwrap_used)]
+use super::*;
+use boxpush_sim::scenarios;
+use boxpush_sim::{VecEnv, VecEnvConfig};
+
+fn layer(name: &str) -> (Hierarchy, VecEnv) {
+    let s = scenarios::make::<&str>(name, &[]).unwrap();
+    let h = Hierarchy::new(
+        &HierarchyConfig {
+            kind: HierarchyKind::Scripted,
+            ..HierarchyConfig::default()
+        },
+        s.spec(),
+    )
+    .unwrap()
+    .unwrap();
+    let env = VecEnv::new(
+        s,
+        VecEnvConfig {
+            num_envs: 1,
+            seed: 5,
+            group_size: 1,
+            threads: 1,
+        },
+    )
+    .unwrap();
+    (h, env)
+}
+
+/// Four robots in a row; box 0 small (near robot 0), boxes 1 (near robots 1 and 3) and 2
+/// large.
+fn four_robots_three_boxes() -> (Hierarchy, TeamView) {
+    let (h, _) = layer("pair-large");
+    let bx = |pos: [f32; 2], large: bool| {
+        Some(BoxView {
+            pos,
+            vel: [0.0; 2],
+            goal: [pos[0], pos[1] + 1.0],
+            orient: [1.0, 0.0],
+            large,
+        })
+    };
+    let view = TeamView {
+        robots: vec![[0.0, 0.0], [3.0, 0.0], [1.0, 0.0], [3.2, 0.0]],
+        boxes: vec![
+            bx([0.5, 0.5], false),
+            bx([3.0, 1.0], true),
+            bx([0.0, 3.0], true),
+        ],
+        delivered: 0,
+        episode_start: false,
+    };
+    let h4 = Hierarchy {
+        agents: 4,
+        boxes: 3,
+        ..h
+    };
+    (h4, view)
+}
+
+#[test]
+fn the_view_matches_the_world() {
+    let (h, env) = layer("warehouse");
+    let v = h.view(&env.obs);
+    let w = env.world(0);
+    for (i, p) in v.robots.iter().enumerate() {
+        assert!(dist(*p, w.robot_states[i].pos) < 1e-5);
+    }
+    for (b, bv) in v.boxes.iter().enumerate() {
+        if let Some(bv) = bv {
+            assert!(dist(bv.pos, w.box_states[b].pos) < 1e-4);
+            assert!(dist(bv.goal, w.boxes[b].goal) < 1e-4);
+            assert_eq!(bv.large, w.boxes[b].large);
+        }
+    }
+    assert!(v.episode_start);
+    assert_eq!(v.delivered, 0);
+}
+
+#[test]
+fn large_boxes_get_two_robots_and_nobody_is_idle() {
+    let (h, env) = layer("pair-large");
+    let v = h.view(&env.obs);
+    let a = h.scripted_assign(&v, &[]);
+    assert_eq!(a, vec![0, 0], "both robots on the one large box");
+    // Hand-built: two robots, one small box near robot 0 and one large box near robot 1.
+    let view = TeamView {
+        robots: vec![[0.0, 0.0], [2.0, 0.0], [2.2, 0.5]],
+        boxes: vec![
+            Some(BoxView {
+                pos: [0.5, 0.0],
+                vel: [0.0; 2],
+                goal: [0.5, 1.0],
+                orient: [1.0, 0.0],
+                large: false,
+            }),
+            Some(BoxView {
+                pos: [2.0, 1.0],
+                vel: [0.0; 2],
+                goal: [2.0, 2.0],
+                orient: [1.0, 0.0],
+                large: true,
+            }),
+        ],
+        delivered: 0,
+        episode_start: false,
+    };
+    let h3 = Hierarchy {
+        agents: 3,
+        boxes: 2,
+        ..h
+    };
+    assert_eq!(h3.scripted_assign(&view, &[]), vec![0, 1, 1]);
+}
+
+#[test]
+fn the_teacher_weight_falls_linearly_to_zero() {
+    let mut c = HierarchyConfig {
+        kind: HierarchyKind::Learned,
+        teacher_coef: Some(2.0),
+        teacher_frac: 0.5,
+        ..HierarchyConfig::default()
+    };
+    // Zero at half of 1000 steps; by hand: 2 · (1 − 100/500) = 1.6.
+    assert_eq!(c.teacher_coef_at(0, 1000), 2.0);
+    assert!((c.teacher_coef_at(100, 1000) - 1.6).abs() < 1e-6);
+    assert_eq!(c.teacher_coef_at(500, 1000), 0.0);
+    assert_eq!(c.teacher_coef_at(900, 1000), 0.0);
+    c.teacher_coef = Some(0.0);
+    assert_eq!(c.teacher_coef_at(0, 1000), 0.0);
+    assert_eq!(HierarchyConfig::default().teacher_coef_at(0, 1000), 0.0);
+}
+
+#[test]
+fn a_lone_choice_of_a_large_box_brings_the_nearest_free_partner() {
+    // Robots 0-3; box 0 small, boxes 1 and 2 large.
+    let (h4, view) = four_robots_three_boxes();
+    // Robot 1 alone on large box 1: robot 2 has no box, so it is taken before robot 3,
+    // which is nearer but on a small box.
+    let mut a = vec![0, 1, -1, 0];
+    assert_eq!(h4.pair_up(&view, &mut a), vec![false, false, true, false]);
+    assert_eq!(a, vec![0, 1, 1, 0]);
+    // Nobody idle: the nearest robot on a small box (robot 3) joins.
+    let mut a = vec![0, 1, 0, 0];
+    assert_eq!(h4.pair_up(&view, &mut a), vec![false, false, false, true]);
+    assert_eq!(a, vec![0, 1, 0, 1]);
+    // Two robots on each large box already: nothing changes, and robots on a large box are
+    // never taken for another one.
+    let mut a = vec![2, 1, 2, 1];
+    assert_eq!(h4.pair_up(&view, &mut a), vec![false; 4]);
+    let mut a = vec![2, 1, 1, 1];
+    assert_eq!(h4.pair_up(&view, &mut a), vec![false; 4]);
+    assert_eq!(
+        a,
+        vec![2, 1, 1, 1],
+        "box 2's lone robot finds no free partner"
+    );
+}
+
+#[test]
+fn the_joint_decision_maximises_the_scores_under_the_pairing_rules() {
+    // Choices 0, 1, 2 and none (3).
+    let (h4, view) = four_robots_three_boxes();
+    #[rustfmt::skip]
+    let mut scores = vec![
+        -0.1, -3.0, -3.0, -5.0, // robot 0: small box 0
+        -2.0, -0.2, -4.0, -5.0, // robot 1: large box 1
+        -0.3, -1.0, -4.0, -5.0, // robot 2: box 0 too, which only one robot may take
+        -3.0, -0.5, -4.0, -5.0, // robot 3: large box 1
+    ];
+    // Each robot's argmax would put robots 0 and 2 on small box 0. By hand, the best
+    // plans: 0→0, {1, 3}→1, 2→none: −0.1 − 0.2 − 0.5 − 5 = −5.8; 2→0, 0→none: −6.0;
+    // 0→0, {1, 2}→1, 3→none: −6.3; {1, 3}→1, {0, 2}→2: −7.7. A large box alone is no plan.
+    let mut a = h4.joint_assign(&view, &scores);
+    assert_eq!(a, vec![0, 1, -1, 1]);
+    // Robot 2, on none, helps push the large box being worked on.
+    h4.fill_idle(&view, &mut a, |_, _| true);
+    assert_eq!(a, vec![0, 1, 1, 1]);
+    // Robot 2 happy with none: the same plan, now each robot's own first choice.
+    scores[8..12].copy_from_slice(&[-3.0, -3.0, -3.0, -0.1]);
+    assert_eq!(h4.joint_assign(&view, &scores), vec![0, 1, -1, 1]);
+    // Box 0 masked for robot 0 (its log-probability is −1e9): robot 2 takes it when it
+    // wants it, and robot 0 gets none (−0.3 − 0.2 − 0.5 − 5 against −8.5 with 0 on box 1).
+    scores[8..12].copy_from_slice(&[-0.3, -1.0, -4.0, -5.0]);
+    scores[0] = -1.0e9;
+    assert_eq!(h4.joint_assign(&view, &scores), vec![-1, 1, 0, 1]);
+    // A masked box is never given, even when nothing else is left.
+    let only: Vec<f32> = (0..4)
+        .flat_map(|_| [-1.0e9, -1.0e9, -1.0e9, -9.0])
+        .collect();
+    let mut a = h4.joint_assign(&view, &only);
+    assert_eq!(a, vec![-1; 4]);
+    h4.fill_idle(&view, &mut a, |i, b| only[i * 4 + b] > MASKED_SCORE);
+    assert_eq!(a, vec![-1; 4], "nor is it given to help");
+}
+
+#[test]
+fn the_low_level_view_holds_target_obstacles_and_mates() {
+    let (h, env) = layer("warehouse");
+    let v = h.view(&env.obs);
+    let mut plan = Plan::default();
+    assert!(h.step_scripted(&v, &mut plan));
+    let ld = h.ll_dim();
+    assert_eq!(
+        ld,
+        11 + TARGET_DIM + OBSTACLES * PER_OBSTACLE + MATES * PER_MATE
+    );
+    let mut out = vec![9.0; 4 * ld];
+    h.low_level(&env.obs, &v, &plan, &mut out);
+    let od = h.obs_dim();
+    let w = env.world(0);
+    let targets = plan.targets();
+    for i in 0..4 {
+        let row = &out[i * ld..(i + 1) * ld];
+        assert_eq!(&row[..11], &env.obs[i * od..i * od + 11]);
+        let tb = &row[11..11 + TARGET_DIM];
+        let b = targets[i].unwrap();
+        let rel = [
+            w.box_states[b].pos[0] - w.robot_states[i].pos[0],
+            w.box_states[b].pos[1] - w.robot_states[i].pos[1],
+        ];
+        assert!((tb[0] - rel[0]).abs() < 1e-4 && (tb[1] - rel[1]).abs() < 1e-4);
+        assert_eq!(tb[17], 1.0);
+        // Obstacles: nearest first, never the target, all within sensing range.
+        let r = w.robots[i].params.sensing_radius;
+        let mut last = 0.0;
+        for k in 0..OBSTACLES {
+            let o = &row[11 + TARGET_DIM + k * PER_OBSTACLE..][..PER_OBSTACLE];
+            if o[7] == 0.0 {
+                assert!(o.iter().all(|x| *x == 0.0));
+                continue;
+            }
+            let d = (o[0] * o[0] + o[1] * o[1]).sqrt();
+            assert!(d >= last && d <= r + 1e-4, "{d} {last}");
+            last = d;
+            let same_as_target = (o[0] - rel[0]).abs() < 1e-5 && (o[1] - rel[1]).abs() < 1e-5;
+            assert!(!same_as_target);
+        }
+        // Mates: a partner on the same large box is flagged.
+        for k in 0..MATES {
+            let m = &row[11 + TARGET_DIM + OBSTACLES * PER_OBSTACLE + k * PER_MATE..][..PER_MATE];
+            if m[4] == 1.0 && m[5] == 1.0 {
+                let j = (0..4)
+                    .find(|&j| {
+                        j != i
+                            && (w.robot_states[j].pos[0] - w.robot_states[i].pos[0] - m[0]).abs()
+                                < 1e-4
+                    })
+                    .unwrap();
+                assert_eq!(targets[j], targets[i]);
+            }
+        }
+    }
+    // Not the episode start any more and nothing changed: the plan is held and ages.
+    let mut later = v.clone();
+    later.episode_start = false;
+    assert!(!h.step_scripted(&later, &mut plan));
+    assert_eq!(plan.age, 1);
+    later.delivered = 1;
+    assert!(h.step_scripted(&later, &mut plan));
+    assert_eq!(plan.age, 0);
+}

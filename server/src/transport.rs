@@ -1,0 +1,191 @@
+//! Transport, security and the standard services: bearer-token auth, TLS (optionally mutual),
+//! TCP_NODELAY on every accepted connection, `grpc.health.v1` and server reflection (v1 and
+//! v1alpha, so both current tools and grpcurl 1.8 / Python's grpcio-reflection can list the
+//! services).
+
+use std::net::SocketAddr;
+use std::sync::Arc;
+
+use boxpush_proto::MAX_MESSAGE_BYTES;
+use boxpush_proto::pb;
+use subtle::ConstantTimeEq;
+use tokio_stream::StreamExt;
+use tokio_util::sync::CancellationToken;
+use tonic::transport::{Certificate, Identity, Server, ServerTlsConfig};
+use tonic::{Request, Status};
+
+use crate::error::{Result, ServerError};
+use crate::learner_service::LearnerSvc;
+use crate::policy_service::PolicySvc;
+
+/// HTTP/2 flow-control window per stream (bytes a peer may send before it is read).
+pub const STREAM_WINDOW: u32 = 4 << 20;
+/// HTTP/2 flow-control window per connection.
+pub const CONNECTION_WINDOW: u32 = 8 << 20;
+
+/// Network and security settings of a server.
+#[derive(Clone, Debug, Default)]
+pub struct ServeOptions {
+    /// Address to bind (port 0 picks a free port; the bound address is printed).
+    pub listen: Option<SocketAddr>,
+    /// Bearer token required on every Learner/Policy RPC (health stays open for probes).
+    pub token: Option<String>,
+    /// PEM certificate chain and key for TLS.
+    pub tls: Option<(Vec<u8>, Vec<u8>)>,
+    /// PEM CA whose certificates clients must present (mutual TLS; needs `tls`).
+    pub tls_client_ca: Option<Vec<u8>>,
+}
+
+/// Checks `authorization: Bearer TOKEN` when a token is configured. The comparison is
+/// constant-time, so response timing does not leak how much of a guess was right.
+#[derive(Clone)]
+pub struct Auth {
+    token: Option<Arc<String>>,
+}
+
+impl Auth {
+    /// An interceptor for `token` (none: every request passes).
+    pub fn new(token: Option<String>) -> Self {
+        Self {
+            token: token.map(Arc::new),
+        }
+    }
+}
+
+impl tonic::service::Interceptor for Auth {
+    fn call(&mut self, req: Request<()>) -> std::result::Result<Request<()>, Status> {
+        let Some(token) = &self.token else {
+            return Ok(req);
+        };
+        let got = req
+            .metadata()
+            .get("authorization")
+            .and_then(|v| v.to_str().ok());
+        match got.and_then(|v| v.strip_prefix("Bearer ")) {
+            Some(t) if bool::from(t.as_bytes().ct_eq(token.as_bytes())) => Ok(req),
+            Some(_) => Err(Status::unauthenticated("bad bearer token")),
+            None => Err(Status::unauthenticated(
+                "missing `authorization: Bearer <token>` metadata",
+            )),
+        }
+    }
+}
+
+/// Binds `opts.listen` and serves Policy (and Learner, if given), health and reflection until
+/// `stop` is cancelled. Prints `listening on ADDR` once bound (tests and the local cluster
+/// read it).
+pub async fn serve(
+    opts: &ServeOptions,
+    learner: Option<LearnerSvc>,
+    policy: PolicySvc,
+    stop: CancellationToken,
+) -> Result<()> {
+    let addr = opts
+        .listen
+        .unwrap_or_else(|| SocketAddr::from(([127, 0, 0, 1], 50051)));
+    let listen_err = |source| ServerError::Listen {
+        addr: addr.to_string(),
+        source,
+    };
+    let listener = tokio::net::TcpListener::bind(addr)
+        .await
+        .map_err(listen_err)?;
+    let bound = listener.local_addr().map_err(listen_err)?;
+    let auth = Auth::new(opts.token.clone());
+    let (health, health_svc) = tonic_health::server::health_reporter();
+    health
+        .set_serving::<pb::policy_server::PolicyServer<PolicySvc>>()
+        .await;
+    if learner.is_some() {
+        health
+            .set_serving::<pb::learner_server::LearnerServer<LearnerSvc>>()
+            .await;
+    }
+    let reflection = || {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(boxpush_proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    };
+    let reflection_err = |e: tonic_reflection::server::Error| ServerError::Reflection {
+        reason: e.to_string(),
+    };
+    let reflection_v1 = reflection().build_v1().map_err(reflection_err)?;
+    let reflection_v1alpha = reflection().build_v1alpha().map_err(reflection_err)?;
+    // HTTP/2's default 64 kB windows made a chunk of a few hundred kB wait for a round trip of
+    // WINDOW_UPDATEs per 64 kB; bounded here so that a peer still cannot park more than a few
+    // messages' worth in a connection's buffers.
+    let mut builder = Server::builder()
+        .initial_stream_window_size(Some(STREAM_WINDOW))
+        .initial_connection_window_size(Some(CONNECTION_WINDOW));
+    if let Some((cert, key)) = &opts.tls {
+        let mut tls = ServerTlsConfig::new().identity(Identity::from_pem(cert, key));
+        if let Some(ca) = &opts.tls_client_ca {
+            tls = tls.client_ca_root(Certificate::from_pem(ca));
+        }
+        builder = builder.tls_config(tls).map_err(|e| ServerError::Tls {
+            reason: e.to_string(),
+        })?;
+    } else if opts.tls_client_ca.is_some() {
+        return Err(ServerError::ClientCaWithoutTls);
+    }
+    // Act requests are size-checked in the handler (to answer RESOURCE_EXHAUSTED); tonic's own
+    // limit sits above ours so that check is reached.
+    let policy_server = pb::policy_server::PolicyServer::new(policy)
+        .max_decoding_message_size(2 * MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    let mut router = builder
+        .add_service(health_svc)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
+        .add_service(tonic::service::interceptor::InterceptedService::new(
+            policy_server,
+            auth.clone(),
+        ));
+    if let Some(l) = learner {
+        let learner_server = pb::learner_server::LearnerServer::new(l)
+            .max_decoding_message_size(MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(MAX_MESSAGE_BYTES);
+        router = router.add_service(tonic::service::interceptor::InterceptedService::new(
+            learner_server,
+            auth,
+        ));
+    }
+    eprintln!("listening on {bound}");
+    // Nagle's algorithm holding back the tail of a response that spans two segments, until the
+    // peer's delayed ACK (~40 ms) arrives, was what made Register take 44 ms: every accepted
+    // connection gets TCP_NODELAY.
+    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener).map(|s| {
+        s.and_then(|s| {
+            s.set_nodelay(true)?;
+            Ok(s)
+        })
+    });
+    router
+        .serve_with_incoming_shutdown(incoming, stop.cancelled_owned())
+        .await
+        .map_err(|e| ServerError::Serve {
+            reason: e.to_string(),
+        })
+}
+
+/// Resolves on Ctrl-C or SIGTERM.
+pub async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {},
+        _ = term => {},
+    }
+}

@@ -1,0 +1,224 @@
+//! Flags shared by several commands: the config choices, server and client security, and the
+//! runtime and signal plumbing every networked command uses.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use boxpush_actor::client::Connect;
+use boxpush_learner::algo::Algo;
+use boxpush_learner::config::{ResumeFlags, TrainConfig};
+use boxpush_policy::dist::DistKind;
+use boxpush_policy::hierarchy::HierarchyKind;
+use boxpush_server::ServeOptions;
+use clap::Args;
+use tokio_util::sync::CancellationToken;
+
+/// Flags that pick the effective config (shared by train, learner and config show).
+#[derive(Args, Clone, Debug, Default)]
+pub struct ConfigArgs {
+    /// Scenario (see `boxpush sim scenarios`).
+    #[arg(long)]
+    pub scenario: Option<String>,
+    /// Algorithm.
+    #[arg(long, value_enum)]
+    pub algo: Option<Algo>,
+    /// Action distribution (`model.dist`).
+    #[arg(long, value_enum)]
+    pub dist: Option<DistKind>,
+    /// Box-assignment layer (`hierarchy.kind`).
+    #[arg(long, value_enum)]
+    pub hierarchy: Option<HierarchyKind>,
+    /// Warm-start from another run's checkpoint (file, checkpoints/ or run folder): tensors
+    /// with the same name and shape are copied; recorded in config.json as `run.init_from`.
+    #[arg(long)]
+    pub init_from: Option<PathBuf>,
+    /// TOML config file (keys as printed by `boxpush config show`).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Override a config key: `--set ppo.learning_rate=1e-3 --set env.agents=1`
+    /// (`boxpush config keys` lists the keys that were renamed).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// A resolved config, used as it is (a run's `config.json`, as `train --actors N` writes
+    /// it for its learner and `study` for its cells): no preset, file or override applies.
+    #[arg(long, conflicts_with_all = ["scenario", "algo", "dist", "hierarchy", "init_from", "config", "set"])]
+    pub config_json: Option<PathBuf>,
+}
+
+impl ConfigArgs {
+    /// The `--set` overrides with the choice flags appended (a flag beats a file).
+    fn overrides(&self) -> Result<Vec<String>> {
+        let mut set = self.set.clone();
+        if let Some(d) = self.dist {
+            set.push(format!("model.dist={d}"));
+        }
+        if let Some(h) = self.hierarchy {
+            set.push(format!("hierarchy.kind={h}"));
+        }
+        if let Some(p) = &self.init_from {
+            if !p.exists() {
+                bail!(
+                    "--init-from {}: no such checkpoint or run folder",
+                    p.display()
+                );
+            }
+            set.push(format!(
+                "run.init_from={}",
+                serde_json::to_string(&p.display().to_string())?
+            ));
+        }
+        Ok(set)
+    }
+
+    /// Resolves the effective config of a new run (or loads `--config-json`).
+    pub fn resolve(&self) -> Result<TrainConfig> {
+        if let Some(p) = &self.config_json {
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            let v = serde_json::from_str(&text)
+                .with_context(|| format!("{}: not a run's config.json", p.display()))?;
+            return Ok(TrainConfig::from_saved(v)?);
+        }
+        let text = match &self.config {
+            Some(p) => Some((
+                p.display().to_string(),
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+            )),
+            None => None,
+        };
+        Ok(TrainConfig::resolve(
+            self.scenario.as_deref(),
+            self.algo,
+            text.as_ref().map(|(p, t)| (p.as_str(), t.as_str())),
+            &self.overrides()?,
+        )?)
+    }
+
+    /// The effective config of a train or learner command: the run's own config when resuming
+    /// (with safe overrides), else [`ConfigArgs::resolve`].
+    pub fn effective(&self, run_dir: Option<&Path>, resume: bool) -> Result<TrainConfig> {
+        if self.config_json.is_some() {
+            // Already resolved (a resumed run's too): the given value is the run's config.
+            return self.resolve();
+        }
+        if let (true, Some(dir)) = (resume, run_dir) {
+            if self.config.is_some() {
+                bail!("--config cannot be combined with --resume: the run's own config is used");
+            }
+            let flags = ResumeFlags {
+                scenario: self.scenario.as_deref(),
+                algo: self.algo,
+                dist: self.dist,
+                hierarchy: self.hierarchy,
+            };
+            if let Some(c) = boxpush_learner::train::resume_config(dir, flags, &self.set)? {
+                return Ok(c);
+            }
+            tracing::warn!(dir = %dir.display(), "no checkpoint to resume from; starting the run");
+        }
+        self.resolve()
+    }
+}
+
+fn read(p: &Path) -> Result<Vec<u8>> {
+    std::fs::read(p).with_context(|| format!("reading {}", p.display()))
+}
+
+/// Security flags of a server.
+#[derive(Args, Clone, Debug)]
+pub struct ServerSecurity {
+    /// Require `authorization: Bearer TOKEN` on every Learner/Policy RPC.
+    #[arg(long, env = "BOXPUSH_TOKEN", hide_env_values = true)]
+    pub token: Option<String>,
+    /// TLS certificate chain (PEM), e.g. `server.pem` from `boxpush certs`.
+    #[arg(long, requires = "tls_key", env = "BOXPUSH_TLS_CERT")]
+    pub tls_cert: Option<PathBuf>,
+    /// TLS private key (PEM), e.g. `server-key.pem` from `boxpush certs`.
+    #[arg(long, requires = "tls_cert", env = "BOXPUSH_TLS_KEY")]
+    pub tls_key: Option<PathBuf>,
+    /// Mutual TLS: accept only clients presenting a certificate signed by this CA (PEM).
+    #[arg(long, requires = "tls_cert", env = "BOXPUSH_TLS_CLIENT_CA")]
+    pub tls_client_ca: Option<PathBuf>,
+}
+
+impl ServerSecurity {
+    /// The server options for `listen`.
+    pub fn options(&self, listen: SocketAddr) -> Result<ServeOptions> {
+        let tls = match (&self.tls_cert, &self.tls_key) {
+            (Some(c), Some(k)) => Some((read(c)?, read(k)?)),
+            _ => None,
+        };
+        Ok(ServeOptions {
+            listen: Some(listen),
+            // An empty BOXPUSH_TOKEN (e.g. compose's `${BOXPUSH_TOKEN:-}`) means no token.
+            token: self.token.clone().filter(|t| !t.is_empty()),
+            tls,
+            tls_client_ca: self.tls_client_ca.as_deref().map(read).transpose()?,
+        })
+    }
+}
+
+/// Client-side connection flags.
+#[derive(Args, Clone, Debug)]
+pub struct ClientSecurity {
+    /// Bearer token.
+    #[arg(long, env = "BOXPUSH_TOKEN", hide_env_values = true)]
+    pub token: Option<String>,
+    /// CA certificate (PEM) to verify a TLS server, e.g. `ca.pem` from `boxpush certs`.
+    #[arg(long, env = "BOXPUSH_TLS_CA")]
+    pub tls_ca: Option<PathBuf>,
+    /// Client certificate (PEM) for mutual TLS.
+    #[arg(long, requires = "tls_key", env = "BOXPUSH_TLS_CERT")]
+    pub tls_cert: Option<PathBuf>,
+    /// Client private key (PEM) for mutual TLS.
+    #[arg(long, requires = "tls_cert", env = "BOXPUSH_TLS_KEY")]
+    pub tls_key: Option<PathBuf>,
+}
+
+impl ClientSecurity {
+    /// How to connect to `url`.
+    pub fn connect(&self, url: &str) -> Result<Connect> {
+        let tls_identity = match (&self.tls_cert, &self.tls_key) {
+            (Some(c), Some(k)) => Some((read(c)?, read(k)?)),
+            _ => None,
+        };
+        Ok(Connect {
+            url: url.to_string(),
+            token: self.token.clone().filter(|t| !t.is_empty()),
+            tls_ca: self.tls_ca.as_deref().map(read).transpose()?,
+            tls_ca_path: self.tls_ca.as_ref().map(|p| p.display().to_string()),
+            tls_identity,
+        })
+    }
+}
+
+/// The multi-threaded runtime every networked command runs in (two workers: these machines'
+/// cores).
+pub fn runtime() -> Result<tokio::runtime::Runtime> {
+    Ok(tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?)
+}
+
+/// A token cancelled on Ctrl-C or SIGTERM.
+pub fn signal_token() -> CancellationToken {
+    let token = CancellationToken::new();
+    let t = token.clone();
+    tokio::spawn(async move {
+        boxpush_server::shutdown_signal().await;
+        t.cancel();
+    });
+    token
+}
+
+/// Prints `v` as one JSON line (`json`) or pretty-printed.
+pub fn print_json(v: &impl serde::Serialize, json: bool) -> Result<()> {
+    if json {
+        println!("{}", serde_json::to_string(v)?);
+    } else {
+        println!("{}", serde_json::to_string_pretty(v)?);
+    }
+    Ok(())
+}
