@@ -10,6 +10,7 @@ mod certs_cmd;
 mod config_cmd;
 mod dashboard_cmd;
 mod eval_cmd;
+mod export_cmd;
 mod learner_cmd;
 mod serve_cmd;
 mod sim_cmd;
@@ -62,6 +63,8 @@ enum Cmd {
     Train(train_cmd::TrainArgs),
     /// Evaluate a checkpoint.
     Eval(eval_cmd::EvalArgs),
+    /// Export a checkpoint's policy as ONNX (with policy.json beside it).
+    Export(export_cmd::ExportArgs),
     /// Config tools.
     #[command(subcommand)]
     Config(config_cmd::ConfigCmd),
@@ -111,6 +114,7 @@ fn main() {
         Cmd::Bench(c) => bench_cmd::run(c),
         Cmd::Train(a) => train_cmd::train(a),
         Cmd::Eval(a) => eval_cmd::eval(a),
+        Cmd::Export(a) => export_cmd::run(a),
         Cmd::Config(c) => config_cmd::run(c),
         Cmd::Learner(a) => learner_cmd::learner(a),
         Cmd::Actor(a) => actor_cmd::actor(a),

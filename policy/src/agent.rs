@@ -149,6 +149,11 @@ impl Agent {
         self.hierarchy.as_ref()
     }
 
+    /// The learned high level's policy, if any.
+    pub fn high(&self) -> Option<&HighLevelActor> {
+        self.high.as_ref()
+    }
+
     /// Raw (scenario) observation length per robot.
     pub fn raw_dim(&self) -> usize {
         self.raw_dim

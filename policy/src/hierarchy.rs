@@ -318,14 +318,14 @@ pub struct Hierarchy {
     agents: usize,
     boxes: usize,
     obs_dim: usize,
-    box_offset: usize,
-    box_width: usize,
-    robot_offset: Option<usize>,
-    own: usize,
-    pos_offset: usize,
-    time_offset: usize,
-    half: [f32; 2],
-    sizes: Vec<f32>,
+    pub(crate) box_offset: usize,
+    pub(crate) box_width: usize,
+    pub(crate) robot_offset: Option<usize>,
+    pub(crate) own: usize,
+    pub(crate) pos_offset: usize,
+    pub(crate) time_offset: usize,
+    pub(crate) half: [f32; 2],
+    pub(crate) sizes: Vec<f32>,
 }
 
 fn dist(a: [f32; 2], b: [f32; 2]) -> f32 {

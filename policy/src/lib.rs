@@ -14,12 +14,15 @@
 //! - [`obs_norm`]: observation statistics that travel with the weights.
 //! - [`hierarchy`]: the box-assignment layer (who pushes which box) and its target block.
 //! - [`agent`]: the whole policy (assignment layer + actor): observations in, actions out.
+//! - `export` (feature `onnx`): the acting path as ONNX graphs, for `boxpush export`.
 //! - [`rollout`]: [`RolloutConfig`] (the actor's view of a run), the rollout collector and
 //!   the rollout worker shared by inline training and actor processes.
 
 pub mod agent;
 pub mod dist;
 pub mod error;
+#[cfg(feature = "onnx")]
+pub mod export;
 pub mod hierarchy;
 pub mod model;
 pub mod nets;

@@ -180,11 +180,11 @@ fn from_groups(y: &Tensor, groups: usize, b: usize, n: usize) -> Result<Tensor> 
 
 /// Encoder, MLP (optionally encoder MLP → graph layer → head) over per-robot inputs.
 pub struct Trunk {
-    groups: usize,
-    encoder: Option<EntityEncoder>,
-    mlp: Mlp,
-    graph: Option<(GraphLayer, Mlp)>,
-    comm_radius: Option<f32>,
+    pub(crate) groups: usize,
+    pub(crate) encoder: Option<EntityEncoder>,
+    pub(crate) mlp: Mlp,
+    pub(crate) graph: Option<(GraphLayer, Mlp)>,
+    pub(crate) comm_radius: Option<f32>,
 }
 
 impl Trunk {
@@ -302,8 +302,8 @@ impl Trunk {
 /// tensors shared with the `VarMap` (updated in place by the learner).
 #[derive(Clone, Debug)]
 pub struct ObsNorm {
-    mean: Tensor,
-    inv_std: Tensor,
+    pub(crate) mean: Tensor,
+    pub(crate) inv_std: Tensor,
 }
 
 impl ObsNorm {
@@ -425,15 +425,15 @@ impl Inputs {
 
 /// The policy.
 pub struct Actor {
-    trunk: Trunk,
-    log_std: Option<Tensor>,
-    max_log_std: f32,
-    dist: DistKind,
+    pub(crate) trunk: Trunk,
+    pub(crate) log_std: Option<Tensor>,
+    pub(crate) max_log_std: f32,
+    pub(crate) dist: DistKind,
     low: Tensor,
     high: Tensor,
-    spec: NetSpec,
-    agent_id: bool,
-    norm: Option<ObsNorm>,
+    pub(crate) spec: NetSpec,
+    pub(crate) agent_id: bool,
+    pub(crate) norm: Option<ObsNorm>,
 }
 
 impl Actor {
@@ -583,8 +583,8 @@ pub fn high_level_arch(base: &Arch) -> Arch {
 /// The learned high level's policy: a categorical over each robot's choices, with boxes that
 /// are not choosable (unseen or delivered) masked out; "none" is always allowed.
 pub struct HighLevelActor {
-    trunk: Trunk,
-    spec: NetSpec,
+    pub(crate) trunk: Trunk,
+    pub(crate) spec: NetSpec,
     mask_offsets: Vec<usize>,
 }
 

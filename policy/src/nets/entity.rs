@@ -45,12 +45,12 @@ pub struct EntityEncoderConfig {
     pub seed: u64,
 }
 
-struct KindEncoder {
-    offset: usize,
-    count: usize,
-    width: usize,
-    mask: usize,
-    token: GroupedLinear,
+pub(crate) struct KindEncoder {
+    pub(crate) offset: usize,
+    pub(crate) count: usize,
+    pub(crate) width: usize,
+    pub(crate) mask: usize,
+    pub(crate) token: GroupedLinear,
     /// `[K, K·d]`: repeats a token's mask over its `d` embedding features.
     spread: Tensor,
     /// `[K·d, d]`: stacked identities, summing the `K` embeddings.
@@ -59,9 +59,9 @@ struct KindEncoder {
 
 /// Own-feature MLP plus one attention pool per entity kind.
 pub struct EntityEncoder {
-    own: Mlp,
-    kinds: Vec<Option<KindEncoder>>,
-    cfg: EntityEncoderConfig,
+    pub(crate) own: Mlp,
+    pub(crate) kinds: Vec<Option<KindEncoder>>,
+    pub(crate) cfg: EntityEncoderConfig,
 }
 
 impl EntityEncoder {
