@@ -16,8 +16,11 @@ per step, with the plans under "plans". It flushes every line, so a simulator ca
 through a pipe.
 
 Needs numpy, onnxruntime and scipy. The high level follows policy.json: its decision schedule
-and, for the scripted level, the assignment it documents (scipy's linear_sum_assignment on the
-same integer weights), computed in float32 in the order the Rust code computes it.
+and the assignment it documents, on the same integer weights computed in float32 in the order
+the Rust code computes them. Each assignment is solved by a port of the server's Kuhn-Munkres
+solver, so that ties between optimal assignments break as the server breaks them, and checked
+against scipy.optimize.linear_sum_assignment, which finds the same optimum but may pick
+another of the tied assignments.
 """
 
 import argparse
@@ -81,6 +84,65 @@ class Plan:
         return {"age": self.age, "assignment": list(self.assignment), "delivered": self.delivered}
 
 
+def kuhn_munkres(w):
+    """The assignment of each row of the integer matrix `w` to a distinct column that
+    maximises the summed weights: the total and each row's column. The server's solver
+    (policy/src/hierarchy/assign.rs, pathfinding's kuhn_munkres) step for step, so that ties
+    between optimal assignments break the same way; scipy finds the same optimum but may
+    return another of the tied assignments."""
+    rows, cols = len(w), len(w[0])
+    xy, yx = [None] * rows, [None] * cols
+    lx, ly = [max(r) for r in w], [0] * cols
+    for root in range(rows):
+        alternating, tree = [None] * cols, [root]
+        slack = [lx[root] + ly[y] - w[root][y] for y in range(cols)]
+        slackx = [root] * cols
+        while True:
+            delta, x, y = None, 0, 0
+            for yy in range(cols):
+                if alternating[yy] is None and (delta is None or slack[yy] < delta):
+                    delta, x, y = slack[yy], slackx[yy], yy
+            if delta > 0:
+                for t in tree:
+                    lx[t] -= delta
+                for yy in range(cols):
+                    if alternating[yy] is not None:
+                        ly[yy] += delta
+                    else:
+                        slack[yy] -= delta
+            alternating[y] = x
+            if yx[y] is None:
+                end = y
+                break
+            x = yx[y]
+            tree.append(x)
+            for yy in range(cols):
+                if alternating[yy] is None:
+                    alt = lx[x] + ly[yy] - w[x][yy]
+                    if slack[yy] > alt:
+                        slack[yy], slackx[yy] = alt, x
+        y = end
+        while y is not None:
+            x = alternating[y]
+            if x is None:
+                break
+            prev = xy[x]
+            yx[y], xy[x] = x, y
+            y = prev
+    return sum(lx) + sum(ly), [0 if c is None else c for c in xy]
+
+
+def solve(w):
+    """The optimal assignment of `w` (rows <= columns), the server's among ties, checked
+    against scipy's linear_sum_assignment."""
+    total, cols = kuhn_munkres(w)
+    arr = np.array(w, dtype=np.int64)
+    r, c = linear_sum_assignment(arr, maximize=True)
+    if int(arr[r, c].sum()) != total:
+        raise SystemExit(f"assignment solver disagrees with scipy on {w}")
+    return total, cols
+
+
 def scaled(c):
     # The solver takes integers: thousandths, truncated (float32 product), negated.
     return -int(F(c) * F(1000.0))
@@ -105,10 +167,10 @@ def assign_slots(view, n, cost, idle, idle_for_all):
         slots += [("i", 0)] * idle_slots
         if n > len(slots):
             continue
-        w = np.array([[pair[i][k] if s == "p" else single[i][k] if s == "s" else idle_w[i]
-                       for s, k in slots] for i in range(n)], dtype=np.int64)
-        rows, cols = linear_sum_assignment(w, maximize=True)
-        total = -int(w[rows, cols].sum())
+        w = [[pair[i][k] if s == "p" else single[i][k] if s == "s" else idle_w[i]
+              for s, k in slots] for i in range(n)]
+        total, cols = solve(w)
+        total = -total
 
         def box_of(c):
             s, k = slots[c]

@@ -527,6 +527,25 @@ impl Actor {
         )
     }
 
+    /// The action distribution's parameters for flat observations `[B·N·obs_dim]`: a
+    /// Normal's mean and (capped) log-std, or a Beta's α and β, each `[B·N·A]` row-major
+    /// (what an exported policy's graph outputs beside the action).
+    pub fn dist_params(&self, obs: &[f32]) -> Result<(Vec<f32>, Vec<f32>)> {
+        let t = Tensor::from_slice(obs, obs.len(), &Device::Cpu)?;
+        let flat = |t: &Tensor| -> Result<Vec<f32>> {
+            Ok(t.contiguous()?.flatten_all()?.to_vec1::<f32>()?)
+        };
+        match self.dist(&self.inputs(&t)?)? {
+            ActionDist::Normal(d) => Ok((flat(d.mean())?, flat(d.log_std())?)),
+            ActionDist::Beta(d) => Ok((flat(d.alpha())?, flat(d.beta())?)),
+            ActionDist::Categorical(_) => Err(PolicyError::FamilyMismatch {
+                op: "the actor's distribution parameters",
+                left: self.dist.to_string(),
+                right: "categorical".into(),
+            }),
+        }
+    }
+
     /// The spec the actor was built for.
     pub fn spec(&self) -> &NetSpec {
         &self.spec
