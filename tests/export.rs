@@ -586,8 +586,10 @@ fn warehouse_episodes_through_the_script_deliver_the_same_boxes() {
         group_size: 1,
         threads: 1,
     };
-    type Outcome = Vec<(u32, f32, f32, f32, bool)>;
-    let first = |env: &mut VecEnv, done: &mut Vec<Option<(u32, f32, f32, f32, bool)>>| {
+    // Per env, its first episode's length, delivered, large and small fractions, success.
+    type Episode = (u32, f32, f32, f32, bool);
+    type Outcome = Vec<Episode>;
+    let first = |env: &mut VecEnv, done: &mut Vec<Option<Episode>>| {
         for ep in env.drain_episodes() {
             if done[ep.env].is_none() {
                 done[ep.env] = Some((

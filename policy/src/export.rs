@@ -212,7 +212,7 @@ fn high_graph(high: &HighLevelActor, h: &Hierarchy, env: &EnvSpec) -> Result<Gra
     let m = b.gather_const(&hl, &offsets, &[offsets.len()], 2); // [B, N, K]
     let half = b.scalar(0.5);
     let m = b.cmp("GreaterOrEqual", &m, &half);
-    let m = b.to_f32(&m);
+    let m = b.as_f32(&m);
     let none = b.slice(&m, 2, 0, 1);
     let none = b.mul_scalar(&none, 0.0);
     let none = b.add_scalar(&none, 1.0);

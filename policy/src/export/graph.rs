@@ -57,7 +57,7 @@ pub fn value_info(name: &str, elem: Elem, dims: &[Dim], doc: &str) -> ValueInfoP
                 // One name on every input and output, so tools know the axes are the same.
                 Dim::Batch => dimension::Value::DimParam("batch".into()),
             }),
-            ..Default::default()
+            denotation: String::new(),
         })
         .collect();
     ValueInfoProto {
@@ -67,10 +67,9 @@ pub fn value_info(name: &str, elem: Elem, dims: &[Dim], doc: &str) -> ValueInfoP
                 elem_type: elem.data_type() as i32,
                 shape: Some(TensorShapeProto { dim }),
             })),
-            ..Default::default()
+            denotation: String::new(),
         }),
         doc_string: doc.into(),
-        ..Default::default()
     }
 }
 
@@ -339,7 +338,7 @@ impl Builder {
     }
 
     /// A bool tensor as 0/1 f32.
-    pub fn to_f32(&mut self, x: &str) -> String {
+    pub fn as_f32(&mut self, x: &str) -> String {
         self.cast(x, TO_F32)
     }
 

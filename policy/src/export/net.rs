@@ -90,7 +90,7 @@ fn entity(b: &mut Builder, e: &EntityEncoder, x: &str) -> Result<String> {
         let m = b.pick(&tokens, 3, k.mask);
         let half = b.scalar(0.5);
         let m = b.cmp("GreaterOrEqual", &m, &half);
-        let m = b.to_f32(&m); // [B, N, K, 1]
+        let m = b.as_f32(&m); // [B, N, K, 1]
         let emb = linear(b, &k.token, &tokens, 4, true)?; // [B, N, K, d]
         let masked = b.mul(&emb, &m);
         let summed = b.reduce_sum(&masked, &[2], false); // [B, N, d]
@@ -159,7 +159,7 @@ fn graph_layer(
         if let Some(r) = radius {
             let rr = b.scalar(r);
             let near = b.cmp("LessOrEqual", &dist, &rr);
-            let near = b.to_f32(&near);
+            let near = b.as_f32(&near);
             let near = b.reshape(&near, &[-1, n as i64, (n - 1) as i64, 1]);
             m = b.mul(&m, &near);
         }

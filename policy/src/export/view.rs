@@ -41,10 +41,10 @@ pub(crate) fn team_view(b: &mut Builder, h: &Hierarchy, obs: &str) -> View {
     };
     let seen = feat(b, 13);
     let seen = b.gt(&seen, 0.5);
-    let seen_f = b.to_f32(&seen);
+    let seen_f = b.as_f32(&seen);
     let deliv = feat(b, 12);
     let deliv = b.gt(&deliv, 0.5);
-    let deliv = b.to_f32(&deliv);
+    let deliv = b.as_f32(&deliv);
     let deliv = b.reduce_sum(&deliv, &[1], false);
     let delivered = b.gt(&deliv, 0.5); // [B, K]
     // The first robot (in robot order) that sees each box: the one whose running count of
@@ -54,7 +54,7 @@ pub(crate) fn team_view(b: &mut Builder, h: &Hierarchy, obs: &str) -> View {
     let one = b.scalar(1.0);
     let first = b.cmp("Equal", &count, &one);
     let first = b.and(&first, &seen);
-    let first = b.to_f32(&first);
+    let first = b.as_f32(&first);
     let first = b.unsqueeze(&first, &[3]); // [B, N, K, 1]
     let any = b.reduce_sum(&seen_f, &[1], false);
     let any = b.gt(&any, 0.5);
@@ -71,7 +71,7 @@ pub(crate) fn team_view(b: &mut Builder, h: &Hierarchy, obs: &str) -> View {
     let orient = b.slice(&tokens, 3, 8, 10);
     let large = b.pick(&tokens, 3, 10);
     let large = b.gt(&large, 0.5);
-    let large = b.to_f32(&large);
+    let large = b.as_f32(&large);
     let reading = b.concat(&[&bpos, &vel, &goal, &orient, &large], 3); // [B, N, K, 9]
     // Selecting by a one-hot sum is exact: one term is the value, the others are zeros.
     let picked = b.mul(&reading, &first);
@@ -143,7 +143,7 @@ pub(crate) fn low_level(b: &mut Builder, h: &Hierarchy, obs: &str, assignment: &
     let ltk = b.cmp("Less", assignment, &k_i);
     let in_range = b.and(&ge0, &ltk);
     let idx = b.where_(&in_range, assignment, &zero_i);
-    let present_f = b.to_f32(&v.present);
+    let present_f = b.as_f32(&v.present);
     let present_f = b.unsqueeze(&present_f, &[2]); // [B, K, 1]
     let tp = rows(b, &present_f, &idx, 1); // [B, N, 1]
     let tp = b.squeeze(&tp, &[2]);
@@ -165,7 +165,7 @@ pub(crate) fn low_level(b: &mut Builder, h: &Hierarchy, obs: &str, assignment: &
     let touch = b.squeeze(&touch, &[3]); // [B, N, K]
     let i3 = b.unsqueeze(&idx, &[2]);
     let touch = b.gather_elements(&touch, &i3, 2); // [B, N, 1]
-    let vf = b.to_f32(&valid3);
+    let vf = b.as_f32(&valid3);
     let zero = b.mul_scalar(&vf, 0.0);
     // The partner: the nearest other robot on the same box (the first such when tied).
     let pj = b.unsqueeze(&me, &[1]); // [B, 1, N, 2]
@@ -199,13 +199,13 @@ pub(crate) fn low_level(b: &mut Builder, h: &Hierarchy, obs: &str, assignment: &
             super::graph::int("select_last_index", 0),
         ],
     ); // [B, N]
-    let cand_f = b.to_f32(&cand);
+    let cand_f = b.as_f32(&cand);
     let has = b.reduce_sum(&cand_f, &[2], true);
     let has = b.gt(&has, 0.5); // [B, N, 1]
     let ppos = rows(b, &me, &j, 2);
     let prel = b.sub(&ppos, &me);
     let prel = b.keep_where(&has, &prel);
-    let has_f = b.to_f32(&has);
+    let has_f = b.as_f32(&has);
     let target = b.concat(
         &[
             &rel, &bvel, &g_box, &g_me, &orient, &large, &touch, &zero, &vf, &prel, &has_f, &vf,
@@ -278,7 +278,7 @@ pub(crate) fn low_level(b: &mut Builder, h: &Hierarchy, obs: &str, assignment: &
             let same = b.cmp("Equal", &aj, &ai);
             let mine = b.cmp("GreaterOrEqual", &ai, &zero_i);
             let same = b.and(&same, &mine);
-            let same = b.to_f32(&same);
+            let same = b.as_f32(&same);
             let same = b.unsqueeze(&same, &[3]);
             let ones = b.mul_scalar(&same, 0.0);
             let ones = b.add_scalar(&ones, 1.0);
@@ -345,13 +345,13 @@ pub(crate) fn high_obs(b: &mut Builder, h: &Hierarchy, obs: &str, assignment: &s
     let one_i = b.i64s("one", &[], &[1]);
     let off = b.cmp("Equal", &off, &one_i);
     let hit = b.and(&hit, &off);
-    let hit = b.to_f32(&hit);
+    let hit = b.as_f32(&hit);
     let hits = b.reduce_sum(&hit, &[2], true); // [B, K, 1]
     let blocked = b.gt(&hits, 0.5);
     let eps = b.scalar(1e-6);
     let long = b.cmp("GreaterOrEqual", &len2, &eps);
     let blocked = b.and(&blocked, &long);
-    let blocked = b.to_f32(&blocked); // [B, K, 1]
+    let blocked = b.as_f32(&blocked); // [B, K, 1]
     let g0 = b.pick(&goal, 2, 0);
     let g1 = b.pick(&goal, 2, 1);
     let q0 = b.sub(&p0, &g0);
@@ -362,7 +362,7 @@ pub(crate) fn high_obs(b: &mut Builder, h: &Hierarchy, obs: &str, assignment: &s
     let ar = b.i64v("box_index", &ar);
     let ai = b.unsqueeze(assignment, &[2]);
     let on = b.cmp("Equal", &ai, &ar);
-    let on = b.to_f32(&on); // [B, N, K]
+    let on = b.as_f32(&on); // [B, N, K]
     let total = b.reduce_sum(&on, &[1], true); // [B, 1, K]
     let others = b.sub(&total, &on);
     let nn = b.scalar(n as f32);
