@@ -506,6 +506,51 @@ fn warehouse_scripted_hierarchy_mlp_and_entity_encoder() {
             .unwrap()
             .contains("goal_weight")
     );
+    // `boxpush act --deterministic` against `boxpush serve` and the script print the same
+    // JSON: the same keys, the same assignments, the actions within the tolerance.
+    let dir = onnx.parent().unwrap();
+    let port = common::free_port();
+    let _serve = common::spawn(
+        &[
+            "serve",
+            "--checkpoint",
+            &dir.join("run").display().to_string(),
+            "--listen",
+            &format!("127.0.0.1:{port}"),
+        ],
+        &dir.join("serve.log"),
+    );
+    let obs: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("recorded.json")).unwrap()).unwrap();
+    let few = dir.join("few.json");
+    let first: Vec<Value> = obs["obs"].as_array().unwrap()[..16 * 4 * 110].to_vec();
+    std::fs::write(&few, json!({ "obs": first }).to_string()).unwrap();
+    let few_s = few.display().to_string();
+    let url = format!("http://127.0.0.1:{port}");
+    let served = ok(
+        boxpush(&[
+            "act",
+            "--policy",
+            &url,
+            "--obs-json",
+            &few_s,
+            "--deterministic",
+        ]),
+        "act",
+    );
+    let model = onnx.display().to_string();
+    let scripted = python(&[&script(), "--model", &model, "--obs-json", &few_s], None);
+    let (served, scripted): (Value, Value) = (
+        serde_json::from_str(served.trim()).unwrap(),
+        serde_json::from_str(scripted.trim()).unwrap(),
+    );
+    let keys = |v: &Value| v.as_object().unwrap().keys().cloned().collect::<Vec<_>>();
+    assert_eq!(keys(&served), keys(&scripted));
+    for k in ["assignment", "hierarchy", "policy_version", "scenario"] {
+        assert_eq!(served[k], scripted[k], "{k}");
+    }
+    let d = max_diff(&floats(&served["actions"]), &floats(&scripted["actions"]));
+    assert!(d <= TOL, "served against the script: {d}");
     case(
         "warehouse-entity",
         &[
