@@ -610,59 +610,31 @@ fn warehouse_learned_hierarchy_joint_and_paired() {
     assert_eq!(spec["high_level"]["joint"], false);
 }
 
-/// 20 deterministic warehouse episodes driven by `act_onnx.py --episode -` through a pipe
-/// deliver what 20 episodes of the same seeds driven by the policy itself deliver, and every
-/// step's actions agree with the policy's on the same observations. A trained checkpoint can
-/// be given in `BOXPUSH_EXPORT_CHECKPOINT` (otherwise a two-update one is trained).
-#[test]
-fn warehouse_episodes_through_the_script_deliver_the_same_boxes() {
-    let dir = tmp("export-episodes");
-    let run = match std::env::var_os("BOXPUSH_EXPORT_CHECKPOINT") {
-        Some(p) => PathBuf::from(p),
-        None => train(&dir, &["--scenario", "warehouse"]),
-    };
-    let onnx = export(&dir, &run);
-    let (agent, sc) = load_agent(&run);
+/// Per env, its first episode's length, delivered, large and small fractions, success.
+type Episode = (u32, f32, f32, f32, bool);
+
+/// What one pass of 20 warehouse episodes gave.
+struct Drive {
+    outcome: Vec<Episode>,
+    steps: usize,
+    /// Steps on which the script's assignment of some env was not the policy's.
+    differ: usize,
+    /// The largest |script − policy| action on the steps where they agreed.
+    worst: f32,
+}
+
+/// Runs 20 envs (`boxpush eval --seed 0`'s seeds) until each has finished an episode, with
+/// `act_onnx.py --episode -` answering every step through a pipe and the policy answering the
+/// same observations with its own carried plans; the script's actions drive the simulator
+/// when `script_drives`, the policy's otherwise.
+fn drive(onnx: &Path, agent: &Agent, sc: &Arc<dyn Scenario>, script_drives: bool) -> Drive {
     let envs = 20;
     let cfg = VecEnvConfig {
         num_envs: envs,
-        // `boxpush eval --seed 0`'s seeds.
         seed: 1 << 40,
         group_size: 1,
         threads: 1,
     };
-    // Per env, its first episode's length, delivered, large and small fractions, success.
-    type Episode = (u32, f32, f32, f32, bool);
-    type Outcome = Vec<Episode>;
-    let first = |env: &mut VecEnv, done: &mut Vec<Option<Episode>>| {
-        for ep in env.drain_episodes() {
-            if done[ep.env].is_none() {
-                done[ep.env] = Some((
-                    ep.length,
-                    ep.delivered_frac,
-                    ep.large_frac,
-                    ep.small_frac,
-                    ep.success,
-                ));
-            }
-        }
-    };
-    // The policy itself, as `boxpush eval --deterministic` runs it.
-    let mut env = VecEnv::new(sc.clone(), cfg.clone()).unwrap();
-    let mut plans = vec![Plan::default(); envs];
-    let mut done = vec![None; envs];
-    while done.iter().any(Option::is_none) {
-        let obs = env.obs.clone();
-        let a = rust_act(&agent, &obs, &mut plans);
-        for (i, p) in plans.iter().enumerate() {
-            env.set_targets(i, &p.targets());
-        }
-        env.step(&a.actions).unwrap();
-        first(&mut env, &mut done);
-    }
-    let want: Outcome = done.into_iter().map(Option::unwrap).collect();
-
-    // The exported policy through the script, one line per step.
     let mut child = Command::new(tool("python"))
         .args([
             &script(),
@@ -679,7 +651,7 @@ fn warehouse_episodes_through_the_script_deliver_the_same_boxes() {
     let mut sout = BufReader::new(child.stdout.take().unwrap());
     let mut env = VecEnv::new(sc.clone(), cfg).unwrap();
     let mut plans = vec![Plan::default(); envs];
-    let mut done = vec![None; envs];
+    let mut done: Vec<Option<Episode>> = vec![None; envs];
     let (mut worst, mut steps, mut differ) = (0f32, 0usize, 0usize);
     while done.iter().any(Option::is_none) {
         let obs = env.obs.clone();
@@ -689,35 +661,76 @@ fn warehouse_episodes_through_the_script_deliver_the_same_boxes() {
         sout.read_line(&mut line).unwrap();
         let got: Value = serde_json::from_str(&line).unwrap();
         let actions = floats(&got["actions"]);
-        let mine = rust_act(&agent, &obs, &mut plans);
-        if assignments(&got["assignment"]) == mine.assignment {
+        let mine = rust_act(agent, &obs, &mut plans);
+        let theirs = assignments(&got["assignment"]);
+        if theirs == mine.assignment {
             worst = worst.max(max_diff(&actions, &mine.actions));
         } else {
             differ += 1;
         }
-        for (i, p) in got["plans"].as_array().unwrap().iter().enumerate() {
-            let a: Vec<Option<usize>> = p["assignment"]
-                .as_array()
-                .unwrap()
-                .iter()
-                .map(|b| usize::try_from(b.as_i64().unwrap()).ok())
-                .collect();
-            env.set_targets(i, &a);
+        let (a, targets) = if script_drives {
+            (actions, theirs)
+        } else {
+            (mine.actions, mine.assignment)
+        };
+        for (i, t) in targets.iter().enumerate() {
+            let t: Vec<Option<usize>> = t.iter().map(|&b| usize::try_from(b).ok()).collect();
+            env.set_targets(i, &t);
         }
-        env.step(&actions).unwrap();
-        first(&mut env, &mut done);
+        env.step(&a).unwrap();
+        for ep in env.drain_episodes() {
+            if done[ep.env].is_none() {
+                done[ep.env] = Some((
+                    ep.length,
+                    ep.delivered_frac,
+                    ep.large_frac,
+                    ep.small_frac,
+                    ep.success,
+                ));
+            }
+        }
         steps += 1;
     }
     drop(sin);
     let _ = child.wait();
-    let got: Outcome = done.into_iter().map(Option::unwrap).collect();
-    let delivered: f32 = want.iter().map(|w| w.1).sum();
-    eprintln!(
-        "EXPORT-EPISODES {steps} steps, assignment differed on {differ}, max action diff {worst:.2e}, delivered {delivered:.2} boxes-fractions over 20 episodes; policy {want:?}; script {got:?}"
-    );
-    assert_eq!(differ, 0, "the script's plans left the policy's");
-    assert!(worst <= TOL, "{worst}");
-    assert_eq!(got, want);
+    Drive {
+        outcome: done.into_iter().map(Option::unwrap).collect(),
+        steps,
+        differ,
+        worst,
+    }
+}
+
+/// 20 deterministic warehouse episodes of `boxpush eval`'s seeds, with `act_onnx.py` answering
+/// every step through a pipe: on the policy's own episodes (the policy drives) the script's
+/// plans and actions are the policy's at every step, so it delivers the same boxes; driving
+/// the simulator itself it agrees with the policy at every step it reaches. A trained
+/// checkpoint can be given in `BOXPUSH_EXPORT_CHECKPOINT` (otherwise a two-update one is
+/// trained).
+///
+/// The two passes' deliveries are not compared: the actions differ by ~1e-7 (the products'
+/// summation order), and contact dynamics amplify that over hundreds of steps, so the
+/// script-driven episodes leave the policy's (measured on a 5.8 M-step checkpoint: 10 of 20
+/// episodes ended differently; 9.33 boxes' worth delivered by the script against 8.83).
+#[test]
+fn warehouse_episodes_through_the_script() {
+    let dir = tmp("export-episodes");
+    let run = match std::env::var_os("BOXPUSH_EXPORT_CHECKPOINT") {
+        Some(p) => PathBuf::from(p),
+        None => train(&dir, &["--scenario", "warehouse"]),
+    };
+    let onnx = export(&dir, &run);
+    let (agent, sc) = load_agent(&run);
+    for script_drives in [false, true] {
+        let d = drive(&onnx, &agent, &sc, script_drives);
+        let delivered: f32 = d.outcome.iter().map(|e| e.1).sum();
+        eprintln!(
+            "EXPORT-EPISODES script_drives={script_drives}: {} steps, assignment differed on {}, max action diff {:.2e}, {delivered:.2} boxes' worth delivered over 20 episodes: {:?}",
+            d.steps, d.differ, d.worst, d.outcome
+        );
+        assert_eq!(d.differ, 0, "the script's plans left the policy's");
+        assert!(d.worst <= TOL, "{}", d.worst);
+    }
 }
 
 /// Bad input: an error that says what is wrong, and no file written.
