@@ -391,6 +391,7 @@ fn case_of(name: &str, dir: &Path, run: &Path) -> (PathBuf, Agent, Arc<dyn Scena
 
 #[test]
 fn ippo_mlp_normal_and_beta() {
+    // A log-std cap at the initial log-std: it binds once the entropy bonus raises the std.
     case(
         "ippo-normal",
         &[
@@ -400,6 +401,8 @@ fn ippo_mlp_normal_and_beta() {
             "ippo",
             "--dist",
             "normal",
+            "--set",
+            "model.max_log_std=-0.5",
         ],
     );
     case(
