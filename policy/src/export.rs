@@ -1,5 +1,5 @@
-//! The acting path as ONNX graphs (`boxpush export`), built with tract's ONNX protobuf types
-//! and encoded by prost.
+//! The acting path as ONNX graphs (`boxpush export`), built with the ONNX protobuf types
+//! (compiled from `proto/onnx.proto` by the build script) and encoded by prost.
 //!
 //! The low-level graph takes the scenario's raw observations and, for a hierarchical policy,
 //! the box each robot is assigned, and holds everything between them and the action `Policy.Act`
@@ -19,11 +19,15 @@ mod graph;
 mod net;
 mod view;
 
+/// The ONNX model format's messages (`proto/onnx.proto`).
+#[allow(missing_docs, clippy::all, clippy::pedantic)]
+pub mod pb {
+    include!(concat!(env!("OUT_DIR"), "/onnx.rs"));
+}
+
+use pb::{GraphProto, ModelProto, OperatorSetIdProto, StringStringEntryProto, ValueInfoProto};
 use prost::Message;
 use serde_json::{Value, json};
-use tract_onnx::pb::{
-    GraphProto, ModelProto, OperatorSetIdProto, StringStringEntryProto, ValueInfoProto,
-};
 
 use boxpush_sim::EnvSpec;
 

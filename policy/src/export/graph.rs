@@ -1,11 +1,11 @@
-//! A small builder of ONNX graphs over tract's protobuf types (`tract_onnx::pb`): unique value
+//! A small builder of ONNX graphs over the ONNX protobuf types ([`super::pb`]): unique value
 //! names, initializers, and one helper per operator the policy needs, written for the opsets
 //! `export` supports (13 to 21: `axes` of `ReduceSum`, `Squeeze` and `Unsqueeze` are inputs
 //! there, and no reduction whose `axes` moved from attribute to input at 18 is used).
 
 use std::collections::HashMap;
 
-use tract_onnx::pb::{
+use super::pb::{
     self, AttributeProto, NodeProto, TensorProto, TensorShapeProto, TypeProto, ValueInfoProto,
     attribute_proto::AttributeType, tensor_proto::DataType, tensor_shape_proto::dimension,
     type_proto,
