@@ -177,7 +177,11 @@ async fn runs(State(app): State<Arc<App>>) -> Response {
             let name = d.strip_prefix(&app.root).ok()?.to_str()?.to_string();
             let text = std::fs::read_to_string(d.join("config.json")).ok()?;
             let v: Value = serde_json::from_str(&text).ok()?;
-            let cfg = v.get("config").cloned().unwrap_or(v);
+            // Through the typed config, so a run recorded with the old flat keys reads as
+            // a new one.
+            let cfg = boxpush_learner::config::TrainConfig::from_saved(v)
+                .ok()
+                .and_then(|c| serde_json::to_value(c).ok())?;
             let checkpoints = std::fs::read_dir(d.join("checkpoints")).map_or(0, |r| {
                 r.flatten()
                     .filter(|e| e.path().extension().is_some_and(|x| x == "safetensors"))
@@ -187,7 +191,7 @@ async fn runs(State(app): State<Arc<App>>) -> Response {
                 "name": name,
                 "scenario": cfg["scenario"],
                 "algo": cfg["algo"],
-                "dist": cfg["dist"],
+                "dist": cfg["model"]["dist"],
                 "seed": cfg["seed"],
                 "hierarchy": cfg["hierarchy"]["kind"],
                 "overrides": overrides(&cfg),

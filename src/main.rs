@@ -10,6 +10,7 @@ mod certs_cmd;
 mod config_cmd;
 mod dashboard_cmd;
 mod eval_cmd;
+mod health_cmd;
 mod learner_cmd;
 mod serve_cmd;
 mod sim_cmd;
@@ -73,6 +74,8 @@ enum Cmd {
     Serve(serve_cmd::ServeArgs),
     /// Query a policy server once.
     Act(act_cmd::ActArgs),
+    /// Ask a server's grpc.health.v1 whether it is serving (exit 0 when it is): a probe.
+    Health(health_cmd::HealthArgs),
     /// Make a private CA and TLS certificates signed by it (server, optional clients).
     Certs(certs_cmd::CertsArgs),
     /// Run a grid of training runs and tabulate their deterministic evals (resumable).
@@ -116,6 +119,7 @@ fn main() {
         Cmd::Actor(a) => actor_cmd::actor(a),
         Cmd::Serve(a) => serve_cmd::serve(a),
         Cmd::Act(a) => act_cmd::act(a),
+        Cmd::Health(a) => health_cmd::health(a),
         Cmd::Certs(a) => certs_cmd::certs(a),
         Cmd::Study(a) => study_cmd::study(a),
         Cmd::Dashboard(a) => dashboard_cmd::dashboard(a),

@@ -247,7 +247,7 @@ fn train_with_actors_prints_where_metrics_are_served() {
     assert!(out.status.success(), "{text}");
     let line = text
         .lines()
-        .find(|l| l.contains("metrics:"))
+        .find(|l| l.starts_with("metrics:"))
         .unwrap_or_else(|| panic!("no metrics line in: {text}"));
     assert!(
         line.contains("learner http://127.0.0.1:") && line.contains("/metrics"),

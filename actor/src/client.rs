@@ -104,6 +104,12 @@ impl Connect {
         Ok((channel, Bearer(bearer)))
     }
 
+    /// A plain channel (TLS as configured, no token): for the standard services, such as
+    /// `grpc.health.v1`, that need no credentials.
+    pub async fn plain_channel(&self) -> Result<Channel, ActorError> {
+        Ok(self.channel().await?.0)
+    }
+
     /// Connects a `Learner` client.
     pub async fn learner(&self) -> Result<Learner, ActorError> {
         let (ch, b) = self.channel().await?;

@@ -273,7 +273,14 @@ impl TrainConfig {
             m.insert("curriculum".into(), Value::Array(Vec::new()));
             m.insert("env".into(), serde_json::to_value(env)?);
         }
-        Ok(tree)
+        // Through the typed config and back, so every key exists in the tree (TOML has no
+        // null: the optional keys a preset leaves unset come back as null), and `--set` can
+        // reach each of them.
+        let typed: Self = serde_json::from_value(tree).map_err(|e| LearnerError::BadValue {
+            key: "presets".into(),
+            reason: e.to_string(),
+        })?;
+        Ok(serde_json::to_value(typed)?)
     }
 
     /// Resolves the effective config from the CLI's choices, an optional TOML text and
@@ -856,6 +863,15 @@ mod tests {
         let e = TrainConfig::resolve(Some("push-one"), None, None, &["ppo.learnin_rate=1".into()])
             .unwrap_err();
         assert!(e.to_string().contains("ppo.learning_rate"), "{e}");
+        // Keys a preset leaves unset can still be set.
+        let c = TrainConfig::resolve(
+            Some("warehouse"),
+            None,
+            None,
+            &["hierarchy.kind=learned".into(), "hierarchy.joint=false".into(), "hierarchy.decide_every=7".into()],
+        )
+        .unwrap();
+        assert_eq!((c.hierarchy.joint, c.hierarchy.decide_every), (Some(false), Some(7)));
     }
 
     #[test]

@@ -573,7 +573,7 @@ fn init_from_copies_every_matching_tensor_and_is_recorded() {
     train_small(&b, cfg("push-one", "ippo", &set_run));
     let rec: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(b.join("config.json")).unwrap()).unwrap();
-    assert_eq!(rec["config"]["init_from"], a.to_str().unwrap());
+    assert_eq!(rec["config"]["run"]["init_from"], a.to_str().unwrap());
 }
 
 #[test]
