@@ -21,9 +21,14 @@ pub struct ActorArgs {
     #[arg(long)]
     pub threads: Option<usize>,
     /// Name in logs and sessions; unique per learner (default: hostname-pid-random, so
-    /// actors in containers, which are all pid 1, still differ).
+    /// actors in containers, which are all pid 1, still differ). A restarted actor with the
+    /// same id takes over its session.
     #[arg(long)]
     pub id: Option<String>,
+    /// Use the hostname as the id: in a container the hostname names the container, so the id
+    /// is unique and stays the same when the container restarts (compose `--scale`).
+    #[arg(long, conflicts_with = "id")]
+    pub id_from_host: bool,
     /// Serve Prometheus metrics on http://ADDR/metrics.
     #[arg(long)]
     pub metrics_listen: Option<SocketAddr>,
@@ -31,14 +36,22 @@ pub struct ActorArgs {
     pub sec: ClientSecurity,
 }
 
-/// A default actor id that is unique across hosts and containers.
-fn default_actor_id() -> String {
-    let host = nix::unistd::gethostname()
+fn hostname() -> String {
+    nix::unistd::gethostname()
         .ok()
         .and_then(|h| h.into_string().ok())
-        .unwrap_or_else(|| "host".into());
+        .unwrap_or_else(|| "host".into())
+}
+
+/// A default actor id that is unique across hosts and containers.
+fn default_actor_id() -> String {
     let nonce: u32 = rand::random();
-    format!("{host}-{}-{:04x}", std::process::id(), nonce & 0xffff)
+    format!(
+        "{}-{}-{:04x}",
+        hostname(),
+        std::process::id(),
+        nonce & 0xffff
+    )
 }
 
 /// Runs an actor process. Returns normally when the run completes or a signal stops it; an
@@ -46,7 +59,11 @@ fn default_actor_id() -> String {
 pub fn actor(a: ActorArgs) -> Result<()> {
     let opts = ActorOptions {
         connect: a.sec.connect(&a.learner)?,
-        actor_id: a.id.unwrap_or_else(default_actor_id),
+        actor_id: match (a.id, a.id_from_host) {
+            (Some(id), _) => id,
+            (None, true) => hostname(),
+            (None, false) => default_actor_id(),
+        },
         envs: a.envs,
         threads: a.threads,
         max_in_flight: 1,

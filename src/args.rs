@@ -125,10 +125,30 @@ fn read(p: &Path) -> Result<Vec<u8>> {
     std::fs::read(p).with_context(|| format!("reading {}", p.display()))
 }
 
+/// The bearer token from `--token-file` (the documented way: a file, not the command line,
+/// which `ps` shows) or `--token` / `BOXPUSH_TOKEN`. Trailing newlines are not part of it, and
+/// an empty token means none.
+fn token(token: &Option<String>, file: &Option<PathBuf>) -> Result<Option<String>> {
+    let t = match file {
+        Some(p) => Some(
+            std::fs::read_to_string(p)
+                .with_context(|| format!("reading the token file {}", p.display()))?
+                .trim_end_matches(['\n', '\r'])
+                .to_string(),
+        ),
+        None => token.clone(),
+    };
+    Ok(t.filter(|t| !t.is_empty()))
+}
+
 /// Security flags of a server.
 #[derive(Args, Clone, Debug)]
 pub struct ServerSecurity {
-    /// Require `authorization: Bearer TOKEN` on every Learner/Policy RPC.
+    /// A file holding the bearer token every Learner/Policy RPC must carry
+    /// (`authorization: Bearer TOKEN`).
+    #[arg(long, env = "BOXPUSH_TOKEN_FILE", conflicts_with = "token")]
+    pub token_file: Option<PathBuf>,
+    /// The token itself (prefer --token-file: the command line is visible to `ps`).
     #[arg(long, env = "BOXPUSH_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
     /// TLS certificate chain (PEM), e.g. `server.pem` from `boxpush certs`.
@@ -149,10 +169,16 @@ impl ServerSecurity {
             (Some(c), Some(k)) => Some((read(c)?, read(k)?)),
             _ => None,
         };
+        let token = token(&self.token, &self.token_file)?;
+        if token.is_some() && tls.is_none() && !listen.ip().is_loopback() {
+            tracing::warn!(
+                %listen,
+                "a bearer token is required but TLS is off: the token crosses the network in clear text; add --tls-cert and --tls-key"
+            );
+        }
         Ok(ServeOptions {
             listen: Some(listen),
-            // An empty BOXPUSH_TOKEN (e.g. compose's `${BOXPUSH_TOKEN:-}`) means no token.
-            token: self.token.clone().filter(|t| !t.is_empty()),
+            token,
             tls,
             tls_client_ca: self.tls_client_ca.as_deref().map(read).transpose()?,
         })
@@ -162,7 +188,10 @@ impl ServerSecurity {
 /// Client-side connection flags.
 #[derive(Args, Clone, Debug)]
 pub struct ClientSecurity {
-    /// Bearer token.
+    /// A file holding the bearer token.
+    #[arg(long, env = "BOXPUSH_TOKEN_FILE", conflicts_with = "token")]
+    pub token_file: Option<PathBuf>,
+    /// The bearer token itself (prefer --token-file: the command line is visible to `ps`).
     #[arg(long, env = "BOXPUSH_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
     /// CA certificate (PEM) to verify a TLS server, e.g. `ca.pem` from `boxpush certs`.
@@ -183,14 +212,35 @@ impl ClientSecurity {
             (Some(c), Some(k)) => Some((read(c)?, read(k)?)),
             _ => None,
         };
+        let token = token(&self.token, &self.token_file)?;
+        if token.is_some() && url.starts_with("http://") && !loopback_url(url) {
+            tracing::warn!(
+                url,
+                "a bearer token over plain http://: it crosses the network in clear text; use https:// with --tls-ca"
+            );
+        }
         Ok(Connect {
             url: url.to_string(),
-            token: self.token.clone().filter(|t| !t.is_empty()),
+            token,
             tls_ca: self.tls_ca.as_deref().map(read).transpose()?,
             tls_ca_path: self.tls_ca.as_ref().map(|p| p.display().to_string()),
             tls_identity,
         })
     }
+}
+
+/// Whether an `http://host:port` URL names this machine.
+fn loopback_url(url: &str) -> bool {
+    let host = url
+        .trim_start_matches("http://")
+        .split(['/', ':'])
+        .next()
+        .unwrap_or_default();
+    host == "localhost"
+        || host
+            .parse::<std::net::IpAddr>()
+            .is_ok_and(|ip| ip.is_loopback())
+        || url.starts_with("http://[::1]")
 }
 
 /// The multi-threaded runtime every networked command runs in (two workers: these machines'

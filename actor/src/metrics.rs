@@ -53,31 +53,34 @@ pub fn describe() {
     metrics::gauge!(POLICY_VERSION).set(0.0);
 }
 
-/// Send times of chunks awaiting their ack.
+/// Chunks awaiting their ack: id, send time and env steps.
 #[derive(Default)]
-pub struct InFlight(Mutex<VecDeque<(u64, Instant)>>);
+pub struct InFlight(Mutex<VecDeque<(u64, Instant, u64)>>);
 
 impl InFlight {
-    /// Notes that chunk `id` was sent now.
-    pub fn sent(&self, id: u64) {
+    /// Notes that chunk `id` of `steps` env steps was sent now.
+    pub fn sent(&self, id: u64, steps: u64) {
         let mut q = self.0.lock().unwrap_or_else(|p| p.into_inner());
-        q.push_back((id, Instant::now()));
+        q.push_back((id, Instant::now(), steps));
         while q.len() > 1024 {
             q.pop_front();
         }
     }
 
-    /// Records the ack latency of chunk `id` (and forgets chunks before it).
-    pub fn acked(&self, id: u64) {
+    /// Records the ack latency of chunk `id` (and forgets chunks before it); returns its env
+    /// steps when it was in flight.
+    pub fn acked(&self, id: u64) -> Option<u64> {
         let mut q = self.0.lock().unwrap_or_else(|p| p.into_inner());
-        while let Some(&(front, at)) = q.front() {
+        while let Some(&(front, at, steps)) = q.front() {
             if front > id {
                 break;
             }
             q.pop_front();
             if front == id {
                 metrics::histogram!(ACK_LATENCY).record(at.elapsed().as_secs_f64());
+                return Some(steps);
             }
         }
+        None
     }
 }

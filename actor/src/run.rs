@@ -109,6 +109,12 @@ impl TrajectorySink for Outbox {
     }
 }
 
+/// A session's name in logs and the learner's ledger: a hash of its token, which is a
+/// credential and is never written down.
+pub fn session_tag(token: &str) -> String {
+    format!("{:016x}", boxpush_policy::nets::name_hash(token))
+}
+
 /// How an actor (or one of its sessions) ended without error.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Ended {
@@ -290,12 +296,26 @@ async fn session(
     let ack_complete = complete.clone();
     let in_flight = Arc::new(InFlight::default());
     let ack_times = in_flight.clone();
+    // The session as the learner's ledger names it (a hash: the token itself is a credential).
+    let session_tag = session_tag(&reg.session);
+    let ack_actor = opts.actor_id.clone();
     let mut acker = tokio::spawn(async move {
         let mut accepted = 0u64;
         while let Some(ack) = acks.next().await {
             let ack = ack.map_err(ActorError::from)?;
             acked_tx.send_replace(ack.chunk_id + 1);
-            ack_times.acked(ack.chunk_id);
+            let steps = ack_times.acked(ack.chunk_id);
+            if ack.accepted {
+                // One line per acknowledged chunk: what a chaos soak checks the learner's
+                // ledger of trained chunks against.
+                tracing::debug!(
+                    actor = %ack_actor,
+                    session = %session_tag,
+                    chunk = ack.chunk_id,
+                    steps = steps.unwrap_or(0),
+                    "chunk acked"
+                );
+            }
             let reject = pb::RejectReason::try_from(ack.reject).unwrap_or_default();
             // The typed reason, never the text: the end of the run, and a session the
             // learner no longer knows (it expired or the learner restarted).
@@ -376,8 +396,8 @@ async fn session(
                     });
                 }
             }
-            in_flight.sent(id);
             let (env_steps, used) = (t.env_steps(), t.policy_version);
+            in_flight.sent(id, env_steps as u64);
             if tx
                 .send(chunk_from_owned(t, &reg.session, id))
                 .await

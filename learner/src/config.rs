@@ -868,10 +868,17 @@ mod tests {
             Some("warehouse"),
             None,
             None,
-            &["hierarchy.kind=learned".into(), "hierarchy.joint=false".into(), "hierarchy.decide_every=7".into()],
+            &[
+                "hierarchy.kind=learned".into(),
+                "hierarchy.joint=false".into(),
+                "hierarchy.decide_every=7".into(),
+            ],
         )
         .unwrap();
-        assert_eq!((c.hierarchy.joint, c.hierarchy.decide_every), (Some(false), Some(7)));
+        assert_eq!(
+            (c.hierarchy.joint, c.hierarchy.decide_every),
+            (Some(false), Some(7))
+        );
     }
 
     #[test]

@@ -15,6 +15,23 @@ pub struct RunDir {
     root: PathBuf,
     metrics: File,
     timings: File,
+    ledger: File,
+}
+
+/// One trained chunk in `ledger.jsonl`: which actor and session sent it, its id and env
+/// steps. The learner process writes a row for every chunk an applied update trained, before
+/// the update's checkpoint, tagged with the update's number; a resume drops the rows past its
+/// checkpoint with the rest of the records, so the ledger is exactly what the checkpoint holds.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, serde::Deserialize)]
+pub struct LedgerEntry {
+    /// The sender's actor id.
+    pub actor: String,
+    /// Its session, as a hash of the session token.
+    pub session: String,
+    /// The chunk id (per session).
+    pub chunk: u64,
+    /// Valid env steps of the chunk.
+    pub steps: u64,
 }
 
 fn io(path: &Path) -> impl Fn(std::io::Error) -> LearnerError + '_ {
@@ -53,7 +70,7 @@ impl RunDir {
     pub fn open(root: &Path, cfg: &TrainConfig, resumed_at: Option<u64>) -> Result<Self> {
         std::fs::create_dir_all(root.join("checkpoints")).map_err(io(root))?;
         if let Some(u) = resumed_at {
-            for name in ["metrics.jsonl", "timings.jsonl"] {
+            for name in ["metrics.jsonl", "timings.jsonl", "ledger.jsonl"] {
                 let p = root.join(name);
                 if let Ok(text) = std::fs::read_to_string(&p) {
                     let kept: String = text
@@ -83,6 +100,7 @@ impl RunDir {
             root: root.to_path_buf(),
             metrics: append("metrics.jsonl")?,
             timings: append("timings.jsonl")?,
+            ledger: append("ledger.jsonl")?,
         })
     }
 
@@ -114,6 +132,22 @@ impl RunDir {
     pub fn metrics(&mut self, row: &impl Serialize) -> Result<()> {
         let p = self.root.join("metrics.jsonl");
         write_row(&mut self.metrics, row).map_err(io(&p))
+    }
+
+    /// Appends the chunks update `update` trained to `ledger.jsonl`.
+    pub fn ledger(&mut self, update: u64, entries: &[LedgerEntry]) -> Result<()> {
+        let p = self.root.join("ledger.jsonl");
+        let mut text = Vec::new();
+        for e in entries {
+            let mut row = serde_json::to_value(e)?;
+            row["update"] = update.into();
+            text.extend(serde_json::to_vec(&row)?);
+            text.push(b'\n');
+        }
+        self.ledger
+            .write_all(&text)
+            .and_then(|_| self.ledger.flush())
+            .map_err(io(&p))
     }
 
     /// Appends one row to `timings.jsonl`.

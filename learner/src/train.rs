@@ -432,15 +432,18 @@ impl Trainer {
         batch: Vec<Trajectory>,
         rollout_ms: f64,
     ) -> Result<crate::ppo::UpdateStats> {
-        self.step_then(&batch, rollout_ms, |_| Ok(()))
+        self.step_then(&batch, &[], rollout_ms, |_| Ok(()))
     }
 
     /// [`Trainer::step`], calling `applied` with the learner as soon as an update is applied
     /// and before the run's bookkeeping (progress, telemetry, metrics rows, checkpoints): a
     /// server publishes the new weights there, so lockstep actors collect while it writes.
+    /// `ledger` names the batch's chunks (empty inline): an applied update records them in
+    /// `ledger.jsonl` before its checkpoint.
     pub fn step_then(
         &mut self,
         batch: &[Trajectory],
+        ledger: &[crate::records::LedgerEntry],
         rollout_ms: f64,
         mut applied: impl FnMut(&Learner) -> Result<()>,
     ) -> Result<crate::ppo::UpdateStats> {
@@ -485,6 +488,9 @@ impl Trainer {
             });
         }
         if let Some(r) = self.records.as_mut() {
+            if stats.refused.is_none() && !ledger.is_empty() {
+                r.ledger(l.updates, ledger)?;
+            }
             let mut row = metrics_row(l, &self.window, &stats, sps);
             row["time/wall_s"] = json!(self.wall_offset + self.start.elapsed().as_secs_f64());
             r.metrics(&row)?;

@@ -133,11 +133,9 @@ fn decode_as<M: Bulk, U: 'static>(buf: &mut DecodeBuf<'_>) -> Option<Result<U, D
     }
     let bytes = buf.copy_to_bytes(buf.remaining());
     // `U` is `M` (checked above), so the cast cannot fail.
-    Some(
-        decode_bulk::<M>(bytes)
-            .map(|m| same::<M, U>(m).ok())
-            .transpose()?,
-    )
+    decode_bulk::<M>(bytes)
+        .map(|m| same::<M, U>(m).ok())
+        .transpose()
 }
 
 impl<T: Message + 'static> Encoder for BulkEncoder<T> {

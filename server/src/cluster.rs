@@ -5,7 +5,9 @@
 //! it from the learner when they register. No process rebuilds the config from flags.
 //!
 //! The parent restarts an actor that dies, and on Ctrl-C or SIGTERM stops them all (actors
-//! flush their partial chunk, the learner checkpoints).
+//! flush their partial chunk, the learner checkpoints). The cluster is guarded by a random
+//! bearer token of its own, handed to the children in their environment (not on their command
+//! lines, which `ps` shows) and written to `<run>/token` (mode 0600) for other local clients.
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -79,6 +81,9 @@ pub fn train_cluster(cfg: &TrainConfig, opts: ClusterOptions) -> Result<()> {
         .collect::<Result<_>>()?;
     let exe = std::env::current_exe().map_err(child_err("boxpush"))?;
     let config = boxpush_learner::records::write_config(&opts.run_dir, cfg)?;
+    let token = uuid::Uuid::new_v4().simple().to_string();
+    let token_file = opts.run_dir.join("token");
+    write_private(&token_file, token.as_bytes())?;
     let mut largs: Vec<String> = vec![
         "learner".into(),
         "--listen".into(),
@@ -106,6 +111,8 @@ pub fn train_cluster(cfg: &TrainConfig, opts: ClusterOptions) -> Result<()> {
     rt.block_on(async move {
         let mut learner = Command::new(&exe)
             .args(&largs)
+            .env("BOXPUSH_TOKEN", &token)
+            .env_remove("BOXPUSH_TOKEN_FILE")
             .kill_on_drop(true)
             .spawn()
             .map_err(child_err("learner"))?;
@@ -126,6 +133,8 @@ pub fn train_cluster(cfg: &TrainConfig, opts: ClusterOptions) -> Result<()> {
                 .args(["--metrics-listen", &actor_metrics[i].to_string()])
                 .args(envs.iter().flat_map(|n| ["--envs".to_string(), n.to_string()]))
                 .env("RAYON_NUM_THREADS", "1")
+                .env("BOXPUSH_TOKEN", &token)
+                .env_remove("BOXPUSH_TOKEN_FILE")
                 .kill_on_drop(true)
                 .spawn()
                 .map_err(child_err("actor"))
@@ -142,6 +151,11 @@ pub fn train_cluster(cfg: &TrainConfig, opts: ClusterOptions) -> Result<()> {
         eprintln!(
             "metrics: learner http://{metrics}/metrics; actors {}",
             actor_urls.join(" ")
+        );
+        eprintln!(
+            "the cluster's token is in {} (boxpush act --policy http://{listen} --token-file {} ...)",
+            token_file.display(),
+            token_file.display()
         );
         let mut interrupted = false;
         let mut finished = vec![false; children.len()];
@@ -193,6 +207,24 @@ pub fn train_cluster(cfg: &TrainConfig, opts: ClusterOptions) -> Result<()> {
         }
         Ok(())
     })
+}
+
+/// Writes a file only its owner can read, with that mode from its first byte.
+fn write_private(path: &std::path::Path, bytes: &[u8]) -> Result<()> {
+    use std::io::Write;
+    use std::os::unix::fs::OpenOptionsExt;
+    let err = |source| ServerError::Io {
+        path: path.display().to_string(),
+        source,
+    };
+    let _ = std::fs::remove_file(path);
+    let mut f = std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .mode(0o600)
+        .open(path)
+        .map_err(err)?;
+    f.write_all(bytes).map_err(err)
 }
 
 fn terminate(c: &Child) {

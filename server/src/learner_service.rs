@@ -84,6 +84,8 @@ pub struct Counters {
 pub struct Admitted {
     /// Session token (for strikes).
     pub session: String,
+    /// The chunk's id in its session (for the ledger).
+    pub chunk_id: u64,
     /// The chunk.
     pub traj: Trajectory,
 }
@@ -96,6 +98,10 @@ pub struct LearnerState {
     sessions: Mutex<Sessions>,
     gate: Gate,
     chunks: mpsc::Sender<Admitted>,
+    /// Set by the training core when the budget is spent, before it stops taking chunks (the
+    /// final weights are published after the last update): a chunk turned away then is
+    /// refused as `RunComplete`, not `ShuttingDown`.
+    finished: std::sync::atomic::AtomicBool,
     /// Cancelled when the learner stops; long-lived streams end on it, so graceful shutdown
     /// does not wait forever for actors' `WatchWeights` streams.
     stop: CancellationToken,
@@ -126,6 +132,7 @@ impl LearnerState {
             sessions: Mutex::new(Sessions::default()),
             gate,
             chunks,
+            finished: std::sync::atomic::AtomicBool::new(false),
             stop,
             counters: Counters::default(),
         })
@@ -138,6 +145,11 @@ impl LearnerState {
             stage: w.stage,
             complete: w.complete,
         }
+    }
+
+    /// The budget is spent: chunks turned away from now on are refused as `RunComplete`.
+    pub fn budget_spent(&self) {
+        self.finished.store(true, Ordering::SeqCst);
     }
 
     /// Records the std of the Normal policy published as `version` (see [`Gate`]).
@@ -313,13 +325,17 @@ impl pb::learner_server::Learner for LearnerSvc {
                 let verdict = match verdict {
                     Ok(t) => {
                         let steps = t.env_steps() as u64;
-                        let admitted = Admitted { session, traj: t };
+                        let admitted = Admitted {
+                            session,
+                            chunk_id,
+                            traj: t,
+                        };
                         if st.chunks.send(admitted).await.is_err() {
                             // The core stopped taking chunks (shutdown or end of run): this
                             // one is not acked as accepted, so the actor knows it was not
                             // trained, and the stream ends.
                             closed = true;
-                            let why = if st.run().complete {
+                            let why = if st.run().complete || st.finished.load(Ordering::SeqCst) {
                                 Rejection {
                                     reason: RejectReason::RunComplete,
                                     message: "the run is complete".into(),

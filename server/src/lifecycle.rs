@@ -27,6 +27,7 @@ use tokio_util::sync::CancellationToken;
 
 use boxpush_learner::config::TrainConfig;
 use boxpush_learner::ppo::Learner;
+use boxpush_learner::records::LedgerEntry;
 use boxpush_learner::train::{RunOptions, TrainSummary, Trainer};
 use prost::bytes::Bytes;
 
@@ -116,6 +117,7 @@ pub async fn run_learner(
         })?;
         write_hwm(dir, first.version);
     }
+    tracing::debug!(version = first.version, "weights published");
     let (wtx, wrx) = watch::channel(first);
     // Room for two chunks: enough to keep actors busy during an update, small enough that
     // data never gets much staler than one version.
@@ -312,6 +314,9 @@ fn core_loop(
         }
     }
     let complete = trainer.done();
+    if complete {
+        state.budget_spent();
+    }
     // Nothing acked may be lost: stop the queue (senders now fail, so later chunks are not
     // acked), take what is in it, and train it with the partial batch.
     rx.close();
@@ -443,6 +448,12 @@ impl BatchFill {
     }
 }
 
+/// A session's name in the ledger and in logs: a hash of its token (a credential, never
+/// written down). The actor logs its acks under the same name.
+fn session_tag(token: &str) -> String {
+    format!("{:016x}", boxpush_policy::nets::name_hash(token))
+}
+
 /// One update that no chunk can make fail: if the update is refused as non-finite, every
 /// chunk is probed on its own, the ones that are non-finite alone are dropped (their
 /// sessions get a strike), and the update is redone with the rest once. Returns the env steps
@@ -454,17 +465,26 @@ fn train_robust(
     state: &LearnerState,
     publish: &dyn Fn(&Learner) -> boxpush_learner::Result<()>,
 ) -> Result<u64> {
+    let entry = |a: &Admitted| LedgerEntry {
+        actor: a.traj.actor_id.clone(),
+        session: session_tag(&a.session),
+        chunk: a.chunk_id,
+        steps: a.traj.env_steps() as u64,
+    };
+    let ledger: Vec<LedgerEntry> = batch.iter().map(entry).collect();
     let (sessions, trajs): (Vec<String>, Vec<Trajectory>) =
         batch.into_iter().map(|a| (a.session, a.traj)).unzip();
-    let stats = trainer.step_then(&trajs, wait_ms, publish)?;
+    let stats = trainer.step_then(&trajs, &ledger, wait_ms, publish)?;
     if stats.refused.is_none() {
         return Ok(0);
     }
     let mut keep = Vec::new();
+    let mut keep_ledger = Vec::new();
     let mut dropped = 0u64;
-    for (session, traj) in sessions.iter().zip(trajs) {
+    for ((session, traj), e) in sessions.iter().zip(trajs).zip(ledger) {
         if trainer.learner.probe(&traj)? {
             keep.push(traj);
+            keep_ledger.push(e);
         } else {
             dropped += traj.env_steps() as u64;
             if let Some((actor, strikes)) = state.strike(session) {
@@ -481,7 +501,7 @@ fn train_robust(
         return Ok(keep.iter().map(|t| t.env_steps() as u64).sum());
     }
     if !keep.is_empty() {
-        let stats = trainer.step_then(&keep, wait_ms, publish)?;
+        let stats = trainer.step_then(&keep, &keep_ledger, wait_ms, publish)?;
         if stats.refused.is_some() {
             tracing::warn!("update without the bad chunks still non-finite; batch skipped");
             dropped += keep.iter().map(|t| t.env_steps() as u64).sum::<u64>();
@@ -529,6 +549,7 @@ mod tests {
     fn chunk(session: &str, id: u64) -> Admitted {
         Admitted {
             session: session.into(),
+            chunk_id: id,
             traj: Trajectory {
                 actor_id: session.into(),
                 steps: 64,

@@ -496,7 +496,7 @@ mod tests {
             let out = run_epochs(
                 &obj,
                 &rows,
-                &[w.clone()],
+                std::slice::from_ref(&w),
                 &mut opt,
                 &epochs(4, target),
                 &mut t,
@@ -525,7 +525,16 @@ mod tests {
         let mut t = PhaseTimes::default();
         let mut e = epochs(1, 0.0);
         e.num_minibatches = 1;
-        let out = run_epochs(&obj, &[0], &[w.clone()], &mut opt, &e, &mut t, || Ok(())).unwrap();
+        let out = run_epochs(
+            &obj,
+            &[0],
+            std::slice::from_ref(&w),
+            &mut opt,
+            &e,
+            &mut t,
+            || Ok(()),
+        )
+        .unwrap();
         assert!((out.grad_norm - 5.0).abs() < 1e-6, "{}", out.grad_norm);
         let got = w.as_tensor().to_vec1::<f32>().unwrap();
         let want = [-0.6f32 / 0.600_01, -0.8 / 0.800_01];
@@ -555,7 +564,7 @@ mod tests {
         let out = run_epochs(
             &obj,
             &rows,
-            &[w.clone()],
+            std::slice::from_ref(&w),
             &mut opt,
             &epochs(2, 0.0),
             &mut t,
@@ -567,14 +576,23 @@ mod tests {
         let fine = fine_obj(&w);
         let mut e = epochs(2, 0.0);
         e.dry = true;
-        let out = run_epochs(&fine, &rows, &[w.clone()], &mut opt, &e, &mut t, || Ok(())).unwrap();
+        let out = run_epochs(
+            &fine,
+            &rows,
+            std::slice::from_ref(&w),
+            &mut opt,
+            &e,
+            &mut t,
+            || Ok(()),
+        )
+        .unwrap();
         assert!(out.refused.is_none());
         assert_eq!(fine.seen.into_inner().len(), 1, "one pass, one minibatch");
         assert_eq!(w.as_tensor().to_vec1::<f32>().unwrap(), [0.0]);
         let empty = run_epochs(
             &fine_obj(&w),
             &[],
-            &[w.clone()],
+            std::slice::from_ref(&w),
             &mut opt,
             &epochs(1, 0.0),
             &mut t,
