@@ -9,6 +9,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         out.join("boxpush_descriptor.bin"),
         prost::Message::encode_to_vec(&fds),
     )?;
+    // `prost::Name` on every message: the bounded decoder looks a message's schema up by name.
+    let mut config = tonic_prost_build::Config::new();
+    config.enable_type_names();
     tonic_prost_build::configure()
         .build_server(true)
         .build_client(true)
@@ -16,7 +19,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .codec_path("crate::codec::BulkCodec")
         // One shared buffer per weights version: every watcher's message refers to it.
         .bytes(".boxpush.v1.Weights.safetensors")
-        .compile_fds(fds)?;
+        .compile_fds_with_config(fds, config)?;
     println!("cargo:rerun-if-changed=boxpush");
     Ok(())
 }

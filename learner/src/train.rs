@@ -375,7 +375,9 @@ impl Trainer {
     /// Builds (or resumes) the learner and opens the run folder.
     pub fn new(cfg: &TrainConfig, opts: &RunOptions) -> Result<Self> {
         let (learner, episodes) = make_learner(cfg, opts)?;
-        let resumed_at = (opts.resume && learner.updates > 0).then_some(learner.updates);
+        // A resume keeps the records up to its checkpoint (none at all when the run never
+        // checkpointed: it starts over), so no update is counted twice.
+        let resumed_at = opts.resume.then_some(learner.updates);
         let records = match &opts.run_dir {
             Some(d) => Some(RunDir::open(d, &learner.cfg, resumed_at)?),
             None => None,

@@ -12,11 +12,11 @@
 use std::any::{Any, TypeId};
 use std::marker::PhantomData;
 
-use prost::Message;
 use prost::bytes::{Buf, BufMut, Bytes};
 use prost::encoding::{
     DecodeContext, WireType, decode_key, decode_varint, encode_key, encode_varint, skip_field,
 };
+use prost::{Message, Name};
 use tonic::Status;
 use tonic::codec::{Codec, DecodeBuf, Decoder, EncodeBuf, Encoder};
 
@@ -37,7 +37,7 @@ impl<T, U> Default for BulkCodec<T, U> {
 impl<T, U> Codec for BulkCodec<T, U>
 where
     T: Message + Send + 'static,
-    U: Message + Default + Send + 'static,
+    U: Message + Name + Default + Send + 'static,
 {
     type Encode = T;
     type Decode = U;
@@ -127,11 +127,11 @@ pub enum DecodeError {
 }
 
 /// Decodes an `M` in bulk if `U` is one (`None` if it is not).
-fn decode_as<M: Bulk, U: 'static>(buf: &mut DecodeBuf<'_>) -> Option<Result<U, DecodeError>> {
+fn decode_as<M: Bulk, U: 'static>(bytes: &Bytes) -> Option<Result<U, DecodeError>> {
     if TypeId::of::<U>() != TypeId::of::<M>() {
         return None;
     }
-    let bytes = buf.copy_to_bytes(buf.remaining());
+    let bytes = bytes.clone();
     // `U` is `M` (checked above), so the cast cannot fail.
     decode_bulk::<M>(bytes)
         .map(|m| same::<M, U>(m).ok())
@@ -154,15 +154,20 @@ impl<T: Message + 'static> Encoder for BulkEncoder<T> {
     }
 }
 
-impl<U: Message + Default + 'static> Decoder for BulkDecoder<U> {
+impl<U: Message + Name + Default + 'static> Decoder for BulkDecoder<U> {
     type Item = U;
     type Error = Status;
 
+    /// Checks the message's bounds ([`crate::bounded`]) before anything is allocated for it,
+    /// answering RESOURCE_EXHAUSTED when decoding would take too much, then decodes it.
     fn decode(&mut self, buf: &mut DecodeBuf<'_>) -> Result<Option<U>, Status> {
-        let decoded = decode_as::<pb::TrajectoryChunk, U>(buf)
-            .or_else(|| decode_as::<pb::ActRequest, U>(buf))
-            .or_else(|| decode_as::<pb::ActResponse, U>(buf))
-            .unwrap_or_else(|| U::decode(buf).map_err(DecodeError::from));
+        let bytes = buf.copy_to_bytes(buf.remaining());
+        crate::bounded::check(&U::full_name(), &bytes)
+            .map_err(|e| Status::resource_exhausted(e.to_string()))?;
+        let decoded = decode_as::<pb::TrajectoryChunk, U>(&bytes)
+            .or_else(|| decode_as::<pb::ActRequest, U>(&bytes))
+            .or_else(|| decode_as::<pb::ActResponse, U>(&bytes))
+            .unwrap_or_else(|| U::decode(bytes).map_err(DecodeError::from));
         decoded
             .map(Some)
             .map_err(|e| Status::internal(format!("decoding a message: {e}")))

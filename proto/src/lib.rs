@@ -2,6 +2,8 @@
 //!
 //! - [`pb`]: generated messages, clients and servers (tonic/prost), used only at the edges.
 //! - [`codec`]: the gRPC codec, prost's with a bulk path for a chunk's float arrays.
+//! - [`bounded`]: the pre-scan that refuses a message whose decoded form would be far larger
+//!   than its wire form, before anything is allocated for it.
 //! - [`convert`]: `TryFrom` both ways between wire messages and crate types, so generated types
 //!   never leak into the simulator or the learner.
 //! - [`FILE_DESCRIPTOR_SET`]: for gRPC server reflection.
@@ -10,6 +12,7 @@
 //! `warehouse` is ≈ 2 MB, weights are ≈ 100 KB, so 64 MiB leaves room for large rollouts while
 //! still bounding what one message can make the server allocate.
 
+pub mod bounded;
 pub mod codec;
 pub mod convert;
 

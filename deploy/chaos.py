@@ -1,0 +1,341 @@
+#!/usr/bin/env python3
+"""A chaos soak of the compose cluster: faults at seeded random times, then an account of
+every chunk the actors saw acknowledged against the chunks the learner trained.
+
+Run it through deploy/chaos.sh, which builds what it needs. The faults:
+  kill_actor       kill -9 of one actor (compose restarts it: restart on-failure)
+  kill_learner     kill -9 of the learner (compose restarts it; it resumes with --resume)
+  partition_actor  one actor off the network for 5-30 s (docker network disconnect/connect)
+  pause            one container (learner or actor) paused for 3-10 s (docker pause/unpause)
+  restart_all      every container restarted at once (SIGTERM, then start)
+Nothing is restarted by hand: recovery is the restart policy's and the processes' own.
+
+The account (DIR/chaos-report.json):
+  acked_chunks      chunks the actors logged as acknowledged ("chunk acked", per actor and
+                    session)
+  trained_chunks    rows of the learner's ledger (ledger.jsonl: every chunk an applied update
+                    trained, written before the update's checkpoint, trimmed on resume to what
+                    the checkpoint holds)
+  acked_not_trained acknowledged, never trained; those acknowledged by a learner process that
+                    was then killed with kill -9 are acked_not_trained_in_learner_crashes
+  trained_twice     ledger rows naming the same (actor, session, chunk) twice
+  versions_strictly_increasing  the weight versions the learner published, across restarts
+  eval_success      deterministic eval of the final checkpoint (100 episodes)
+  faults            kind, at_s (seconds into the soak), recovered_s (to the next update)
+"""
+
+import argparse
+import datetime as dt
+import json
+import os
+import random
+import socket
+import subprocess
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+KINDS = ["kill_actor", "kill_learner", "partition_actor", "pause", "restart_all"]
+
+
+def sh(*args, check=True, capture=True):
+    r = subprocess.run(list(args), capture_output=capture, text=True)
+    if check and r.returncode != 0:
+        raise RuntimeError(f"{' '.join(args)}: {r.stderr.strip()}")
+    return r.stdout.strip() if capture else ""
+
+
+def compose_bin():
+    if subprocess.run(["docker", "compose", "version"], capture_output=True).returncode == 0:
+        return ["docker", "compose"]
+    return ["docker-compose"]
+
+
+def free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def parse_ts(s):
+    s = s.rstrip("Z")
+    if "." in s:
+        head, frac = s.split(".", 1)
+        s = f"{head}.{frac[:6]}"
+    return dt.datetime.fromisoformat(s).replace(tzinfo=dt.timezone.utc).timestamp()
+
+
+def json_lines(text):
+    """The JSON log lines of `docker logs -t` output: (docker time, record)."""
+    for line in text.splitlines():
+        stamp, _, rest = line.partition(" ")
+        rest = rest.strip()
+        if not rest.startswith("{"):
+            yield parse_ts(stamp), None, rest
+            continue
+        try:
+            yield parse_ts(stamp), json.loads(rest), rest
+        except ValueError:
+            continue
+
+
+class Cluster:
+    def __init__(self, a, out):
+        self.project = f"boxpush-chaos-{os.getpid()}"
+        self.port = free_port()
+        self.env = dict(
+            os.environ,
+            SCENARIO=a.scenario,
+            ALGO=a.algo,
+            STEPS=str(a.steps),
+            CHECKPOINT_INTERVAL="1",
+            LOG_FORMAT="json",
+            LEARNER_LOG="info,boxpush_server::lifecycle=debug",
+            ACTOR_LOG="info,boxpush_actor::run=debug",
+            PORT=str(self.port),
+            BOXPUSH_TOKEN=a.token,
+        )
+        self.dc = compose_bin() + ["-p", self.project, "-f", os.path.join(HERE, "docker-compose.yml")]
+        self.out = out
+
+    def run(self, *args, check=True):
+        r = subprocess.run(self.dc + list(args), env=self.env, capture_output=True, text=True)
+        if check and r.returncode != 0:
+            raise RuntimeError(f"compose {' '.join(args)}: {r.stderr.strip()}")
+        return r.stdout.strip()
+
+    def ids(self, service):
+        return [c for c in self.run("ps", "-q", service).split() if c]
+
+    def health(self):
+        ids = self.ids("learner")
+        if not ids:
+            return ""
+        return sh("docker", "inspect", "-f", "{{.State.Health.Status}}", ids[0], check=False)
+
+    def network(self):
+        ids = self.ids("learner")
+        nets = sh("docker", "inspect", "-f", "{{range $k, $v := .NetworkSettings.Networks}}{{$k}} {{end}}", ids[0])
+        return nets.split()[0]
+
+
+def inject(c, kind, rng, log):
+    """Injects one fault; returns when the fault's own action is over."""
+    actors = c.ids("actor")
+    learner = c.ids("learner")
+    if kind == "kill_actor":
+        victim = rng.choice(actors)
+        sh("docker", "kill", "-s", "KILL", victim, check=False)
+        return {"target": victim[:12]}
+    if kind == "kill_learner":
+        sh("docker", "kill", "-s", "KILL", learner[0], check=False)
+        return {"target": "learner"}
+    if kind == "partition_actor":
+        victim = rng.choice(actors)
+        net = c.network()
+        secs = rng.uniform(5, 30)
+        sh("docker", "network", "disconnect", net, victim, check=False)
+        time.sleep(secs)
+        sh("docker", "network", "connect", net, victim, check=False)
+        return {"target": victim[:12], "seconds": round(secs, 1)}
+    if kind == "pause":
+        victim = rng.choice(actors + learner)
+        secs = rng.uniform(3, 10)
+        sh("docker", "pause", victim, check=False)
+        time.sleep(secs)
+        sh("docker", "unpause", victim, check=False)
+        return {"target": "learner" if victim in learner else victim[:12], "seconds": round(secs, 1)}
+    if kind == "restart_all":
+        sh("docker", "restart", "-t", "20", *(learner + actors), check=False)
+        return {"target": "all"}
+    raise ValueError(kind)
+
+
+def schedule(rng, minutes):
+    """Fault times (s into the soak) and kinds: every kind once in a shuffled first round,
+    then random kinds; about one fault every 30 s after a 20 s warm-up."""
+    span = minutes * 60
+    n = max(len(KINDS), int((span - 40) / 30))
+    times = sorted(rng.uniform(20, span - 20) for _ in range(n))
+    first = KINDS[:]
+    rng.shuffle(first)
+    kinds = first + [rng.choice(KINDS) for _ in range(n - len(first))]
+    return list(zip(times, kinds))
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--minutes", type=float, required=True)
+    p.add_argument("--scenario", default="pair-large")
+    p.add_argument("--algo", default="mappo")
+    p.add_argument("--actors", type=int, default=3)
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--out", default=None)
+    p.add_argument("--steps", type=int, default=10**12, help="the learner's step budget")
+    p.add_argument("--check", action="store_true", help="exit 1 unless the soak's invariants hold")
+    p.add_argument("--min-eval", type=float, default=0.9, help="with --check: the least eval success")
+    p.add_argument("--binary", default=os.path.join(HERE, "..", "target", "release", "boxpush"))
+    a = p.parse_args()
+    a.token = "chaos-" + os.urandom(8).hex()
+    out = os.path.abspath(a.out or f"runs/chaos-{int(time.time())}")
+    os.makedirs(out, exist_ok=True)
+    rng = random.Random(a.seed)
+    c = Cluster(a, out)
+    plan = schedule(rng, a.minutes)
+    faults = []
+    try:
+        c.run("up", "-d", "--scale", f"actor={a.actors}")
+        deadline = time.time() + 120
+        while c.health() != "healthy":
+            if time.time() > deadline:
+                raise RuntimeError("the learner never became healthy")
+            time.sleep(1)
+        t0 = time.time()
+        print(f"cluster up: {a.actors} actors, {a.scenario} {a.algo}; {len(plan)} faults over {a.minutes} min", flush=True)
+        for at, kind in plan:
+            wait = t0 + at - time.time()
+            if wait > 0:
+                time.sleep(wait)
+            start = time.time()
+            detail = inject(c, kind, rng, faults)
+            faults.append({"kind": kind, "at_s": round(start - t0, 2), "wall": start,
+                           "done": time.time(), **detail})
+            print(f"{start - t0:7.1f} s  {kind} {detail}", flush=True)
+        end = t0 + a.minutes * 60
+        if end > time.time():
+            time.sleep(end - time.time())
+        # Graceful end: actors flush, then the learner drains, trains and checkpoints.
+        for cid in c.ids("actor"):
+            sh("docker", "stop", "-t", "20", cid, check=False)
+        for cid in c.ids("learner"):
+            sh("docker", "stop", "-t", "60", cid, check=False)
+        logs = {"learner": "", "actors": {}}
+        for cid in c.ids("learner"):
+            logs["learner"] = sh("docker", "logs", "-t", cid, check=False) + "\n" + subprocess.run(
+                ["docker", "logs", "-t", cid], capture_output=True, text=True).stderr
+        for cid in c.ids("actor"):
+            r = subprocess.run(["docker", "logs", "-t", cid], capture_output=True, text=True)
+            logs["actors"][cid[:12]] = r.stdout + "\n" + r.stderr
+        with open(os.path.join(out, "learner.log"), "w") as f:
+            f.write(logs["learner"])
+        for k, v in logs["actors"].items():
+            with open(os.path.join(out, f"actor-{k}.log"), "w") as f:
+                f.write(v)
+        run = os.path.join(out, "run")
+        subprocess.run(["rm", "-rf", run])
+        sh("docker", "cp", f"{c.ids('learner')[0]}:/runs/compose", run)
+    finally:
+        c.run("down", "-v", check=False)
+    report = account(a, out, faults, logs)
+    with open(os.path.join(out, "chaos-report.json"), "w") as f:
+        json.dump(report, f, indent=2)
+    print(json.dumps({k: v for k, v in report.items() if k != "faults"}, indent=2))
+    if a.check:
+        problems = verdict(report, a)
+        for pr in problems:
+            print(f"FAILED: {pr}", file=sys.stderr)
+        sys.exit(1 if problems else 0)
+
+
+def account(a, out, faults, logs):
+    acked = {}
+    for name, text in logs["actors"].items():
+        for ts, rec, _ in json_lines(text):
+            f = (rec or {}).get("fields", {})
+            if f.get("message") == "chunk acked":
+                acked[(f["actor"], f["session"], int(f["chunk"]))] = (ts, int(f.get("steps", 0)))
+    rows = []
+    ledger = os.path.join(out, "run", "ledger.jsonl")
+    if os.path.exists(ledger):
+        with open(ledger) as f:
+            rows = [json.loads(l) for l in f if l.strip()]
+    trained = [(r["actor"], r["session"], int(r["chunk"])) for r in rows]
+    trained_set = set(trained)
+    # Learner processes: each one starts with "listening on"; one that a kill_learner fault
+    # ended is a crash.
+    starts, versions, updates = [], [], []
+    for ts, rec, raw in json_lines(logs["learner"]):
+        if rec is None:
+            if raw.startswith("listening on"):
+                starts.append(ts)
+            continue
+        f = rec.get("fields", {})
+        if f.get("message") == "weights published" and "version" in f:
+            versions.append(int(f["version"]))
+        if f.get("message") == "update done" and "update" in f:
+            updates.append(ts)
+    kills = [f["wall"] for f in faults if f["kind"] == "kill_learner"]
+    crash_windows = []
+    for k in kills:
+        begun = max([s for s in starts if s <= k], default=0.0)
+        crash_windows.append((begun, k))
+    lost = sorted(set(acked) - trained_set)
+    in_crash, outside = [], []
+    per_crash = {}
+    for key in lost:
+        ts = acked[key][0]
+        hit = next((i for i, (b, e) in enumerate(crash_windows) if b <= ts <= e + 1.0), None)
+        if hit is None:
+            outside.append(key)
+        else:
+            in_crash.append(key)
+            per_crash[(hit, key[0])] = per_crash.get((hit, key[0]), 0) + 1
+    report_faults = []
+    for f in faults:
+        nxt = next((u for u in updates if u > f["done"]), None)
+        report_faults.append({
+            "kind": f["kind"],
+            "at_s": f["at_s"],
+            "recovered_s": round(nxt - f["wall"], 2) if nxt else None,
+            **{k: v for k, v in f.items() if k not in ("kind", "at_s", "wall", "done")},
+        })
+    eval_success = None
+    try:
+        ev = sh(a.binary, "eval", "--checkpoint", os.path.join(out, "run"), "--episodes", "100",
+                "--deterministic", "--json")
+        eval_success = json.loads(ev.splitlines()[-1])["success_rate"]
+    except Exception as e:  # the report still says what it could count
+        print(f"eval failed: {e}", file=sys.stderr)
+    return {
+        "minutes": a.minutes,
+        "scenario": a.scenario,
+        "algo": a.algo,
+        "actors": a.actors,
+        "seed": a.seed,
+        "faults": report_faults,
+        "acked_chunks": len(acked),
+        "trained_chunks": len(trained),
+        "acked_not_trained": len(lost),
+        "acked_not_trained_in_learner_crashes": len(in_crash),
+        "acked_not_trained_outside_learner_crashes": len(outside),
+        "learner_crashes": len(kills),
+        "max_lost_per_actor_per_crash": max(per_crash.values(), default=0),
+        "trained_twice": len(trained) - len(trained_set),
+        "versions_strictly_increasing": all(b > a_ for a_, b in zip(versions, versions[1:])),
+        "versions_published": len(versions),
+        "updates": len(rows and {r["update"] for r in rows}),
+        "eval_success": eval_success,
+    }
+
+
+def verdict(r, a):
+    problems = []
+    if r["trained_twice"]:
+        problems.append(f"{r['trained_twice']} chunks trained twice")
+    if r["acked_not_trained_outside_learner_crashes"]:
+        problems.append(f"{r['acked_not_trained_outside_learner_crashes']} acknowledged chunks lost outside learner crashes")
+    if r["max_lost_per_actor_per_crash"] > 2:
+        problems.append(f"a learner crash lost {r['max_lost_per_actor_per_crash']} chunks of one actor (> 2)")
+    if not r["versions_strictly_increasing"]:
+        problems.append("weight versions did not increase strictly")
+    if r["acked_chunks"] == 0 or r["trained_chunks"] == 0:
+        problems.append("nothing was acknowledged or trained")
+    if any(f["recovered_s"] is None for f in r["faults"]):
+        problems.append("training did not resume after a fault")
+    if r["eval_success"] is None or r["eval_success"] < a.min_eval:
+        problems.append(f"final eval success {r['eval_success']} < {a.min_eval}")
+    return problems
+
+
+if __name__ == "__main__":
+    main()

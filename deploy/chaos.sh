@@ -1,0 +1,10 @@
+#!/usr/bin/env bash
+# A chaos soak of the compose cluster; see deploy/chaos.py for the faults and the account.
+#   bash deploy/chaos.sh --minutes M [--scenario S] [--actors N] [--seed K] [--out DIR] [--check]
+# Writes DIR/chaos-report.json (default DIR: runs/chaos-<time>). Builds the image and the host
+# binary (for the final eval) when they are missing.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+[ -x target/release/boxpush ] || cargo build --release --bin boxpush
+docker image inspect boxpush:dev >/dev/null 2>&1 || bash deploy/build-image.sh
+exec python3 deploy/chaos.py "$@"
