@@ -4,10 +4,10 @@
 //! a server's own certificate, which is exactly what `openssl req -x509` makes; this command
 //! makes what TLS needs instead: a CA (`ca.pem`, `ca-key.pem`), a server certificate for the
 //! given hosts signed by it (`server.pem`, `server-key.pem`), and optionally client
-//! certificates for mutual TLS (`<name>.pem`, `<name>-key.pem`). Keys are written with mode
-//! 0600, and nothing is overwritten without `--force`.
+//! certificates for mutual TLS (`<name>.pem`, `<name>-key.pem`). Every file is written
+//! atomically, keys with mode 0600 from their first byte, and nothing is overwritten without
+//! `--force`. The CA has path length 0: it signs end-entity certificates only.
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
@@ -24,7 +24,8 @@ pub struct CertsArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// Host names and IP addresses the server certificate is valid for, comma-separated
-    /// (its subject alternative names), e.g. `learner,localhost,127.0.0.1`.
+    /// (its subject alternative names), e.g. `boxpush-learner,localhost,127.0.0.1` (the name
+    /// clients dial: the Kubernetes Service, the compose service `learner`).
     #[arg(long, value_delimiter = ',', required = true)]
     pub hosts: Vec<String>,
     /// Validity in days.
@@ -38,33 +39,17 @@ pub struct CertsArgs {
     pub force: bool,
 }
 
-fn write_file(path: &Path, text: &str, secret: bool, force: bool) -> Result<()> {
-    let mut opts = std::fs::OpenOptions::new();
-    opts.write(true);
-    if force {
-        opts.create(true).truncate(true);
+/// Writes one file atomically: a key with mode 0600 from its first byte, a certificate
+/// readable by all (a temporary name beside it, then a rename, also over an old file with
+/// `--force`).
+fn write_file(path: &Path, text: &str, secret: bool) -> Result<()> {
+    if secret {
+        boxpush_learner::private::write(path, text.as_bytes())
+            .with_context(|| format!("writing {}", path.display()))?;
     } else {
-        opts.create_new(true);
-    }
-    #[cfg(unix)]
-    if secret {
-        use std::os::unix::fs::OpenOptionsExt;
-        opts.mode(0o600);
-    }
-    let mut f = opts.open(path).with_context(|| {
-        if path.exists() && !force {
-            format!("{} exists; pass --force to overwrite it", path.display())
-        } else {
-            format!("writing {}", path.display())
-        }
-    })?;
-    f.write_all(text.as_bytes())
-        .with_context(|| format!("writing {}", path.display()))?;
-    #[cfg(unix)]
-    if secret {
-        // A pre-existing file keeps its mode on truncate; set it explicitly.
-        use std::os::unix::fs::PermissionsExt;
-        std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o600))?;
+        let tmp = path.with_extension("pem.tmp");
+        std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
+        std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())
 }
@@ -115,7 +100,8 @@ pub fn make(a: &CertsArgs) -> Result<Vec<PathBuf>> {
     }
 
     let mut ca = CertificateParams::new(Vec::<String>::new())?;
-    ca.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
+    // Path length 0: the CA signs end-entity certificates only, never another CA.
+    ca.is_ca = IsCa::Ca(BasicConstraints::Constrained(0));
     ca.distinguished_name
         .push(DnType::CommonName, "boxpush private CA");
     ca.key_usages = vec![
@@ -144,7 +130,7 @@ pub fn make(a: &CertsArgs) -> Result<Vec<PathBuf>> {
     let mut written = Vec::new();
     let mut put = |name: &str, text: String, secret: bool| -> Result<()> {
         let p = a.out.join(name);
-        write_file(&p, &text, secret, a.force)?;
+        write_file(&p, &text, secret)?;
         written.push(p);
         Ok(())
     };

@@ -61,7 +61,7 @@ fn io(path: &Path) -> impl Fn(std::io::Error) -> LearnerError + '_ {
 
 /// Writes a checkpoint of `learner` into `dir`; returns the `.safetensors` path.
 pub fn save(dir: &Path, learner: &Learner, episodes: u64) -> Result<PathBuf> {
-    std::fs::create_dir_all(dir).map_err(io(dir))?;
+    crate::private::create_dir(dir).map_err(io(dir))?;
     let stem = format!("update_{:06}", learner.updates);
     let mut tensors: Vec<(String, Tensor)> = named_vars(&learner.model.varmap, "")
         .into_iter()
@@ -108,12 +108,16 @@ pub fn save(dir: &Path, learner: &Learner, episodes: u64) -> Result<PathBuf> {
 }
 
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = path.with_extension("tmp");
-    let r = std::fs::write(&tmp, bytes).and_then(|_| std::fs::rename(&tmp, path));
-    if r.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    r.map_err(io(path))
+    crate::private::write(path, bytes).map_err(io(path))
+}
+
+/// The update number in a checkpoint's file name (`update_000123.safetensors` → 123).
+fn update_number(p: &Path) -> Option<u64> {
+    p.file_stem()?
+        .to_str()?
+        .strip_prefix("update_")?
+        .parse()
+        .ok()
 }
 
 /// Resolves a checkpoint path: a `.safetensors` file, a `checkpoints/` folder or a run folder
@@ -127,15 +131,21 @@ pub fn resolve(path: &Path) -> Result<PathBuf> {
     } else {
         path.to_path_buf()
     };
-    let mut best: Option<PathBuf> = None;
+    // The newest is the highest update number, compared as a number (names compared as text
+    // would put update_1000000 before update_999999).
+    let mut best: Option<(u64, PathBuf)> = None;
     for entry in std::fs::read_dir(&dir).map_err(io(&dir))? {
         let p = entry.map_err(io(&dir))?.path();
         let complete =
             p.extension().is_some_and(|e| e == "safetensors") && p.with_extension("json").is_file();
-        if complete && best.as_ref().is_none_or(|b| p.file_name() > b.file_name()) {
-            best = Some(p);
+        let Some(n) = update_number(&p).filter(|_| complete) else {
+            continue;
+        };
+        if best.as_ref().is_none_or(|(b, _)| n > *b) {
+            best = Some((n, p));
         }
     }
+    let best = best.map(|(_, p)| p);
     best.ok_or_else(|| LearnerError::NoCheckpoint {
         dir: dir.display().to_string(),
     })

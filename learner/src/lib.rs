@@ -17,7 +17,9 @@
 //! - [`high_level`]: the learned high level of the hierarchy, trained by the same loop.
 //! - [`train`]: the training driver ([`train::Trainer`]) and inline training.
 //! - [`checkpoint`]: safetensors checkpoints with optimiser state and counters.
-//! - [`records`]: run folders (config.json, metrics.jsonl, timings.jsonl).
+//! - [`records`]: run folders (config.json, metrics.jsonl, timings.jsonl, ledger.jsonl).
+//! - [`private`]: files only their owner can read (0600, written atomically) and run
+//!   folders (0700).
 //! - [`eval`]: deterministic or sampled evaluation of a checkpoint.
 //! - [`bench`]: the update alone on synthetic data (`boxpush bench update`).
 //! - [`error`]: the crate's error type, [`LearnerError`].
@@ -34,6 +36,7 @@ pub mod high_level;
 pub mod loss;
 pub mod optim;
 pub mod ppo;
+pub mod private;
 pub mod records;
 pub mod train;
 

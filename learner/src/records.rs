@@ -1,6 +1,6 @@
 //! Run folders: `config.json`, `metrics.jsonl`, `timings.jsonl` and `checkpoints/`.
 
-use std::fs::{File, OpenOptions};
+use std::fs::File;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -55,10 +55,10 @@ pub fn git_commit() -> String {
 /// Writes a run folder's `config.json` (the resolved config and the commit) and returns its
 /// path: what a run's child processes and later readers load ([`TrainConfig::from_saved`]).
 pub fn write_config(root: &Path, cfg: &TrainConfig) -> Result<PathBuf> {
-    std::fs::create_dir_all(root).map_err(io(root))?;
+    crate::private::create_dir(root).map_err(io(root))?;
     let config = serde_json::json!({ "config": cfg, "git_commit": git_commit() });
     let path = root.join("config.json");
-    std::fs::write(&path, serde_json::to_vec_pretty(&config)?).map_err(io(&path))?;
+    crate::private::write(&path, &serde_json::to_vec_pretty(&config)?).map_err(io(&path))?;
     Ok(path)
 }
 
@@ -68,7 +68,8 @@ impl RunDir {
     /// updates died with the old process and will be redone, so the records never count an
     /// update twice.
     pub fn open(root: &Path, cfg: &TrainConfig, resumed_at: Option<u64>) -> Result<Self> {
-        std::fs::create_dir_all(root.join("checkpoints")).map_err(io(root))?;
+        crate::private::create_dir(root).map_err(io(root))?;
+        crate::private::create_dir(&root.join("checkpoints")).map_err(io(root))?;
         if let Some(u) = resumed_at {
             for name in ["metrics.jsonl", "timings.jsonl", "ledger.jsonl"] {
                 let p = root.join(name);
@@ -83,18 +84,14 @@ impl RunDir {
                         })
                         .map(|l| format!("{l}\n"))
                         .collect();
-                    std::fs::write(&p, kept).map_err(io(&p))?;
+                    crate::private::write(&p, kept.as_bytes()).map_err(io(&p))?;
                 }
             }
         }
         write_config(root, cfg)?;
         let append = |name: &str| -> Result<File> {
             let p = root.join(name);
-            OpenOptions::new()
-                .create(true)
-                .append(true)
-                .open(&p)
-                .map_err(io(&p))
+            crate::private::append(&p).map_err(io(&p))
         };
         Ok(Self {
             root: root.to_path_buf(),
