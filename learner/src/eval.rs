@@ -129,6 +129,55 @@ pub fn evaluate(
             threads: 1,
         },
     )?;
+    let sm = run_episodes(&agent, &mut env, episodes, seed, deterministic)?;
+    Ok(EvalReport {
+        checkpoint: path.display().to_string(),
+        scenario: meta.config.scenario.clone(),
+        episodes,
+        success_rate: sm.success_rate,
+        mean_return: sm.mean_return,
+        boxes_delivered_frac: sm.boxes_delivered_frac,
+        large_delivered_frac: sm.large_delivered_frac,
+        small_delivered_frac: sm.small_delivered_frac,
+        mean_episode_steps: sm.mean_episode_steps,
+        policy_version: meta.version,
+    })
+}
+
+/// A deterministic eval of in-memory actor weights (`Learner::actor_weights`) on curriculum
+/// stage `stage` of `cfg`: `episodes` episodes from seed `seed` (disjoint from training's).
+pub fn evaluate_weights(
+    cfg: &crate::config::TrainConfig,
+    stage: usize,
+    weights: &[u8],
+    episodes: usize,
+    seed: u64,
+) -> Result<boxpush_sim::Summary> {
+    let rc = cfg.rollout_at(stage)?;
+    let (scenario, _) = rc.scenario()?;
+    let (varmap, agent) = build_agent(&rc.arch, scenario.spec(), &rc.hierarchy)?;
+    import(&varmap, "", weights)?;
+    let mut env = VecEnv::new(
+        scenario,
+        VecEnvConfig {
+            num_envs: episodes.clamp(1, 16),
+            seed: seed.wrapping_add(1 << 41),
+            group_size: 1,
+            threads: 1,
+        },
+    )?;
+    run_episodes(&agent, &mut env, episodes, seed, true)
+}
+
+/// Runs `agent` on `env` until `episodes` episodes finish and summarises the first ones
+/// (deterministic for fixed seeds: envs finish in a fixed order).
+fn run_episodes(
+    agent: &Agent,
+    env: &mut VecEnv,
+    episodes: usize,
+    seed: u64,
+    deterministic: bool,
+) -> Result<boxpush_sim::Summary> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut done = Vec::new();
     let mut plans = vec![Plan::default(); env.num_envs()];
@@ -148,17 +197,5 @@ pub fn evaluate(
         done.extend(env.drain_episodes());
     }
     done.truncate(episodes);
-    let sm = boxpush_sim::summarize(&done);
-    Ok(EvalReport {
-        checkpoint: path.display().to_string(),
-        scenario: meta.config.scenario.clone(),
-        episodes,
-        success_rate: sm.success_rate,
-        mean_return: sm.mean_return,
-        boxes_delivered_frac: sm.boxes_delivered_frac,
-        large_delivered_frac: sm.large_delivered_frac,
-        small_delivered_frac: sm.small_delivered_frac,
-        mean_episode_steps: sm.mean_episode_steps,
-        policy_version: meta.version,
-    })
+    Ok(boxpush_sim::summarize(&done))
 }

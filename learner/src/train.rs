@@ -340,6 +340,11 @@ pub struct Trainer {
     observer: Option<Observer>,
 }
 
+/// Updates between the curriculum's evals of the current stage.
+pub const CURRICULUM_EVERY: u64 = 10;
+/// Deterministic episodes of a curriculum eval.
+pub const CURRICULUM_EPISODES: usize = 32;
+
 /// A callback on every update ([`Trainer::observe`]).
 type Observer = Box<dyn FnMut(&UpdateReport<'_>) + Send>;
 
@@ -460,7 +465,7 @@ impl Trainer {
             for t in ok {
                 self.window.extend(t.episodes.iter().copied());
             }
-            self.maybe_advance_stage();
+            self.maybe_advance_stage()?;
             applied(&self.learner)?;
         }
         let sps = self.sps();
@@ -518,15 +523,27 @@ impl Trainer {
         Ok(stats)
     }
 
-    /// Moves to the next curriculum stage once the current one's window (a full one, of this
-    /// stage's episodes only) reaches its `advance_at`.
-    fn maybe_advance_stage(&mut self) {
+    /// Moves to the next curriculum stage once the learner's own measurement of the current
+    /// policy on it reaches its `advance_at`: a deterministic eval of [`CURRICULUM_EPISODES`]
+    /// episodes of the stage's scenario every [`CURRICULUM_EVERY`] updates. The episode
+    /// summaries in chunks are peer-reported, so they feed the statistics, never this decision.
+    fn maybe_advance_stage(&mut self) -> Result<()> {
         let cfg = &self.learner.cfg;
         let Some(st) = cfg.curriculum.get(self.learner.stage) else {
-            return;
+            return Ok(());
         };
-        let w = self.window.summary();
-        if self.window.len() >= cfg.run.stats_window && w.boxes_delivered_frac >= st.advance_at {
+        if !self.learner.updates.is_multiple_of(CURRICULUM_EVERY) {
+            return Ok(());
+        }
+        let w = crate::eval::evaluate_weights(
+            cfg,
+            self.learner.stage,
+            &self.learner.actor_weights()?,
+            CURRICULUM_EPISODES,
+            self.learner.updates,
+        )?;
+        tracing::debug!(stage = %st.name, boxes = w.boxes_delivered_frac, "curriculum eval");
+        if w.boxes_delivered_frac >= st.advance_at {
             let next = cfg
                 .curriculum
                 .get(self.learner.stage + 1)
@@ -543,6 +560,7 @@ impl Trainer {
             self.window = EpisodeWindow::new(cfg.run.stats_window);
             self.window.total = total;
         }
+        Ok(())
     }
 
     /// Writes a final checkpoint (if there is a run folder).
