@@ -9,7 +9,13 @@
 //! - `GET /api/metrics?run=R&from=B`, `GET /api/timings?run=R&from=B`: the rows of
 //!   metrics.jsonl / timings.jsonl after byte offset B (the previous answer's `next`);
 //! - `GET /api/replay?run=R&seed=S`: an animated SVG of one deterministic episode of the run's
-//!   latest checkpoint, drawn by the simulator's renderer.
+//!   latest checkpoint, drawn by the simulator's renderer (one at a time, size-capped).
+//!
+//! It binds 127.0.0.1 by default and answers only requests whose `Host` names the address it
+//! listens on (or an `--allow-host` name), so a page elsewhere cannot reach it through DNS
+//! rebinding. With `--token`, every API call needs the token: open `/?token=T` once (a
+//! same-site cookie carries it afterwards) or send `Authorization: Bearer T`. Nothing outside
+//! `--runs` is served, symbolic links included, and error bodies name runs, never paths.
 
 use std::collections::BTreeMap;
 use std::net::SocketAddr;
@@ -32,15 +38,123 @@ pub struct DashboardArgs {
     /// Folder of run folders (for example runs/).
     #[arg(long, default_value = "runs")]
     pub runs: PathBuf,
-    /// Address to serve on.
+    /// Address to serve on (loopback by default: the dashboard has no TLS).
     #[arg(long, default_value = "127.0.0.1:8080")]
     pub listen: SocketAddr,
+    /// Also accept requests whose Host header is this name (a reverse proxy's); repeatable.
+    #[arg(long = "allow-host", value_name = "NAME")]
+    pub allow_hosts: Vec<String>,
+    /// Require this token on every API call (open /?token=T once, or send a Bearer header).
+    #[arg(long, env = "BOXPUSH_DASHBOARD_TOKEN", hide_env_values = true)]
+    pub token: Option<String>,
 }
+
+/// The largest replay the dashboard draws: steps × (robots + boxes) of one episode.
+const MAX_REPLAY_CELLS: usize = 200_000;
+/// The largest replay SVG it sends.
+const MAX_REPLAY_BYTES: usize = 32 << 20;
+/// The cookie that carries `--token` after `/?token=T`.
+const COOKIE: &str = "boxpush_dashboard";
 
 const PAGE: &str = include_str!("dashboard.html");
 
 struct App {
+    /// The runs folder, canonical (symbolic links resolved).
     root: PathBuf,
+    /// Host header values that are accepted.
+    hosts: Vec<String>,
+    token: Option<String>,
+    replaying: tokio::sync::Semaphore,
+}
+
+impl App {
+    /// `e` as text for a response body: the runs folder's path is replaced by `--runs`.
+    fn scrub(&self, e: impl std::fmt::Display) -> String {
+        e.to_string()
+            .replace(&self.root.display().to_string(), "<runs>")
+    }
+
+    /// Whether `path`, symbolic links resolved, lies inside the runs folder.
+    fn inside(&self, path: &Path) -> bool {
+        path.canonicalize().is_ok_and(|p| p.starts_with(&self.root))
+    }
+}
+
+/// The Host header values a dashboard on `listen` answers: the address itself, and
+/// `localhost` when it is loopback, plus `extra` names (with or without the port).
+fn allowed_hosts(listen: SocketAddr, extra: &[String]) -> Vec<String> {
+    let port = listen.port();
+    let mut out = vec![listen.to_string()];
+    if listen.ip().is_loopback() {
+        out.extend([
+            format!("localhost:{port}"),
+            format!("127.0.0.1:{port}"),
+            format!("[::1]:{port}"),
+        ]);
+    }
+    for h in extra {
+        out.push(h.clone());
+        if !h.contains(':') {
+            out.push(format!("{h}:{port}"));
+        }
+    }
+    out
+}
+
+/// Refuses a request for another Host (DNS rebinding) or, with a token, without the token.
+async fn guard(
+    State(app): State<Arc<App>>,
+    req: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> Response {
+    let host = req
+        .headers()
+        .get(header::HOST)
+        .and_then(|h| h.to_str().ok())
+        .unwrap_or_default()
+        .to_ascii_lowercase();
+    if !app.hosts.iter().any(|h| h.eq_ignore_ascii_case(&host)) {
+        return bad(
+            StatusCode::MISDIRECTED_REQUEST,
+            "this dashboard does not answer for that host (start it with --allow-host NAME)",
+        );
+    }
+    let Some(token) = &app.token else {
+        return next.run(req).await;
+    };
+    let path = req.uri().path().to_string();
+    let query_token = req.uri().query().and_then(|q| {
+        q.split('&')
+            .find_map(|kv| kv.strip_prefix("token="))
+            .map(str::to_string)
+    });
+    let cookie_ok = req
+        .headers()
+        .get_all(header::COOKIE)
+        .iter()
+        .filter_map(|c| c.to_str().ok())
+        .flat_map(|c| c.split(';'))
+        .any(|c| c.trim().strip_prefix(&format!("{COOKIE}=")) == Some(token.as_str()));
+    let bearer_ok = req
+        .headers()
+        .get(header::AUTHORIZATION)
+        .and_then(|h| h.to_str().ok())
+        .and_then(|h| h.strip_prefix("Bearer "))
+        == Some(token.as_str());
+    if path == "/" && query_token.as_deref() == Some(token.as_str()) {
+        let mut res = next.run(req).await;
+        if let Ok(v) = format!("{COOKIE}={token}; HttpOnly; SameSite=Strict; Path=/").parse() {
+            res.headers_mut().insert(header::SET_COOKIE, v);
+        }
+        return res;
+    }
+    if cookie_ok || bearer_ok {
+        return next.run(req).await;
+    }
+    bad(
+        StatusCode::UNAUTHORIZED,
+        "this dashboard needs its token: open /?token=TOKEN",
+    )
 }
 
 /// Runs `boxpush dashboard` until interrupted.
@@ -48,7 +162,10 @@ pub fn dashboard(a: DashboardArgs) -> Result<()> {
     if !a.runs.is_dir() {
         anyhow::bail!("--runs {}: not a folder", a.runs.display());
     }
-    let app = Arc::new(App { root: a.runs });
+    let root = a
+        .runs
+        .canonicalize()
+        .with_context(|| format!("--runs {}", a.runs.display()))?;
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -58,6 +175,13 @@ pub fn dashboard(a: DashboardArgs) -> Result<()> {
             .await
             .with_context(|| format!("--listen {}", a.listen))?;
         let addr = listener.local_addr()?;
+        // The bound address: port 0 picks one, and the Host headers name it.
+        let app = Arc::new(App {
+            root,
+            hosts: allowed_hosts(addr, &a.allow_hosts),
+            token: a.token.clone().filter(|t| !t.is_empty()),
+            replaying: tokio::sync::Semaphore::new(1),
+        });
         println!(
             "dashboard: http://{addr}/ (runs under {})",
             app.root.display()
@@ -72,6 +196,7 @@ pub fn dashboard(a: DashboardArgs) -> Result<()> {
             .route("/api/metrics", get(metrics))
             .route("/api/timings", get(timings))
             .route("/api/replay", get(replay))
+            .layer(axum::middleware::from_fn_with_state(app.clone(), guard))
             .with_state(app);
         axum::serve(listener, router)
             .with_graceful_shutdown(async {
@@ -96,13 +221,17 @@ fn run_dir(app: &App, name: &str) -> std::result::Result<PathBuf, Response> {
         ));
     }
     let dir = app.root.join(rel);
-    if !dir.join("config.json").is_file() {
+    // A symbolic link that leads out of the runs folder is not a run of it.
+    if !dir.join("config.json").is_file() || !app.inside(&dir) {
         return Err(bad(StatusCode::NOT_FOUND, format!("no run {name:?}")));
     }
     Ok(dir)
 }
 
-fn find_runs(dir: &Path, depth: usize, out: &mut Vec<PathBuf>) {
+fn find_runs(app: &App, dir: &Path, depth: usize, out: &mut Vec<PathBuf>) {
+    if !app.inside(dir) {
+        return;
+    }
     if dir.join("config.json").is_file() {
         out.push(dir.to_path_buf());
         return;
@@ -120,7 +249,7 @@ fn find_runs(dir: &Path, depth: usize, out: &mut Vec<PathBuf>) {
         .collect();
     subs.sort();
     for s in subs {
-        find_runs(&s, depth - 1, out);
+        find_runs(app, &s, depth - 1, out);
     }
 }
 
@@ -170,7 +299,7 @@ pub fn overrides(cfg: &Value) -> BTreeMap<String, Value> {
 
 async fn runs(State(app): State<Arc<App>>) -> Response {
     let mut dirs = Vec::new();
-    find_runs(&app.root, 3, &mut dirs);
+    find_runs(&app, &app.root, 3, &mut dirs);
     let list: Vec<Value> = dirs
         .iter()
         .filter_map(|d| {
@@ -261,17 +390,41 @@ async fn replay(State(app): State<Arc<App>>, Query(q): Query<ReplayQuery>) -> Re
         Ok(d) => d,
         Err(r) => return r,
     };
+    // One replay at a time: each is a whole episode of physics and a forward per step.
+    let Ok(_turn) = app.replaying.try_acquire() else {
+        return bad(
+            StatusCode::TOO_MANY_REQUESTS,
+            "a replay is being drawn; try again in a moment",
+        );
+    };
     let seed = q.seed;
     let made = tokio::task::spawn_blocking(move || -> Result<String> {
         let (scenario, mut p) =
             boxpush_learner::eval::load_policy(&dir, &[] as &[String], seed, true)?;
+        let spec = scenario.spec();
+        let cells = spec.max_steps as usize * (spec.agents + spec.boxes);
+        if cells > MAX_REPLAY_CELLS {
+            anyhow::bail!(
+                "an episode of {} steps with {} robots and {} boxes is too large to replay here",
+                spec.max_steps,
+                spec.agents,
+                spec.boxes
+            );
+        }
         let rec = boxpush_sim::render::record(scenario, &mut p, seed)?;
-        Ok(boxpush_sim::render::to_svg(&rec))
+        let svg = boxpush_sim::render::to_svg(&rec);
+        if svg.len() > MAX_REPLAY_BYTES {
+            anyhow::bail!("the replay is {} bytes, over the limit", svg.len());
+        }
+        Ok(svg)
     })
     .await;
     match made {
         Ok(Ok(svg)) => ([(header::CONTENT_TYPE, "image/svg+xml")], svg).into_response(),
-        Ok(Err(e)) => bad(StatusCode::UNPROCESSABLE_ENTITY, format!("{e:#}")),
-        Err(e) => bad(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()),
+        Ok(Err(e)) => bad(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            format!("no replay of {:?}: {}", q.run, app.scrub(format!("{e:#}"))),
+        ),
+        Err(_) => bad(StatusCode::INTERNAL_SERVER_ERROR, "the replay failed"),
     }
 }
