@@ -163,8 +163,12 @@ pub struct ServerSecurity {
 }
 
 impl ServerSecurity {
-    /// The server options for `listen`.
-    pub fn options(&self, listen: SocketAddr) -> Result<ServeOptions> {
+    /// The server options for `listen`, with `limits`.
+    pub fn options(
+        &self,
+        listen: SocketAddr,
+        limits: boxpush_server::TransportLimits,
+    ) -> Result<ServeOptions> {
         let tls = match (&self.tls_cert, &self.tls_key) {
             (Some(c), Some(k)) => Some((read(c)?, read(k)?)),
             _ => None,
@@ -181,6 +185,7 @@ impl ServerSecurity {
             token,
             tls,
             tls_client_ca: self.tls_client_ca.as_deref().map(read).transpose()?,
+            limits,
         })
     }
 }
@@ -271,4 +276,73 @@ pub fn print_json(v: &impl serde::Serialize, json: bool) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(v)?);
     }
     Ok(())
+}
+
+/// The transport limits of a server (`boxpush learner`, `boxpush serve`).
+#[derive(Args, Clone, Debug)]
+pub struct TransportArgs {
+    /// Concurrent HTTP/2 streams one connection may open.
+    #[arg(long, default_value_t = 64)]
+    pub max_streams_per_connection: u32,
+    /// Open connections at most; more are closed at once.
+    #[arg(long, default_value_t = 512)]
+    pub max_connections: usize,
+    /// Seconds of silence after which a connection is pinged (HTTP/2 keepalive).
+    #[arg(long, default_value_t = 30.0)]
+    pub keepalive_interval: f64,
+    /// Seconds a keepalive ping may go unanswered before the connection is closed.
+    #[arg(long, default_value_t = 10.0)]
+    pub keepalive_timeout: f64,
+    /// Seconds a TLS handshake may take.
+    #[arg(long, default_value_t = 10.0)]
+    pub tls_handshake_timeout: f64,
+    /// Seconds a unary call (Register, Act, GetPolicyInfo) may take.
+    #[arg(long, default_value_t = 30.0)]
+    pub unary_timeout: f64,
+    /// Act requests waiting for a forward at most (more get RESOURCE_EXHAUSTED).
+    #[arg(long, default_value_t = 4096)]
+    pub max_act_queue: usize,
+    /// Envs one Act request may carry.
+    #[arg(long, default_value_t = 4096)]
+    pub max_act_envs: usize,
+    /// Bytes of messages still arriving that one connection may hold (a message that would
+    /// pass it gets RESOURCE_EXHAUSTED).
+    #[arg(long, default_value_t = 96 << 20)]
+    pub max_inflight_per_connection: usize,
+    /// Bytes of messages still arriving that all connections together may hold.
+    #[arg(long, default_value_t = 256 << 20)]
+    pub max_inflight: usize,
+}
+
+fn secs(s: f64) -> std::time::Duration {
+    std::time::Duration::from_secs_f64(s.max(0.001))
+}
+
+impl TransportArgs {
+    /// The transport limits.
+    pub fn limits(&self) -> boxpush_server::TransportLimits {
+        boxpush_server::TransportLimits {
+            max_streams_per_connection: self.max_streams_per_connection.max(1),
+            max_connections: self.max_connections.max(1),
+            keepalive_interval: secs(self.keepalive_interval),
+            keepalive_timeout: secs(self.keepalive_timeout),
+            tls_handshake_timeout: secs(self.tls_handshake_timeout),
+            unary_timeout: secs(self.unary_timeout),
+            inflight: boxpush_server::inflight::InFlightLimits {
+                per_connection: self.max_inflight_per_connection.max(1),
+                total: self.max_inflight.max(1),
+            },
+        }
+    }
+
+    /// What Act callers may ask, with `max_batch` requests per forward and observations
+    /// bounded by `max_abs_obs`.
+    pub fn act(&self, max_batch: usize, max_abs_obs: f32) -> boxpush_server::ActLimits {
+        boxpush_server::ActLimits {
+            max_batch,
+            max_queue: self.max_act_queue.max(1),
+            max_envs: self.max_act_envs.max(1),
+            max_abs_obs,
+        }
+    }
 }

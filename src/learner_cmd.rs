@@ -10,7 +10,7 @@ use boxpush_server::admission::ChunkBounds;
 use boxpush_server::{LearnerOptions, Limits, run_learner};
 use clap::Args;
 
-use crate::args::{ConfigArgs, ServerSecurity, runtime, signal_token};
+use crate::args::{ConfigArgs, ServerSecurity, TransportArgs, runtime, signal_token};
 
 /// `boxpush learner`.
 #[derive(Args, Debug)]
@@ -45,6 +45,30 @@ pub struct LearnerArgs {
     /// No progress output.
     #[arg(long)]
     pub quiet: bool,
+    /// Live actor sessions at most (only idle ones are evicted to make room).
+    #[arg(long, default_value_t = 1024)]
+    pub max_sessions: usize,
+    /// Live sessions registered from one peer address at most.
+    #[arg(long, default_value_t = 256)]
+    pub max_sessions_per_peer: usize,
+    /// Trajectory and weights streams one peer address may hold open.
+    #[arg(long, default_value_t = 512)]
+    pub max_streams_per_peer: usize,
+    /// Weights streams one session may hold open.
+    #[arg(long, default_value_t = 2)]
+    pub max_watchers_per_session: u32,
+    /// Seconds without an accepted chunk (or weights) after which a session is idle and a
+    /// trajectory stream is closed.
+    #[arg(long, default_value_t = 120.0)]
+    pub session_idle: f64,
+    /// Chunks rejected in a row that close a trajectory stream and cool its actor down.
+    #[arg(long, default_value_t = 16)]
+    pub max_rejected_in_a_row: u32,
+    /// Seconds an actor is refused after its stream was closed for rejected chunks.
+    #[arg(long, default_value_t = 60.0)]
+    pub cooldown: f64,
+    #[command(flatten)]
+    pub transport: TransportArgs,
     #[command(flatten)]
     pub sec: ServerSecurity,
 }
@@ -55,7 +79,7 @@ pub fn learner(a: LearnerArgs) -> Result<()> {
     if a.resume && a.run_dir.is_none() {
         bail!("--resume needs --run-dir");
     }
-    let net = a.sec.options(a.listen)?;
+    let net = a.sec.options(a.listen, a.transport.limits())?;
     let run = RunOptions {
         run_dir: a.run_dir,
         resume: a.resume,
@@ -70,8 +94,18 @@ pub fn learner(a: LearnerArgs) -> Result<()> {
                 max_abs_obs: a.max_abs_obs,
                 ..Default::default()
             },
+            session_idle: std::time::Duration::from_secs_f64(a.session_idle.max(1.0)),
+            max_sessions: a.max_sessions.max(1),
+            max_sessions_per_peer: a.max_sessions_per_peer.max(1),
+            max_streams_per_peer: a.max_streams_per_peer.max(1),
+            max_watchers_per_session: a.max_watchers_per_session.max(1),
+            max_rejected_in_a_row: a.max_rejected_in_a_row.max(1),
+            cooldown: std::time::Duration::from_secs_f64(a.cooldown.max(0.0)),
             ..Limits::default()
         },
+        act: a
+            .transport
+            .act(boxpush_server::DEFAULT_MAX_BATCH, a.max_abs_obs),
         serve_after_done: a.serve_after_done,
         ..LearnerOptions::default()
     };

@@ -67,11 +67,11 @@ enum Cmd {
     #[command(subcommand)]
     Config(config_cmd::ConfigCmd),
     /// Run the learner process (gRPC Learner + Policy services).
-    Learner(learner_cmd::LearnerArgs),
+    Learner(Box<learner_cmd::LearnerArgs>),
     /// Run a rollout actor process.
     Actor(actor_cmd::ActorArgs),
     /// Serve a checkpoint's policy over gRPC.
-    Serve(serve_cmd::ServeArgs),
+    Serve(Box<serve_cmd::ServeArgs>),
     /// Query a policy server once.
     Act(act_cmd::ActArgs),
     /// Ask a server's grpc.health.v1 whether it is serving (exit 0 when it is): a probe.
@@ -115,9 +115,9 @@ fn main() {
         Cmd::Train(a) => train_cmd::train(a),
         Cmd::Eval(a) => eval_cmd::eval(a),
         Cmd::Config(c) => config_cmd::run(c),
-        Cmd::Learner(a) => learner_cmd::learner(a),
+        Cmd::Learner(a) => learner_cmd::learner(*a),
         Cmd::Actor(a) => actor_cmd::actor(a),
-        Cmd::Serve(a) => serve_cmd::serve(a),
+        Cmd::Serve(a) => serve_cmd::serve(*a),
         Cmd::Act(a) => act_cmd::act(a),
         Cmd::Health(a) => health_cmd::health(a),
         Cmd::Certs(a) => certs_cmd::certs(a),

@@ -24,6 +24,10 @@ pub const MAX_AMPLIFICATION: usize = 4;
 const SLACK: usize = 64 * 1024;
 /// Capabilities a `RegisterRequest` may list.
 pub const MAX_CAPABILITIES: u64 = 64;
+/// Reward components an episode summary may list.
+pub const MAX_COMPONENTS: u64 = 64;
+/// Robots a plan may assign.
+pub const MAX_AGENTS: u64 = 1024;
 /// Nesting a message may use (`boxpush.v1` nests two levels).
 const MAX_DEPTH: usize = 8;
 
@@ -133,6 +137,31 @@ struct Scan {
     heap: usize,
     counts: HashMap<String, u64>,
     values: HashMap<String, u64>,
+    /// Counts inside nested messages, as `field.inner`: the largest of any one entry of a
+    /// repeated field, the sum over the occurrences of a singular one (which prost merges).
+    nested: HashMap<String, u64>,
+}
+
+impl Scan {
+    /// Takes in the scan of one occurrence of nested message field `f`.
+    fn absorb(&mut self, f: &Field, inner: Scan) {
+        let mut put = |k: String, c: u64| {
+            let e = self.nested.entry(k).or_default();
+            *e = if f.repeated {
+                (*e).max(c)
+            } else {
+                e.saturating_add(c)
+            };
+        };
+        for (k, c) in inner.counts.into_iter().chain(inner.nested) {
+            put(format!("{}.{k}", f.name), c);
+        }
+        if !f.repeated {
+            for (k, v) in inner.values {
+                self.values.insert(format!("{}.{k}", f.name), v);
+            }
+        }
+    }
 }
 
 fn malformed(name: &str, reason: impl ToString) -> BoundError {
@@ -183,10 +212,29 @@ fn scan(s: &Schema, name: &str, mut bytes: &[u8], depth: usize) -> Result<Scan, 
             (WireType::LengthDelimited, Some(n)) => {
                 let (body, rest) = bytes.split_at(n);
                 bytes = rest;
-                if let Some(f) = field {
-                    let (heap, entries) = length_delimited(s, f, body, depth)?;
-                    out.heap = out.heap.saturating_add(heap);
-                    *out.counts.entry(f.name.clone()).or_default() += entries;
+                match field {
+                    Some(
+                        f @ Field {
+                            kind: Kind::Message(m),
+                            ..
+                        },
+                    ) => {
+                        let inner = scan(s, m, body, depth + 1)?;
+                        let own = if f.repeated {
+                            2 * struct_size(s, m, depth + 1)
+                        } else {
+                            0
+                        };
+                        out.heap = out.heap.saturating_add(own).saturating_add(inner.heap);
+                        *out.counts.entry(f.name.clone()).or_default() += 1;
+                        out.absorb(f, inner);
+                    }
+                    Some(f) => {
+                        let (heap, entries) = length_delimited(f, body);
+                        out.heap = out.heap.saturating_add(heap);
+                        *out.counts.entry(f.name.clone()).or_default() += entries;
+                    }
+                    None => {}
                 }
                 continue;
             }
@@ -210,24 +258,10 @@ fn scan(s: &Schema, name: &str, mut bytes: &[u8], depth: usize) -> Result<Scan, 
     Ok(out)
 }
 
-/// The heap a length-delimited field's body allocates, and its number of entries.
-fn length_delimited(
-    s: &Schema,
-    f: &Field,
-    body: &[u8],
-    depth: usize,
-) -> Result<(usize, u64), BoundError> {
-    Ok(match &f.kind {
-        Kind::Message(m) => {
-            let inner = scan(s, m, body, depth + 1)?;
-            let own = if f.repeated {
-                2 * struct_size(s, m, depth + 1)
-            } else {
-                0
-            };
-            (own.saturating_add(inner.heap), 1)
-        }
-        Kind::Bytes => (body.len() + if f.repeated { 2 * 24 } else { 0 }, 1),
+/// The heap a length-delimited scalar field's body allocates, and its number of entries.
+fn length_delimited(f: &Field, body: &[u8]) -> (usize, u64) {
+    match &f.kind {
+        Kind::Bytes | Kind::Message(_) => (body.len() + if f.repeated { 2 * 24 } else { 0 }, 1),
         // Packed scalars: floats are 4 bytes on the wire and in memory; a varint is at least
         // one byte on the wire and its full size in memory.
         Kind::Fixed32 => (2 * body.len(), (body.len() / 4) as u64),
@@ -236,7 +270,7 @@ fn length_delimited(
             let n = body.iter().filter(|b| **b & 0x80 == 0).count();
             (2 * n * size, n as u64)
         }
-    })
+    }
 }
 
 fn too_many(message: &str, field: &'static str, count: u64, limit: u64) -> Result<(), BoundError> {
@@ -259,7 +293,11 @@ pub fn check(full_name: &str, bytes: &[u8]) -> Result<(), BoundError> {
         return Ok(());
     }
     let sc = scan(s, &name, bytes, 0)?;
-    let decoded = sc.heap.saturating_add(struct_size(s, &name, 0));
+    // The message's own bytes stay buffered while it is decoded.
+    let decoded = sc
+        .heap
+        .saturating_add(struct_size(s, &name, 0))
+        .saturating_add(bytes.len());
     if decoded > MAX_AMPLIFICATION * bytes.len() + SLACK {
         return Err(BoundError::Amplification {
             message: full_name.to_string(),
@@ -268,12 +306,43 @@ pub fn check(full_name: &str, bytes: &[u8]) -> Result<(), BoundError> {
         });
     }
     let count = |f: &str| sc.counts.get(f).copied().unwrap_or(0);
+    let nested = |f: &str| sc.nested.get(f).copied().unwrap_or(0);
     let value = |f: &str| sc.values.get(f).copied().unwrap_or(0);
     match full_name {
         "boxpush.v1.TrajectoryChunk" => {
             let slots = value("steps").saturating_mul(value("envs"));
             too_many(full_name, "episodes", count("episodes"), slots)?;
             too_many(full_name, "bootstrap", count("bootstrap"), slots)?;
+            too_many(
+                full_name,
+                "episodes.components",
+                nested("episodes.components"),
+                MAX_COMPONENTS,
+            )?;
+            let obs = value("agents").saturating_mul(value("obs_dim"));
+            too_many(full_name, "bootstrap.obs", nested("bootstrap.obs"), obs)?;
+            too_many(
+                full_name,
+                "bootstrap.state",
+                nested("bootstrap.state"),
+                value("state_dim"),
+            )?;
+            // The learned high level's arrays: at most one decision per slot, each at most
+            // agents x dim values.
+            let per_slot = value("agents").saturating_mul(value("high.dim").max(1));
+            let high = slots.max(value("envs")).saturating_mul(per_slot);
+            for f in [
+                "high.rows",
+                "high.obs",
+                "high.actions",
+                "high.logp",
+                "high.last_obs",
+                "high.forced",
+                "high.rewards",
+                "high.teacher",
+            ] {
+                too_many(full_name, f, nested(f), high)?;
+            }
         }
         "boxpush.v1.RegisterRequest" => {
             too_many(
@@ -285,6 +354,12 @@ pub fn check(full_name: &str, bytes: &[u8]) -> Result<(), BoundError> {
         }
         "boxpush.v1.ActRequest" => {
             too_many(full_name, "plans", count("plans"), value("num_envs"))?;
+            too_many(
+                full_name,
+                "plans.assignment",
+                nested("plans.assignment"),
+                MAX_AGENTS,
+            )?;
         }
         _ => {}
     }
@@ -371,5 +446,70 @@ mod tests {
         };
         assert!(check("boxpush.v1.ActRequest", &plan.encode_to_vec()).is_err());
         assert!(check("boxpush.v1.TrajectoryChunk", &[0xff, 0xff]).is_err());
+        // Nested arrays are bounded by the chunk's dims: one episode with a huge components
+        // array, a bootstrap entry longer than agents x obs_dim, high-level arrays past the
+        // chunk's slots.
+        let comp = pb::TrajectoryChunk {
+            steps: 1,
+            envs: 1,
+            episodes: vec![pb::EpisodeSummary {
+                components: vec![0.0; 65],
+                ..Default::default()
+            }],
+            ..Default::default()
+        };
+        let e = check("boxpush.v1.TrajectoryChunk", &comp.encode_to_vec()).unwrap_err();
+        assert!(e.to_string().contains("episodes.components has 65"), "{e}");
+        let boot = pb::TrajectoryChunk {
+            steps: 1,
+            envs: 1,
+            agents: 2,
+            obs_dim: 3,
+            bootstrap: vec![pb::Bootstrap {
+                obs: vec![0.0; 7],
+                ..Default::default()
+            }],
+            ..Default::default()
+        };
+        let e = check("boxpush.v1.TrajectoryChunk", &boot.encode_to_vec()).unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("bootstrap.obs has 7 entries; at most 6"),
+            "{e}"
+        );
+        // A singular nested message sent twice is merged by prost: its counts add up.
+        let high = |n: usize| pb::TrajectoryChunk {
+            high: Some(pb::HighLevelSteps {
+                dim: 1,
+                rows: vec![0; n],
+                ..Default::default()
+            }),
+            ..Default::default()
+        };
+        let mut twice = pb::TrajectoryChunk {
+            steps: 2,
+            envs: 2,
+            agents: 1,
+            ..Default::default()
+        }
+        .encode_to_vec();
+        twice.extend(high(3).encode_to_vec());
+        check("boxpush.v1.TrajectoryChunk", &twice).unwrap();
+        twice.extend(high(3).encode_to_vec());
+        let e = check("boxpush.v1.TrajectoryChunk", &twice).unwrap_err();
+        assert!(
+            e.to_string().contains("high.rows has 6 entries; at most 4"),
+            "{e}"
+        );
+        let plan = pb::ActRequest {
+            num_envs: 1,
+            plans: vec![pb::Plan {
+                assignment: vec![0; 2000],
+                ..Default::default()
+            }],
+            ..Default::default()
+        };
+        let e = check("boxpush.v1.ActRequest", &plan.encode_to_vec()).unwrap_err();
+        assert!(e.to_string().contains("plans.assignment"), "{e}");
     }
 }

@@ -17,7 +17,6 @@
 
 use std::collections::VecDeque;
 use std::sync::Mutex;
-use std::time::Instant;
 
 use boxpush_learner::config::TrainConfig;
 use boxpush_policy::dist::DistKind;
@@ -569,8 +568,15 @@ impl Gate {
         let chunk_id = chunk.chunk_id;
         let token = chunk.session.clone();
         {
-            let mut s = sessions.lock().unwrap_or_else(|p| p.into_inner());
-            let Some(s) = s.get_mut(&token) else {
+            let mut all = sessions.lock().unwrap_or_else(|p| p.into_inner());
+            let strikes = match all.get_mut(&token) {
+                Some(s) => {
+                    let actor = s.actor_id.clone();
+                    all.record(&actor).strikes
+                }
+                None => 0,
+            };
+            let Some(s) = all.get_mut(&token) else {
                 return Err(Rejection::new(
                     R::UnknownSession,
                     format!(
@@ -579,12 +585,12 @@ impl Gate {
                     ),
                 ));
             };
-            if s.strikes >= self.max_strikes {
+            if strikes >= self.max_strikes {
                 return Err(Rejection::new(
                     R::Struck,
                     format!(
-                        "session of {} refused: {} of its chunks made updates non-finite",
-                        s.actor_id, s.strikes
+                        "{} is refused: {strikes} of its chunks made updates non-finite",
+                        s.actor_id
                     ),
                 ));
             }
@@ -598,7 +604,6 @@ impl Gate {
                 ));
             }
             s.next_chunk = chunk_id + 1;
-            s.last_seen = Instant::now();
         }
         let t =
             Trajectory::try_from(chunk).map_err(|e| Rejection::new(R::Malformed, e.to_string()))?;

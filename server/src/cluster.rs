@@ -83,7 +83,12 @@ pub fn train_cluster(cfg: &TrainConfig, opts: ClusterOptions) -> Result<()> {
     let config = boxpush_learner::records::write_config(&opts.run_dir, cfg)?;
     let token = uuid::Uuid::new_v4().simple().to_string();
     let token_file = opts.run_dir.join("token");
-    write_private(&token_file, token.as_bytes())?;
+    boxpush_learner::private::write(&token_file, token.as_bytes()).map_err(|source| {
+        ServerError::Io {
+            path: token_file.display().to_string(),
+            source,
+        }
+    })?;
     let mut largs: Vec<String> = vec![
         "learner".into(),
         "--listen".into(),
@@ -207,24 +212,6 @@ pub fn train_cluster(cfg: &TrainConfig, opts: ClusterOptions) -> Result<()> {
         }
         Ok(())
     })
-}
-
-/// Writes a file only its owner can read, with that mode from its first byte.
-fn write_private(path: &std::path::Path, bytes: &[u8]) -> Result<()> {
-    use std::io::Write;
-    use std::os::unix::fs::OpenOptionsExt;
-    let err = |source| ServerError::Io {
-        path: path.display().to_string(),
-        source,
-    };
-    let _ = std::fs::remove_file(path);
-    let mut f = std::fs::OpenOptions::new()
-        .write(true)
-        .create_new(true)
-        .mode(0o600)
-        .open(path)
-        .map_err(err)?;
-    f.write_all(bytes).map_err(err)
 }
 
 fn terminate(c: &Child) {

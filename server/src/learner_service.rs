@@ -8,6 +8,7 @@
 //! The core gives a *strike* to a session whose chunks make an update non-finite;
 //! `max_strikes` strikes refuse the session.
 
+use std::net::IpAddr;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -26,7 +27,7 @@ use tonic::{Request, Response, Status, Streaming};
 use crate::admission::{ChunkBounds, ChunkRules, Gate, RejectReason, Rejection, RunState};
 use crate::internal;
 use crate::metrics as series;
-use crate::sessions::Sessions;
+use crate::sessions::{Caps, Sessions};
 use crate::weights::{BoxStream, WeightsMsg};
 /// What peers may make the learner hold, and what they may send.
 #[derive(Clone, Debug)]
@@ -35,14 +36,23 @@ pub struct Limits {
     pub max_policy_lag: u64,
     /// Value bounds of accepted chunks.
     pub bounds: ChunkBounds,
-    /// A session with no chunk for this long expires; so does a silent stream.
+    /// A session with no accepted chunk or weights for this long is idle (evictable, then
+    /// expired); a trajectory stream with no accepted chunk for this long is closed.
     pub session_idle: Duration,
-    /// Live sessions at most (the least recently active one is evicted beyond).
+    /// Live sessions at most (only idle ones are ever evicted to make room).
     pub max_sessions: usize,
-    /// Concurrent trajectory streams at most.
-    pub max_streams: usize,
-    /// Strikes (chunks that made an update non-finite) that refuse a session.
+    /// Live sessions registered from one peer address at most.
+    pub max_sessions_per_peer: usize,
+    /// Concurrent trajectory and weights streams from one peer address at most.
+    pub max_streams_per_peer: usize,
+    /// `WatchWeights` streams one session may hold open.
+    pub max_watchers_per_session: u32,
+    /// Strikes (chunks that made an update non-finite) that refuse an actor.
     pub max_strikes: u32,
+    /// Chunks rejected in a row that close a trajectory stream and cool its actor down.
+    pub max_rejected_in_a_row: u32,
+    /// How long an actor whose stream was closed for rejections is refused.
+    pub cooldown: Duration,
 }
 
 impl Default for Limits {
@@ -52,8 +62,12 @@ impl Default for Limits {
             bounds: ChunkBounds::default(),
             session_idle: Duration::from_secs(120),
             max_sessions: 1024,
-            max_streams: 256,
+            max_sessions_per_peer: 256,
+            max_streams_per_peer: 512,
+            max_watchers_per_session: 2,
             max_strikes: 3,
+            max_rejected_in_a_row: 16,
+            cooldown: Duration::from_secs(60),
         }
     }
 }
@@ -76,8 +90,12 @@ pub struct Counters {
     pub sessions_expired: AtomicU64,
     /// Strikes given.
     pub strikes: AtomicU64,
-    /// Trajectory streams open now.
+    /// Trajectory and weights streams open now.
     pub streams: AtomicUsize,
+    /// Trajectory streams closed for rejected chunks (their actors cooled down).
+    pub cooled_down: AtomicU64,
+    /// Ids of `WatchWeights` streams.
+    watch_ids: AtomicU64,
 }
 
 /// A chunk that passed admission, with the session that sent it.
@@ -93,9 +111,13 @@ pub struct Admitted {
 /// Shared state of the `Learner` service.
 pub struct LearnerState {
     cfg: TrainConfig,
+    /// What `Register` tells actors of the config: no server paths.
+    public_cfg: TrainConfig,
     limits: Limits,
     weights: watch::Receiver<WeightsMsg>,
     sessions: Mutex<Sessions>,
+    /// Open streams per peer address.
+    peer_streams: Mutex<std::collections::HashMap<IpAddr, usize>>,
     gate: Gate,
     chunks: mpsc::Sender<Admitted>,
     /// Set by the training core when the budget is spent, before it stops taking chunks (the
@@ -125,11 +147,17 @@ impl LearnerState {
             limits.max_strikes,
             limits.session_idle.as_secs(),
         );
+        let mut public_cfg = cfg.clone();
+        if !public_cfg.run.init_from.is_empty() {
+            public_cfg.run.init_from = "(a checkpoint on the learner)".into();
+        }
         Arc::new(Self {
+            public_cfg,
             cfg,
             limits,
             weights,
             sessions: Mutex::new(Sessions::default()),
+            peer_streams: Mutex::new(Default::default()),
             gate,
             chunks,
             finished: std::sync::atomic::AtomicBool::new(false),
@@ -166,11 +194,37 @@ impl LearnerState {
         self.sessions().len()
     }
 
+    fn caps(&self) -> Caps {
+        Caps {
+            sessions: self.limits.max_sessions,
+            per_peer: self.limits.max_sessions_per_peer,
+            idle: self.limits.session_idle,
+        }
+    }
+
+    /// Opens a stream slot for `peer`, or says the peer has its share.
+    fn open_stream(self: &Arc<Self>, peer: Option<IpAddr>) -> Result<StreamSlot, Status> {
+        if let Some(ip) = peer {
+            let mut m = self.peer_streams.lock().unwrap_or_else(|p| p.into_inner());
+            let n = m.entry(ip).or_default();
+            if *n >= self.limits.max_streams_per_peer {
+                return Err(Status::resource_exhausted(format!(
+                    "{n} streams are open from this address; the limit is {}",
+                    self.limits.max_streams_per_peer
+                )));
+            }
+            *n += 1;
+        }
+        self.counters.streams.fetch_add(1, Ordering::Relaxed);
+        Ok(StreamSlot {
+            state: self.clone(),
+            peer,
+        })
+    }
+
     /// Expires idle sessions (also done on every Register).
     pub fn sweep(&self) {
-        let gone = self
-            .sessions()
-            .sweep(self.limits.session_idle, self.limits.max_sessions + 1);
+        let gone = self.sessions().sweep(self.limits.session_idle);
         self.counters
             .sessions_expired
             .fetch_add(gone, Ordering::Relaxed);
@@ -187,7 +241,8 @@ impl LearnerState {
     /// actor id and its strikes so far.
     pub fn strike(&self, token: &str) -> Option<(String, u32)> {
         self.counters.strikes.fetch_add(1, Ordering::Relaxed);
-        self.sessions().strike(token)
+        let cap = 2 * self.limits.max_sessions;
+        self.sessions().strike(token, cap)
     }
 }
 
@@ -204,12 +259,41 @@ impl LearnerSvc {
     }
 }
 
-/// Decrements the open-stream count when a stream task ends, however it ends.
-struct StreamSlot(Arc<LearnerState>);
+/// Gives back a stream's slot (global and per peer) when its task ends, however it ends.
+struct StreamSlot {
+    state: Arc<LearnerState>,
+    peer: Option<IpAddr>,
+}
 
 impl Drop for StreamSlot {
     fn drop(&mut self) {
-        self.0.counters.streams.fetch_sub(1, Ordering::Relaxed);
+        self.state.counters.streams.fetch_sub(1, Ordering::Relaxed);
+        if let Some(ip) = self.peer {
+            let mut m = self
+                .state
+                .peer_streams
+                .lock()
+                .unwrap_or_else(|p| p.into_inner());
+            if let Some(n) = m.get_mut(&ip) {
+                *n = n.saturating_sub(1);
+                if *n == 0 {
+                    m.remove(&ip);
+                }
+            }
+        }
+    }
+}
+
+/// Takes a `WatchWeights` stream out of its session when the stream ends.
+struct WatcherSlot {
+    state: Arc<LearnerState>,
+    session: String,
+    id: u64,
+}
+
+impl Drop for WatcherSlot {
+    fn drop(&mut self) {
+        self.state.sessions().unwatch(&self.session, self.id);
     }
 }
 
@@ -219,6 +303,7 @@ impl pb::learner_server::Learner for LearnerSvc {
         &self,
         req: Request<pb::RegisterRequest>,
     ) -> std::result::Result<Response<pb::RegisterResponse>, Status> {
+        let peer = req.remote_addr().map(|a| a.ip());
         let r = req.into_inner();
         if r.protocol_version != PROTOCOL_VERSION {
             return Err(Status::failed_precondition(format!(
@@ -229,17 +314,22 @@ impl pb::learner_server::Learner for LearnerSvc {
         if r.actor_id.is_empty() || r.actor_id.len() > 256 {
             return Err(Status::invalid_argument("actor_id must be 1 to 256 bytes"));
         }
+        if r.run_id.len() > 256 || r.capabilities.iter().any(|c| c.len() > 256) {
+            return Err(Status::invalid_argument(
+                "run_id and each capability must be at most 256 bytes",
+            ));
+        }
         let st = &self.state;
         let token = uuid::Uuid::new_v4().to_string();
         let run = st.run();
         let replaced = {
             let mut s = st.sessions();
-            let (replaced, gone) = s.register(
-                &r.actor_id,
-                token.clone(),
-                st.limits.session_idle,
-                st.limits.max_sessions,
-            );
+            let (replaced, gone) = s
+                .register(&r.actor_id, peer, token.clone(), st.caps())
+                .map_err(|why| {
+                    tracing::debug!(actor = %r.actor_id, %why, "register refused");
+                    Status::resource_exhausted(why.to_string())
+                })?;
             st.counters
                 .sessions_expired
                 .fetch_add(gone, Ordering::Relaxed);
@@ -250,7 +340,7 @@ impl pb::learner_server::Learner for LearnerSvc {
         Ok(Response::new(pb::RegisterResponse {
             protocol_version: PROTOCOL_VERSION,
             session: token,
-            config_json: serde_json::to_string(&st.cfg).map_err(internal)?,
+            config_json: serde_json::to_string(&st.public_cfg).map_err(internal)?,
             actor_config_json: serde_json::to_string(
                 &st.cfg.rollout_at(run.stage as usize).map_err(internal)?,
             )
@@ -268,27 +358,24 @@ impl pb::learner_server::Learner for LearnerSvc {
         req: Request<Streaming<pb::TrajectoryChunk>>,
     ) -> std::result::Result<Response<Self::PushTrajectoriesStream>, Status> {
         let st = self.state.clone();
-        let open = st.counters.streams.fetch_add(1, Ordering::Relaxed);
-        let slot = StreamSlot(st.clone());
-        if open >= st.limits.max_streams {
-            return Err(Status::resource_exhausted(format!(
-                "{open} trajectory streams are open; the limit is {}",
-                st.limits.max_streams
-            )));
-        }
+        let slot = st.open_stream(req.remote_addr().map(|a| a.ip()))?;
         let mut inbound = req.into_inner();
         let (tx, rx) = mpsc::channel::<std::result::Result<pb::PushAck, Status>>(16);
         tokio::spawn(async move {
             let _slot = slot;
             let (mut ok, mut bad) = (0u64, 0u64);
             let idle = st.limits.session_idle;
+            // A stream lives on accepted chunks: rejected ones do not keep it open, and a run
+            // of them closes it and cools its actor down.
+            let mut last_accepted = tokio::time::Instant::now();
+            let mut rejected_in_a_row = 0u32;
             loop {
                 let next = tokio::select! {
-                    n = tokio::time::timeout(idle, inbound.next()) => match n {
+                    n = tokio::time::timeout_at(last_accepted + idle, inbound.next()) => match n {
                         Ok(n) => n,
                         Err(_) => {
                             let _ = tx.send(Err(Status::deadline_exceeded(format!(
-                                "no chunk for {} s; stream closed", idle.as_secs()
+                                "no accepted chunk for {} s; stream closed", idle.as_secs()
                             )))).await;
                             break;
                         }
@@ -326,7 +413,7 @@ impl pb::learner_server::Learner for LearnerSvc {
                     Ok(t) => {
                         let steps = t.env_steps() as u64;
                         let admitted = Admitted {
-                            session,
+                            session: session.clone(),
                             chunk_id,
                             traj: t,
                         };
@@ -363,9 +450,15 @@ impl pb::learner_server::Learner for LearnerSvc {
                     Err(r) => Err(r),
                 };
                 let run = st.run();
+                let mut cool = false;
                 let ack = match verdict {
                     Ok(()) => {
                         ok += 1;
+                        last_accepted = tokio::time::Instant::now();
+                        rejected_in_a_row = 0;
+                        if let Some(s) = st.sessions().get_mut(&session) {
+                            s.last_active = Some(std::time::Instant::now());
+                        }
                         pb::PushAck {
                             chunk_id,
                             accepted: true,
@@ -383,6 +476,17 @@ impl pb::learner_server::Learner for LearnerSvc {
                             st.counters.after_complete.fetch_add(1, Ordering::Relaxed);
                         } else {
                             st.counters.rejected.fetch_add(1, Ordering::Relaxed);
+                        }
+                        // Rejections a peer cannot help (the run's end, a shutdown, a chunk
+                        // made just before a version moved past the lag) do not count.
+                        if !matches!(
+                            why.reason,
+                            RejectReason::RunComplete
+                                | RejectReason::ShuttingDown
+                                | RejectReason::Stale
+                        ) {
+                            rejected_in_a_row += 1;
+                            cool = rejected_in_a_row >= st.limits.max_rejected_in_a_row;
                         }
                         ::metrics::counter!(series::CHUNKS_REJECTED, "reason" => why.reason.label())
                             .increment(1);
@@ -402,6 +506,24 @@ impl pb::learner_server::Learner for LearnerSvc {
                 if tx.send(Ok(ack)).await.is_err() || closed {
                     break;
                 }
+                if cool {
+                    let cap = 2 * st.limits.max_sessions;
+                    let actor = st.sessions().cool_down(&session, st.limits.cooldown, cap);
+                    st.counters.cooled_down.fetch_add(1, Ordering::Relaxed);
+                    tracing::warn!(
+                        actor = actor.as_deref().unwrap_or("?"),
+                        rejected = rejected_in_a_row,
+                        cooldown_s = st.limits.cooldown.as_secs(),
+                        "a stream's chunks kept being rejected; closed it and cooled its actor down"
+                    );
+                    let _ = tx
+                        .send(Err(Status::resource_exhausted(format!(
+                            "{rejected_in_a_row} chunks in a row were rejected; this actor is refused for {} s",
+                            st.limits.cooldown.as_secs()
+                        ))))
+                        .await;
+                    break;
+                }
             }
         });
         Ok(Response::new(Box::pin(
@@ -415,11 +537,29 @@ impl pb::learner_server::Learner for LearnerSvc {
         &self,
         req: Request<pb::WatchWeightsRequest>,
     ) -> std::result::Result<Response<Self::WatchWeightsStream>, Status> {
-        let after = req.into_inner().after_version;
+        let st = self.state.clone();
+        let slot = st.open_stream(req.remote_addr().map(|a| a.ip()))?;
+        let r = req.into_inner();
+        let id = st.counters.watch_ids.fetch_add(1, Ordering::Relaxed);
+        let Some(end) = st
+            .sessions()
+            .watch(&r.session, id, st.limits.max_watchers_per_session)
+        else {
+            return Err(Status::not_found(
+                "unknown session: WatchWeights needs the session of a Register (call Register first)",
+            ));
+        };
+        let watcher = WatcherSlot {
+            state: st.clone(),
+            session: r.session,
+            id,
+        };
         Ok(Response::new(crate::weights::watch(
-            self.state.weights.clone(),
-            after,
-            self.state.stop.clone(),
+            st.weights.clone(),
+            r.after_version,
+            end,
+            st.stop.clone(),
+            Box::new((slot, watcher)),
         )))
     }
 }

@@ -5,6 +5,7 @@
 //!
 //! - [`transport`]: listening, TLS (optionally mutual), the bearer token, HTTP/2 settings,
 //!   `grpc.health.v1` and server reflection.
+//! - [`inflight`]: the memory budgets of messages still arriving (per connection, in total).
 //! - [`learner_service`]: the `Learner` gRPC service (`Register`, `PushTrajectories`,
 //!   `WatchWeights`), thin handlers over the modules below.
 //! - [`sessions`]: actor sessions, their high-water marks and strikes.
@@ -23,6 +24,7 @@
 pub mod admission;
 pub mod cluster;
 pub mod error;
+pub mod inflight;
 pub mod learner_service;
 pub mod lifecycle;
 pub mod metrics;
@@ -34,8 +36,8 @@ pub mod weights;
 pub use error::{Result, ServerError};
 pub use learner_service::Limits;
 pub use lifecycle::{LearnerOptions, LearnerSummary, run_learner, serve_checkpoint};
-pub use policy_service::DEFAULT_MAX_BATCH;
-pub use transport::{ServeOptions, shutdown_signal};
+pub use policy_service::{ActLimits, DEFAULT_MAX_BATCH};
+pub use transport::{ServeOptions, TransportLimits, shutdown_signal};
 
 /// A gRPC INTERNAL status for a failure on the server's own side.
 fn internal(e: impl std::fmt::Display) -> tonic::Status {

@@ -33,7 +33,7 @@ use prost::bytes::Bytes;
 
 use crate::error::{Result, ServerError};
 use crate::learner_service::{Admitted, LearnerState, LearnerSvc, Limits};
-use crate::policy_service::{DEFAULT_MAX_BATCH, PolicyState, PolicySvc};
+use crate::policy_service::{ActLimits, PolicyState, PolicySvc};
 use crate::transport::{ServeOptions, serve};
 use crate::weights::{Published, WeightsMsg, publish_final, read_hwm, write_hwm};
 
@@ -42,6 +42,8 @@ use crate::weights::{Published, WeightsMsg, publish_final, read_hwm, write_hwm};
 pub struct LearnerOptions {
     /// What peers may send and make the learner hold.
     pub limits: Limits,
+    /// What `Act` callers may ask of the policy service.
+    pub act: ActLimits,
     /// Keep serving `Policy` and health after the budget is spent (until a signal).
     pub serve_after_done: bool,
     /// How long actors get to hear that the run is complete before the learner exits.
@@ -54,6 +56,7 @@ impl Default for LearnerOptions {
     fn default() -> Self {
         Self {
             limits: Limits::default(),
+            act: ActLimits::default(),
             serve_after_done: false,
             done_grace: Duration::from_secs(2),
             summary_every: Duration::from_secs(10),
@@ -111,7 +114,7 @@ pub async fn run_learner(
         stage: trainer.learner.stage as u32,
     });
     if let Some(dir) = &run.run_dir {
-        std::fs::create_dir_all(dir).map_err(|source| ServerError::Io {
+        boxpush_learner::private::create_dir(dir).map_err(|source| ServerError::Io {
             path: dir.display().to_string(),
             source,
         })?;
@@ -134,15 +137,19 @@ pub async fn run_learner(
     if let Some(std) = trainer.learner.action_std()? {
         state.note_policy_std(trainer.learner.version, std);
     }
+    // GetPolicyInfo names the run, never a server path.
+    let run_name = run
+        .run_dir
+        .as_ref()
+        .and_then(|p| p.file_name())
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let policy = PolicySvc::new(PolicyState::new(
         &cfg,
         env,
         wrx.clone(),
-        run.run_dir
-            .as_ref()
-            .map(|p| p.display().to_string())
-            .unwrap_or_default(),
-        DEFAULT_MAX_BATCH,
+        run_name,
+        opts.act.clone(),
     )?);
     // The core stops taking chunks on a signal (and drains), or by itself at the end.
     let drain = CancellationToken::new();
@@ -511,11 +518,11 @@ fn train_robust(
 }
 
 /// Runs the `Policy` service alone from a checkpoint (`boxpush serve`) until `shutdown`;
-/// `max_batch = 1` disables server-side batching (for benchmarks).
+/// `act.max_batch = 1` disables server-side batching (for benchmarks).
 pub async fn serve_checkpoint(
     path: &Path,
     net: ServeOptions,
-    max_batch: usize,
+    act: ActLimits,
     shutdown: CancellationToken,
 ) -> Result<()> {
     let path = boxpush_learner::checkpoint::resolve(path)?;
@@ -532,12 +539,16 @@ pub async fn serve_checkpoint(
         complete: false,
         stage: meta.stage as u32,
     }));
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let policy = PolicySvc::new(PolicyState::new(
         &meta.config,
         scenario.spec().clone(),
         wrx,
-        path.display().to_string(),
-        max_batch,
+        name,
+        act,
     )?);
     serve(&net, None, policy, shutdown).await
 }

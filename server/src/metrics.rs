@@ -36,6 +36,10 @@ pub const QUEUE_DEPTH: &str = "boxpush_train_queue_depth";
 pub const CHUNKS_ACCEPTED: &str = "boxpush_chunks_accepted_total";
 /// Chunks refused, labelled by `reason` (counter).
 pub const CHUNKS_REJECTED: &str = "boxpush_chunks_rejected_total";
+/// Connections closed at once because the connection cap was reached (counter).
+pub const CONNECTIONS_REFUSED: &str = "boxpush_connections_refused_total";
+/// Messages refused because they would overdraw an in-flight memory budget (counter).
+pub const INFLIGHT_REFUSED: &str = "boxpush_inflight_refused_total";
 /// Live actor sessions (gauge).
 pub const SESSIONS: &str = "boxpush_sessions";
 /// The phases of one update, labelled by `phase` (histogram, seconds).
@@ -95,6 +99,16 @@ pub fn describe() {
         "Trajectory chunks refused, by reason"
     );
     describe_gauge!(SESSIONS, "Live actor sessions");
+    describe_counter!(
+        CONNECTIONS_REFUSED,
+        Unit::Count,
+        "Connections closed at once at the connection cap"
+    );
+    describe_counter!(
+        INFLIGHT_REFUSED,
+        Unit::Count,
+        "Messages refused: they would overdraw the in-flight memory budget of their connection or of the server"
+    );
     describe_histogram!(PHASE, Unit::Seconds, "Time of each phase of an update");
     describe_gauge!(EPISODE_RETURN, "Mean episode return over the stats window");
     describe_gauge!(SUCCESS, "Success rate over the stats window");
@@ -106,6 +120,8 @@ pub fn describe() {
         UPDATES_REFUSED,
         CHUNKS_ACCEPTED,
         EPISODES,
+        CONNECTIONS_REFUSED,
+        INFLIGHT_REFUSED,
     ] {
         metrics::counter!(c).absolute(0);
     }

@@ -34,9 +34,29 @@ use crate::weights::WeightsMsg;
 /// Requests one `Act` forward pass may combine.
 pub const DEFAULT_MAX_BATCH: usize = 256;
 
-/// Envs in one forward above which it runs off the async worker (`block_in_place`): a small
-/// forward (tens of µs) is cheaper to run in place than to hand the worker's tasks on.
-const INLINE_FORWARD_ENVS: usize = 64;
+/// What an `Act` caller may ask of the policy service.
+#[derive(Clone, Debug)]
+pub struct ActLimits {
+    /// Requests one forward pass may combine (1 disables batching).
+    pub max_batch: usize,
+    /// Requests waiting for a forward at most; one more is answered RESOURCE_EXHAUSTED.
+    pub max_queue: usize,
+    /// Envs one request may carry.
+    pub max_envs: usize,
+    /// |observation| entries beyond this are refused (they reach the assignment solver).
+    pub max_abs_obs: f32,
+}
+
+impl Default for ActLimits {
+    fn default() -> Self {
+        Self {
+            max_batch: DEFAULT_MAX_BATCH,
+            max_queue: 4096,
+            max_envs: 4096,
+            max_abs_obs: 1e3,
+        }
+    }
+}
 
 /// Serves the policy from fixed or changing weights.
 pub struct PolicyState {
@@ -50,7 +70,20 @@ pub struct PolicyState {
     queue: Mutex<Vec<ActJob>>,
     leading: AtomicBool,
     turn: Notify,
-    max_batch: usize,
+    limits: ActLimits,
+}
+
+/// The lead of the batched forward, given back when dropped, however the leading call ends
+/// (a panic, a cancelled call), so the queue is never stranded.
+struct Lead<'a>(&'a PolicyState);
+
+impl Drop for Lead<'_> {
+    fn drop(&mut self) {
+        self.0.leading.store(false, Ordering::SeqCst);
+        if !self.0.lock_queue().is_empty() {
+            self.0.turn.notify_one();
+        }
+    }
 }
 
 /// What one forward pass answers for a job: actions, log-probs, plans and the policy version.
@@ -67,14 +100,15 @@ struct ActJob {
 }
 
 impl PolicyState {
-    /// Builds the policy state (`max_batch = 1` disables batching: every call runs its own
-    /// forward, concurrently with the others).
+    /// Builds the policy state (`limits.max_batch = 1` disables batching: every call runs its
+    /// own forward, concurrently with the others). `checkpoint` names what is served in
+    /// `GetPolicyInfo` (a file name, never a server path).
     pub fn new(
         cfg: &TrainConfig,
         env: EnvSpec,
         weights: watch::Receiver<WeightsMsg>,
         checkpoint: String,
-        max_batch: usize,
+        limits: ActLimits,
     ) -> boxpush_policy::Result<Arc<Self>> {
         let spec = low_level_spec(&env, &cfg.hierarchy)?;
         Ok(Arc::new(Self {
@@ -88,43 +122,61 @@ impl PolicyState {
             queue: Mutex::new(Vec::new()),
             leading: AtomicBool::new(false),
             turn: Notify::new(),
-            max_batch: max_batch.max(1),
+            limits: ActLimits {
+                max_batch: limits.max_batch.max(1),
+                ..limits
+            },
         }))
     }
 
     /// Answers one validated request: alone when batching is off, otherwise in whichever
     /// batched forward takes its job first (possibly one this call leads).
+    ///
+    /// Forwards run on tokio's blocking pool, never on the async workers that the learner's
+    /// ingest and the other RPCs share.
     async fn act(
-        &self,
+        self: &Arc<Self>,
         obs: Vec<f32>,
         plans: Vec<Plan>,
         deterministic: bool,
         seed: u64,
     ) -> ActResult {
-        if self.max_batch == 1 {
-            let mut plans = plans;
-            let envs = plans.len();
-            let (a, lp, v) =
-                self.run_forward(envs, || self.forward(&obs, &mut plans, deterministic, seed))?;
-            return Ok((a, lp, plans, v));
+        if self.limits.max_batch == 1 {
+            let me = self.clone();
+            return tokio::task::spawn_blocking(move || {
+                let mut plans = plans;
+                let (a, lp, v) = me.forward(&obs, &mut plans, deterministic, seed)?;
+                Ok((a, lp, plans, v))
+            })
+            .await
+            .map_err(|_| Status::unavailable("policy forward was dropped"))?;
         }
         let (tx, mut rx) = oneshot::channel();
-        self.lock_queue().push(ActJob {
-            obs,
-            plans,
-            deterministic,
-            seed,
-            reply: tx,
-        });
+        {
+            let mut q = self.lock_queue();
+            if q.len() >= self.limits.max_queue {
+                return Err(Status::resource_exhausted(format!(
+                    "{} Act requests are waiting for a forward; try again",
+                    q.len()
+                )));
+            }
+            q.push(ActJob {
+                obs,
+                plans,
+                deterministic,
+                seed,
+                reply: tx,
+            });
+        }
         loop {
-            // SeqCst pairs this swap with the leader's release below: either this call sees
-            // the lead free, or the leader sees this call's job and passes the lead on.
+            // SeqCst pairs this swap with the leader's release (the `Lead` guard): either this
+            // call sees the lead free, or the leader sees this call's job and passes the lead
+            // on.
             if !self.leading.swap(true, Ordering::SeqCst) {
-                self.lead();
-                self.leading.store(false, Ordering::SeqCst);
-                if !self.lock_queue().is_empty() {
-                    self.turn.notify_one();
-                }
+                let guard = Lead(self);
+                let me = self.clone();
+                let _ = tokio::task::spawn_blocking(move || me.lead()).await;
+                drop(guard);
             }
             tokio::select! {
                 biased;
@@ -149,7 +201,7 @@ impl PolicyState {
     fn lead(&self) {
         let mut jobs = {
             let mut q = self.lock_queue();
-            let n = q.len().min(self.max_batch);
+            let n = q.len().min(self.limits.max_batch);
             q.drain(..n).collect::<Vec<_>>()
         };
         if jobs.is_empty() {
@@ -173,9 +225,7 @@ impl PolicyState {
                 )
             };
             let seed = group[0].seed;
-            let envs = plans.len();
-            let result =
-                self.run_forward(envs, || self.forward(&obs, &mut plans, deterministic, seed));
+            let result = self.forward(&obs, &mut plans, deterministic, seed);
             let mut offset = 0;
             for j in group {
                 let envs = j.obs.len() / per_row;
@@ -191,18 +241,6 @@ impl PolicyState {
                 offset += envs;
                 let _ = j.reply.send(out);
             }
-        }
-    }
-
-    /// Runs a forward of `envs` envs in place, or off the async worker when it is large.
-    fn run_forward<T>(&self, envs: usize, f: impl FnOnce() -> T) -> T {
-        if envs > INLINE_FORWARD_ENVS
-            && tokio::runtime::Handle::try_current()
-                .is_ok_and(|h| h.runtime_flavor() == tokio::runtime::RuntimeFlavor::MultiThread)
-        {
-            tokio::task::block_in_place(f)
-        } else {
-            f()
         }
     }
 
@@ -268,6 +306,13 @@ impl PolicySvc {
 
     /// One `Act` request, validated and answered (shared by `Act` and `ActStream`).
     async fn answer(&self, r: pb::ActRequest) -> std::result::Result<pb::ActResponse, Status> {
+        let lim = &self.state.limits;
+        if r.num_envs as usize > lim.max_envs {
+            return Err(Status::resource_exhausted(format!(
+                "num_envs = {} exceeds the limit of {}",
+                r.num_envs, lim.max_envs
+            )));
+        }
         let size = r.encoded_len();
         if size > MAX_MESSAGE_BYTES {
             return Err(Status::resource_exhausted(format!(
@@ -287,6 +332,24 @@ impl PolicySvc {
         }
         if let Some(i) = r.obs.iter().position(|x| !x.is_finite()) {
             return Err(Status::invalid_argument(format!("obs[{i}] is not finite")));
+        }
+        if let Some(i) = r.obs.iter().position(|x| x.abs() > lim.max_abs_obs) {
+            return Err(Status::invalid_argument(format!(
+                "obs[{i}] = {} exceeds ±{}: no observation of this scenario is that large",
+                r.obs[i], lim.max_abs_obs
+            )));
+        }
+        let boxes = s.env.boxes as i32;
+        if let Some(p) = r.plans.iter().find(|p| {
+            !(p.assignment.is_empty() || p.assignment.len() == s.env.agents)
+                || p.assignment.iter().any(|&b| b < -1 || b >= boxes)
+        }) {
+            return Err(Status::invalid_argument(format!(
+                "a plan's assignment {:?} is not one box index (or -1) per robot ({} robots, {} boxes)",
+                &p.assignment[..p.assignment.len().min(8)],
+                s.env.agents,
+                boxes
+            )));
         }
         let envs = r.num_envs as usize;
         let plans: Vec<Plan> = if r.plans.is_empty() {
@@ -445,7 +508,11 @@ mod tests {
         )
         .unwrap();
         let obs = venv.obs.chunks(per_env).map(<[f32]>::to_vec).collect();
-        let state = PolicyState::new(&cfg, env_spec, rx, "test".into(), max_batch).unwrap();
+        let limits = ActLimits {
+            max_batch,
+            ..ActLimits::default()
+        };
+        let state = PolicyState::new(&cfg, env_spec, rx, "test".into(), limits).unwrap();
         (PolicySvc::new(state), obs)
     }
 

@@ -4,7 +4,11 @@
 //! services).
 
 use std::net::SocketAddr;
+use std::pin::Pin;
 use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::task::{Context, Poll};
+use std::time::Duration;
 
 use boxpush_proto::MAX_MESSAGE_BYTES;
 use boxpush_proto::pb;
@@ -34,6 +38,43 @@ pub struct ServeOptions {
     pub tls: Option<(Vec<u8>, Vec<u8>)>,
     /// PEM CA whose certificates clients must present (mutual TLS; needs `tls`).
     pub tls_client_ca: Option<Vec<u8>>,
+    /// HTTP/2 and connection limits.
+    pub limits: TransportLimits,
+}
+
+/// What one client can make the server hold at the transport level. Every field is a flag of
+/// `boxpush learner` and `boxpush serve`.
+#[derive(Clone, Debug)]
+pub struct TransportLimits {
+    /// Concurrent HTTP/2 streams per connection (h2 allows any number when unset).
+    pub max_streams_per_connection: u32,
+    /// Open connections at most; the ones past the cap are closed at once.
+    pub max_connections: usize,
+    /// HTTP/2 keepalive: a ping after this much silence...
+    pub keepalive_interval: Duration,
+    /// ...that must be answered within this, or the connection is closed.
+    pub keepalive_timeout: Duration,
+    /// A TLS handshake that takes longer is abandoned.
+    pub tls_handshake_timeout: Duration,
+    /// A unary call (Register, Act, GetPolicyInfo) that takes longer is answered
+    /// DEADLINE_EXCEEDED.
+    pub unary_timeout: Duration,
+    /// Bytes of messages still arriving, per connection and in total.
+    pub inflight: crate::inflight::InFlightLimits,
+}
+
+impl Default for TransportLimits {
+    fn default() -> Self {
+        Self {
+            max_streams_per_connection: 64,
+            max_connections: 512,
+            keepalive_interval: Duration::from_secs(30),
+            keepalive_timeout: Duration::from_secs(10),
+            tls_handshake_timeout: Duration::from_secs(10),
+            unary_timeout: Duration::from_secs(30),
+            inflight: Default::default(),
+        }
+    }
 }
 
 /// Checks `authorization: Bearer TOKEN` when a token is configured. The comparison is
@@ -114,11 +155,21 @@ pub async fn serve(
     // HTTP/2's default 64 kB windows made a chunk of a few hundred kB wait for a round trip of
     // WINDOW_UPDATEs per 64 kB; bounded here so that a peer still cannot park more than a few
     // messages' worth in a connection's buffers.
+    let lim = &opts.limits;
     let mut builder = Server::builder()
         .initial_stream_window_size(Some(STREAM_WINDOW))
-        .initial_connection_window_size(Some(CONNECTION_WINDOW));
+        .initial_connection_window_size(Some(CONNECTION_WINDOW))
+        .max_concurrent_streams(Some(lim.max_streams_per_connection))
+        .http2_keepalive_interval(Some(lim.keepalive_interval))
+        .http2_keepalive_timeout(Some(lim.keepalive_timeout))
+        .timeout(lim.unary_timeout)
+        .layer(crate::inflight::InFlightLayer::new(
+            crate::inflight::Budget::new(lim.inflight),
+        ));
     if let Some((cert, key)) = &opts.tls {
-        let mut tls = ServerTlsConfig::new().identity(Identity::from_pem(cert, key));
+        let mut tls = ServerTlsConfig::new()
+            .identity(Identity::from_pem(cert, key))
+            .timeout(lim.tls_handshake_timeout);
         if let Some(ca) = &opts.tls_client_ca {
             tls = tls.client_ca_root(Certificate::from_pem(ca));
         }
@@ -152,13 +203,25 @@ pub async fn serve(
     }
     eprintln!("listening on {bound}");
     // Nagle's algorithm holding back the tail of a response that spans two segments, until the
-    // peer's delayed ACK (~40 ms) arrives, was what made Register take 44 ms: every accepted
-    // connection gets TCP_NODELAY.
-    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener).map(|s| {
-        s.and_then(|s| {
-            s.set_nodelay(true)?;
-            Ok(s)
-        })
+    // peer's delayed ACK (~40 ms) arrives, made Register take 44 ms: every accepted connection
+    // gets TCP_NODELAY. A connection past the cap is closed at once.
+    let open = Arc::new(AtomicUsize::new(0));
+    let cap = lim.max_connections.max(1);
+    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener).filter_map(move |s| {
+        let s = match s.and_then(|s| s.set_nodelay(true).map(|_| s)) {
+            Ok(s) => s,
+            Err(e) => return Some(Err(e)),
+        };
+        if open.fetch_add(1, Ordering::SeqCst) >= cap {
+            open.fetch_sub(1, Ordering::SeqCst);
+            ::metrics::counter!(crate::metrics::CONNECTIONS_REFUSED).increment(1);
+            tracing::debug!("connection refused: {cap} are open");
+            return None;
+        }
+        Some(Ok(Counted {
+            inner: s,
+            open: open.clone(),
+        }))
     });
     router
         .serve_with_incoming_shutdown(incoming, stop.cancelled_owned())
@@ -187,5 +250,65 @@ pub async fn shutdown_signal() {
     tokio::select! {
         _ = ctrl_c => {},
         _ = term => {},
+    }
+}
+
+/// An accepted connection that counts itself among the open ones while it lives.
+struct Counted {
+    inner: tokio::net::TcpStream,
+    open: Arc<AtomicUsize>,
+}
+
+impl Drop for Counted {
+    fn drop(&mut self) {
+        self.open.fetch_sub(1, Ordering::SeqCst);
+    }
+}
+
+impl tonic::transport::server::Connected for Counted {
+    type ConnectInfo = tonic::transport::server::TcpConnectInfo;
+
+    fn connect_info(&self) -> Self::ConnectInfo {
+        self.inner.connect_info()
+    }
+}
+
+impl tokio::io::AsyncRead for Counted {
+    fn poll_read(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+        buf: &mut tokio::io::ReadBuf<'_>,
+    ) -> Poll<std::io::Result<()>> {
+        Pin::new(&mut self.inner).poll_read(cx, buf)
+    }
+}
+
+impl tokio::io::AsyncWrite for Counted {
+    fn poll_write(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+        buf: &[u8],
+    ) -> Poll<std::io::Result<usize>> {
+        Pin::new(&mut self.inner).poll_write(cx, buf)
+    }
+
+    fn poll_flush(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<std::io::Result<()>> {
+        Pin::new(&mut self.inner).poll_flush(cx)
+    }
+
+    fn poll_shutdown(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<std::io::Result<()>> {
+        Pin::new(&mut self.inner).poll_shutdown(cx)
+    }
+
+    fn poll_write_vectored(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+        bufs: &[std::io::IoSlice<'_>],
+    ) -> Poll<std::io::Result<usize>> {
+        Pin::new(&mut self.inner).poll_write_vectored(cx, bufs)
+    }
+
+    fn is_write_vectored(&self) -> bool {
+        self.inner.is_write_vectored()
     }
 }

@@ -46,13 +46,20 @@ pub type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
 
 /// `WatchWeights`: the current version at once (unless `after` is past it), then every newer
 /// one, ending after the run's final weights or when the learner stops.
+///
+/// The stream also ends when `end` is cancelled (a newer watcher of the same session took
+/// its place) or its caller goes away; `hold` lives as long as the stream's task (the slots
+/// that count the stream).
 pub fn watch(
     mut rx: watch::Receiver<WeightsMsg>,
     after: u64,
+    end: CancellationToken,
     stop: CancellationToken,
+    hold: Box<dyn std::any::Any + Send>,
 ) -> BoxStream<pb::Weights> {
     let (tx, out) = mpsc::channel(4);
     tokio::spawn(async move {
+        let _hold = hold;
         loop {
             let w = rx.borrow_and_update().clone();
             if w.version > after || after == 0 || w.complete {
@@ -68,6 +75,11 @@ pub fn watch(
             }
             tokio::select! {
                 r = rx.changed() => if r.is_err() { return },
+                _ = tx.closed() => return,
+                _ = end.cancelled() => {
+                    let _ = tx.send(Err(Status::cancelled("a newer weights stream of this session replaced this one"))).await;
+                    return;
+                }
                 _ = stop.cancelled() => {
                     let _ = tx.send(Err(Status::unavailable("learner is shutting down"))).await;
                     return;
@@ -91,9 +103,7 @@ pub fn read_hwm(dir: &Path) -> u64 {
 /// Records `version` as published (atomically: written beside, then renamed). A failure is
 /// logged, not fatal: the worst outcome is a resumed learner reusing a version number.
 pub fn write_hwm(dir: &Path, version: u64) {
-    let tmp = dir.join(format!("{HWM_FILE}.tmp"));
-    let r = std::fs::write(&tmp, version.to_string())
-        .and_then(|_| std::fs::rename(&tmp, dir.join(HWM_FILE)));
+    let r = boxpush_learner::private::write(&dir.join(HWM_FILE), version.to_string().as_bytes());
     if let Err(e) = r {
         tracing::warn!(error = %e, dir = %dir.display(), "could not record the weight version high-water mark");
     }
