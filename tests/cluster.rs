@@ -71,10 +71,22 @@ async fn push(
     Ok(out)
 }
 
+/// The learner's current weights, as a registered watcher (`WatchWeights` needs a session).
 async fn first_weights(client: &mut LearnerClient<tonic::transport::Channel>) -> pb::Weights {
+    let session = client
+        .register(pb::RegisterRequest {
+            protocol_version: boxpush_proto::PROTOCOL_VERSION,
+            actor_id: "weights-reader".into(),
+            run_id: "r".into(),
+            capabilities: vec![],
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .session;
     let mut s = client
         .watch_weights(pb::WatchWeightsRequest {
-            session: String::new(),
+            session,
             after_version: 0,
         })
         .await

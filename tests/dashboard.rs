@@ -336,3 +336,130 @@ fn the_dashboard_lists_runs_draws_curves_and_updates_live_in_headless_chromium()
     let _ = chrome.kill();
     let _ = chrome.wait();
 }
+
+/// One HTTP/1.1 GET with a Host header and extra header lines; the status and the body.
+fn http_get(addr: &str, path: &str, host: &str, extra: &str) -> (u16, String) {
+    let mut s = TcpStream::connect(addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    write!(
+        s,
+        "GET {path} HTTP/1.1\r\nHost: {host}\r\n{extra}Connection: close\r\n\r\n"
+    )
+    .unwrap();
+    let mut buf = Vec::new();
+    let _ = std::io::Read::read_to_end(&mut s, &mut buf);
+    let text = String::from_utf8_lossy(&buf).to_string();
+    let status = text
+        .split_whitespace()
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .unwrap_or(0);
+    let body = text
+        .split_once("\r\n\r\n")
+        .map(|(_, b)| b.to_string())
+        .unwrap_or_default();
+    let head = text
+        .split_once("\r\n\r\n")
+        .map_or("", |(h, _)| h)
+        .to_ascii_lowercase();
+    (status, format!("{head}\n\n{body}"))
+}
+
+#[test]
+fn the_dashboard_answers_only_its_host_its_token_and_its_runs_folder() {
+    let dir = tmp("dashboard-guard");
+    let runs = dir.join("runs");
+    train_fixture(&runs.join("alpha"), "ippo");
+    // A run outside the runs folder, reachable through a symbolic link inside it.
+    let outside = dir.join("outside");
+    std::fs::create_dir_all(&outside).unwrap();
+    std::fs::copy(runs.join("alpha/config.json"), outside.join("config.json")).unwrap();
+    std::fs::copy(
+        runs.join("alpha/metrics.jsonl"),
+        outside.join("metrics.jsonl"),
+    )
+    .unwrap();
+    std::os::unix::fs::symlink(&outside, runs.join("linked")).unwrap();
+
+    let port = free_port();
+    let listen = format!("127.0.0.1:{port}");
+    let _dash = spawn(
+        &[
+            "dashboard",
+            "--runs",
+            runs.to_str().unwrap(),
+            "--listen",
+            &listen,
+            "--allow-host",
+            "boxpush.internal",
+            "--token",
+            "s3cret",
+        ],
+        &dir.join("dashboard.log"),
+    );
+    wait_until(20, "the dashboard to listen", || {
+        TcpStream::connect(&listen).is_ok()
+    });
+    let auth = "Authorization: Bearer s3cret\r\n";
+    // DNS rebinding: a page of evil.example that resolves to 127.0.0.1 sends its own Host.
+    let (code, _) = http_get(&listen, "/api/runs", "evil.example", auth);
+    assert_eq!(code, 421);
+    let (code, _) = http_get(&listen, "/", "evil.example:8080", "");
+    assert_eq!(code, 421);
+    // The listen address, localhost and --allow-host names are answered.
+    for host in [
+        listen.as_str(),
+        &format!("localhost:{port}"),
+        "boxpush.internal",
+    ] {
+        let (code, body) = http_get(&listen, "/api/runs", host, auth);
+        assert_eq!(code, 200, "{host}: {body}");
+    }
+    // The token: none or a wrong one is refused; /?token=T sets a cookie that then works.
+    let (code, _) = http_get(&listen, "/api/runs", &listen, "");
+    assert_eq!(code, 401);
+    let (code, _) = http_get(
+        &listen,
+        "/api/runs",
+        &listen,
+        "Authorization: Bearer nope\r\n",
+    );
+    assert_eq!(code, 401);
+    let (code, page) = http_get(&listen, "/?token=s3cret", &listen, "");
+    assert_eq!(code, 200);
+    let cookie = page
+        .lines()
+        .find_map(|l| l.strip_prefix("set-cookie: "))
+        .and_then(|c| c.split(';').next())
+        .expect("no cookie set")
+        .to_string();
+    let (code, runs_json) = http_get(
+        &listen,
+        "/api/runs",
+        &listen,
+        &format!("Cookie: {cookie}\r\n"),
+    );
+    assert_eq!(code, 200);
+    // Only the run inside the folder is listed; the link leads out of it and is not served.
+    assert!(runs_json.contains("alpha"), "{runs_json}");
+    assert!(!runs_json.contains("linked"), "{runs_json}");
+    let (code, body) = http_get(&listen, "/api/metrics?run=linked", &listen, auth);
+    assert_eq!(code, 404, "{body}");
+    let (code, body) = http_get(&listen, "/api/metrics?run=..%2Foutside", &listen, auth);
+    assert_eq!(code, 400, "{body}");
+    // Error bodies name no absolute path.
+    for path in [
+        "/api/metrics?run=nope",
+        "/api/metrics?run=linked",
+        "/api/replay?run=nope&seed=0",
+    ] {
+        let (_, body) = http_get(&listen, path, &listen, auth);
+        let body = body.split_once("\n\n").map_or(body.as_str(), |(_, b)| b);
+        assert!(
+            !body.contains(dir.to_str().unwrap()) && !body.contains("/tmp"),
+            "{path}: {body}"
+        );
+    }
+    let (code, body) = http_get(&listen, "/api/metrics?run=alpha", &listen, auth);
+    assert_eq!(code, 200, "{body}");
+}

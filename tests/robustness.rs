@@ -63,10 +63,17 @@ fn all_finite(bytes: &[u8]) -> bool {
     })
 }
 
+/// The learner's current weights, as a registered watcher (`WatchWeights` needs a session).
 async fn weights(port: u16) -> pb::Weights {
     let mut c = LearnerClient::new(channel(port).await).max_decoding_message_size(64 * 1024 * 1024);
+    let session = c
+        .register(register_req("weights-reader"))
+        .await
+        .unwrap()
+        .into_inner()
+        .session;
     c.watch_weights(pb::WatchWeightsRequest {
-        session: String::new(),
+        session,
         after_version: 0,
     })
     .await
@@ -82,7 +89,9 @@ async fn weights(port: u16) -> pb::Weights {
 async fn a_thousand_hostile_chunks_cannot_stop_or_corrupt_training() {
     let dir = tmp("hostile");
     let port = free_port();
-    let mut l = learner(port, &dir, &[]);
+    // Every one of the 1000 chunks is answered: the stream is not closed for its rejections
+    // (tests/hostile.rs covers that).
+    let mut l = learner(port, &dir, &["--max-rejected-in-a-row", "100000"]);
     let _honest = actor(port, &dir, "honest");
     wait_until(60, "training to start", || metrics(&dir).len() >= 3);
     let ch = channel(port).await;
@@ -189,7 +198,7 @@ async fn a_thousand_hostile_chunks_cannot_stop_or_corrupt_training() {
 async fn a_register_flood_and_idle_streams_keep_memory_flat() {
     let dir = tmp("flood");
     let port = free_port();
-    let mut l = learner(port, &dir, &[]);
+    let mut l = learner(port, &dir, &["--max-streams-per-peer", "100"]);
     let ch = channel(port).await;
     let flood = |n: usize, offset: usize| {
         let ch = ch.clone();
@@ -221,12 +230,17 @@ async fn a_register_flood_and_idle_streams_keep_memory_flat() {
         after < before + 20 * 1024,
         "RSS grew from {before} kB to {after} kB over 50 000 registers"
     );
-    // Idle trajectory streams: bounded by the learner's stream limit, not by the peer.
+    // Idle trajectory streams, 50 per connection: bounded by the learner's per-peer stream
+    // cap (100 here), not by the peer.
     let mut held = Vec::new();
     let mut refused = 0;
-    for _ in 0..300 {
+    let mut conns = Vec::new();
+    for _ in 0..6 {
+        conns.push(channel(port).await);
+    }
+    for i in 0..300 {
         let (tx, rx) = tokio::sync::mpsc::channel::<pb::TrajectoryChunk>(1);
-        let mut c = LearnerClient::new(ch.clone());
+        let mut c = LearnerClient::new(conns[i / 50].clone());
         match c
             .push_trajectories(tokio_stream::wrappers::ReceiverStream::new(rx))
             .await
