@@ -125,10 +125,30 @@ fn read(p: &Path) -> Result<Vec<u8>> {
     std::fs::read(p).with_context(|| format!("reading {}", p.display()))
 }
 
+/// The bearer token from `--token-file` (the documented way: a file, not the command line,
+/// which `ps` shows) or `--token` / `BOXPUSH_TOKEN`. Trailing newlines are not part of it, and
+/// an empty token means none.
+fn token(token: &Option<String>, file: &Option<PathBuf>) -> Result<Option<String>> {
+    let t = match file {
+        Some(p) => Some(
+            std::fs::read_to_string(p)
+                .with_context(|| format!("reading the token file {}", p.display()))?
+                .trim_end_matches(['\n', '\r'])
+                .to_string(),
+        ),
+        None => token.clone(),
+    };
+    Ok(t.filter(|t| !t.is_empty()))
+}
+
 /// Security flags of a server.
 #[derive(Args, Clone, Debug)]
 pub struct ServerSecurity {
-    /// Require `authorization: Bearer TOKEN` on every Learner/Policy RPC.
+    /// A file holding the bearer token every Learner/Policy RPC must carry
+    /// (`authorization: Bearer TOKEN`).
+    #[arg(long, env = "BOXPUSH_TOKEN_FILE", conflicts_with = "token")]
+    pub token_file: Option<PathBuf>,
+    /// The token itself (prefer --token-file: the command line is visible to `ps`).
     #[arg(long, env = "BOXPUSH_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
     /// TLS certificate chain (PEM), e.g. `server.pem` from `boxpush certs`.
@@ -143,18 +163,29 @@ pub struct ServerSecurity {
 }
 
 impl ServerSecurity {
-    /// The server options for `listen`.
-    pub fn options(&self, listen: SocketAddr) -> Result<ServeOptions> {
+    /// The server options for `listen`, with `limits`.
+    pub fn options(
+        &self,
+        listen: SocketAddr,
+        limits: boxpush_server::TransportLimits,
+    ) -> Result<ServeOptions> {
         let tls = match (&self.tls_cert, &self.tls_key) {
             (Some(c), Some(k)) => Some((read(c)?, read(k)?)),
             _ => None,
         };
+        let token = token(&self.token, &self.token_file)?;
+        if token.is_some() && tls.is_none() && !listen.ip().is_loopback() {
+            tracing::warn!(
+                %listen,
+                "a bearer token is required but TLS is off: the token crosses the network in clear text; add --tls-cert and --tls-key"
+            );
+        }
         Ok(ServeOptions {
             listen: Some(listen),
-            // An empty BOXPUSH_TOKEN (e.g. compose's `${BOXPUSH_TOKEN:-}`) means no token.
-            token: self.token.clone().filter(|t| !t.is_empty()),
+            token,
             tls,
             tls_client_ca: self.tls_client_ca.as_deref().map(read).transpose()?,
+            limits,
         })
     }
 }
@@ -162,7 +193,10 @@ impl ServerSecurity {
 /// Client-side connection flags.
 #[derive(Args, Clone, Debug)]
 pub struct ClientSecurity {
-    /// Bearer token.
+    /// A file holding the bearer token.
+    #[arg(long, env = "BOXPUSH_TOKEN_FILE", conflicts_with = "token")]
+    pub token_file: Option<PathBuf>,
+    /// The bearer token itself (prefer --token-file: the command line is visible to `ps`).
     #[arg(long, env = "BOXPUSH_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
     /// CA certificate (PEM) to verify a TLS server, e.g. `ca.pem` from `boxpush certs`.
@@ -183,14 +217,35 @@ impl ClientSecurity {
             (Some(c), Some(k)) => Some((read(c)?, read(k)?)),
             _ => None,
         };
+        let token = token(&self.token, &self.token_file)?;
+        if token.is_some() && url.starts_with("http://") && !loopback_url(url) {
+            tracing::warn!(
+                url,
+                "a bearer token over plain http://: it crosses the network in clear text; use https:// with --tls-ca"
+            );
+        }
         Ok(Connect {
             url: url.to_string(),
-            token: self.token.clone().filter(|t| !t.is_empty()),
+            token,
             tls_ca: self.tls_ca.as_deref().map(read).transpose()?,
             tls_ca_path: self.tls_ca.as_ref().map(|p| p.display().to_string()),
             tls_identity,
         })
     }
+}
+
+/// Whether an `http://host:port` URL names this machine.
+fn loopback_url(url: &str) -> bool {
+    let host = url
+        .trim_start_matches("http://")
+        .split(['/', ':'])
+        .next()
+        .unwrap_or_default();
+    host == "localhost"
+        || host
+            .parse::<std::net::IpAddr>()
+            .is_ok_and(|ip| ip.is_loopback())
+        || url.starts_with("http://[::1]")
 }
 
 /// The multi-threaded runtime every networked command runs in (two workers: these machines'
@@ -221,4 +276,73 @@ pub fn print_json(v: &impl serde::Serialize, json: bool) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(v)?);
     }
     Ok(())
+}
+
+/// The transport limits of a server (`boxpush learner`, `boxpush serve`).
+#[derive(Args, Clone, Debug)]
+pub struct TransportArgs {
+    /// Concurrent HTTP/2 streams one connection may open.
+    #[arg(long, default_value_t = 64)]
+    pub max_streams_per_connection: u32,
+    /// Open connections at most; more are closed at once.
+    #[arg(long, default_value_t = 512)]
+    pub max_connections: usize,
+    /// Seconds of silence after which a connection is pinged (HTTP/2 keepalive).
+    #[arg(long, default_value_t = 30.0)]
+    pub keepalive_interval: f64,
+    /// Seconds a keepalive ping may go unanswered before the connection is closed.
+    #[arg(long, default_value_t = 10.0)]
+    pub keepalive_timeout: f64,
+    /// Seconds a TLS handshake may take.
+    #[arg(long, default_value_t = 10.0)]
+    pub tls_handshake_timeout: f64,
+    /// Seconds a unary call (Register, Act, GetPolicyInfo) may take.
+    #[arg(long, default_value_t = 30.0)]
+    pub unary_timeout: f64,
+    /// Act requests waiting for a forward at most (more get RESOURCE_EXHAUSTED).
+    #[arg(long, default_value_t = 4096)]
+    pub max_act_queue: usize,
+    /// Envs one Act request may carry.
+    #[arg(long, default_value_t = 4096)]
+    pub max_act_envs: usize,
+    /// Bytes of messages still arriving that one connection may hold (a message that would
+    /// pass it gets RESOURCE_EXHAUSTED).
+    #[arg(long, default_value_t = 96 << 20)]
+    pub max_inflight_per_connection: usize,
+    /// Bytes of messages still arriving that all connections together may hold.
+    #[arg(long, default_value_t = 256 << 20)]
+    pub max_inflight: usize,
+}
+
+fn secs(s: f64) -> std::time::Duration {
+    std::time::Duration::from_secs_f64(s.max(0.001))
+}
+
+impl TransportArgs {
+    /// The transport limits.
+    pub fn limits(&self) -> boxpush_server::TransportLimits {
+        boxpush_server::TransportLimits {
+            max_streams_per_connection: self.max_streams_per_connection.max(1),
+            max_connections: self.max_connections.max(1),
+            keepalive_interval: secs(self.keepalive_interval),
+            keepalive_timeout: secs(self.keepalive_timeout),
+            tls_handshake_timeout: secs(self.tls_handshake_timeout),
+            unary_timeout: secs(self.unary_timeout),
+            inflight: boxpush_server::inflight::InFlightLimits {
+                per_connection: self.max_inflight_per_connection.max(1),
+                total: self.max_inflight.max(1),
+            },
+        }
+    }
+
+    /// What Act callers may ask, with `max_batch` requests per forward and observations
+    /// bounded by `max_abs_obs`.
+    pub fn act(&self, max_batch: usize, max_abs_obs: f32) -> boxpush_server::ActLimits {
+        boxpush_server::ActLimits {
+            max_batch,
+            max_queue: self.max_act_queue.max(1),
+            max_envs: self.max_act_envs.max(1),
+            max_abs_obs,
+        }
+    }
 }

@@ -11,6 +11,7 @@ mod config_cmd;
 mod dashboard_cmd;
 mod eval_cmd;
 mod export_cmd;
+mod health_cmd;
 mod learner_cmd;
 mod serve_cmd;
 mod sim_cmd;
@@ -69,13 +70,15 @@ enum Cmd {
     #[command(subcommand)]
     Config(config_cmd::ConfigCmd),
     /// Run the learner process (gRPC Learner + Policy services).
-    Learner(learner_cmd::LearnerArgs),
+    Learner(Box<learner_cmd::LearnerArgs>),
     /// Run a rollout actor process.
     Actor(actor_cmd::ActorArgs),
     /// Serve a checkpoint's policy over gRPC.
-    Serve(serve_cmd::ServeArgs),
+    Serve(Box<serve_cmd::ServeArgs>),
     /// Query a policy server once.
     Act(act_cmd::ActArgs),
+    /// Ask a server's grpc.health.v1 whether it is serving (exit 0 when it is): a probe.
+    Health(health_cmd::HealthArgs),
     /// Make a private CA and TLS certificates signed by it (server, optional clients).
     Certs(certs_cmd::CertsArgs),
     /// Run a grid of training runs and tabulate their deterministic evals (resumable).
@@ -116,10 +119,11 @@ fn main() {
         Cmd::Eval(a) => eval_cmd::eval(a),
         Cmd::Export(a) => export_cmd::run(a),
         Cmd::Config(c) => config_cmd::run(c),
-        Cmd::Learner(a) => learner_cmd::learner(a),
+        Cmd::Learner(a) => learner_cmd::learner(*a),
         Cmd::Actor(a) => actor_cmd::actor(a),
-        Cmd::Serve(a) => serve_cmd::serve(a),
+        Cmd::Serve(a) => serve_cmd::serve(*a),
         Cmd::Act(a) => act_cmd::act(a),
+        Cmd::Health(a) => health_cmd::health(a),
         Cmd::Certs(a) => certs_cmd::certs(a),
         Cmd::Study(a) => study_cmd::study(a),
         Cmd::Dashboard(a) => dashboard_cmd::dashboard(a),

@@ -340,6 +340,11 @@ pub struct Trainer {
     observer: Option<Observer>,
 }
 
+/// Updates between the curriculum's evals of the current stage.
+pub const CURRICULUM_EVERY: u64 = 10;
+/// Deterministic episodes of a curriculum eval.
+pub const CURRICULUM_EPISODES: usize = 32;
+
 /// A callback on every update ([`Trainer::observe`]).
 type Observer = Box<dyn FnMut(&UpdateReport<'_>) + Send>;
 
@@ -375,7 +380,9 @@ impl Trainer {
     /// Builds (or resumes) the learner and opens the run folder.
     pub fn new(cfg: &TrainConfig, opts: &RunOptions) -> Result<Self> {
         let (learner, episodes) = make_learner(cfg, opts)?;
-        let resumed_at = (opts.resume && learner.updates > 0).then_some(learner.updates);
+        // A resume keeps the records up to its checkpoint (none at all when the run never
+        // checkpointed: it starts over), so no update is counted twice.
+        let resumed_at = opts.resume.then_some(learner.updates);
         let records = match &opts.run_dir {
             Some(d) => Some(RunDir::open(d, &learner.cfg, resumed_at)?),
             None => None,
@@ -432,15 +439,18 @@ impl Trainer {
         batch: Vec<Trajectory>,
         rollout_ms: f64,
     ) -> Result<crate::ppo::UpdateStats> {
-        self.step_then(&batch, rollout_ms, |_| Ok(()))
+        self.step_then(&batch, &[], rollout_ms, |_| Ok(()))
     }
 
     /// [`Trainer::step`], calling `applied` with the learner as soon as an update is applied
     /// and before the run's bookkeeping (progress, telemetry, metrics rows, checkpoints): a
     /// server publishes the new weights there, so lockstep actors collect while it writes.
+    /// `ledger` names the batch's chunks (empty inline): an applied update records them in
+    /// `ledger.jsonl` before its checkpoint.
     pub fn step_then(
         &mut self,
         batch: &[Trajectory],
+        ledger: &[crate::records::LedgerEntry],
         rollout_ms: f64,
         mut applied: impl FnMut(&Learner) -> Result<()>,
     ) -> Result<crate::ppo::UpdateStats> {
@@ -455,7 +465,7 @@ impl Trainer {
             for t in ok {
                 self.window.extend(t.episodes.iter().copied());
             }
-            self.maybe_advance_stage();
+            self.maybe_advance_stage()?;
             applied(&self.learner)?;
         }
         let sps = self.sps();
@@ -485,6 +495,9 @@ impl Trainer {
             });
         }
         if let Some(r) = self.records.as_mut() {
+            if stats.refused.is_none() && !ledger.is_empty() {
+                r.ledger(l.updates, ledger)?;
+            }
             let mut row = metrics_row(l, &self.window, &stats, sps);
             row["time/wall_s"] = json!(self.wall_offset + self.start.elapsed().as_secs_f64());
             r.metrics(&row)?;
@@ -510,15 +523,27 @@ impl Trainer {
         Ok(stats)
     }
 
-    /// Moves to the next curriculum stage once the current one's window (a full one, of this
-    /// stage's episodes only) reaches its `advance_at`.
-    fn maybe_advance_stage(&mut self) {
+    /// Moves to the next curriculum stage once the learner's own measurement of the current
+    /// policy on it reaches its `advance_at`: a deterministic eval of [`CURRICULUM_EPISODES`]
+    /// episodes of the stage's scenario every [`CURRICULUM_EVERY`] updates. The episode
+    /// summaries in chunks are peer-reported, so they feed the statistics, never this decision.
+    fn maybe_advance_stage(&mut self) -> Result<()> {
         let cfg = &self.learner.cfg;
         let Some(st) = cfg.curriculum.get(self.learner.stage) else {
-            return;
+            return Ok(());
         };
-        let w = self.window.summary();
-        if self.window.len() >= cfg.run.stats_window && w.boxes_delivered_frac >= st.advance_at {
+        if !self.learner.updates.is_multiple_of(CURRICULUM_EVERY) {
+            return Ok(());
+        }
+        let w = crate::eval::evaluate_weights(
+            cfg,
+            self.learner.stage,
+            &self.learner.actor_weights()?,
+            CURRICULUM_EPISODES,
+            self.learner.updates,
+        )?;
+        tracing::debug!(stage = %st.name, boxes = w.boxes_delivered_frac, "curriculum eval");
+        if w.boxes_delivered_frac >= st.advance_at {
             let next = cfg
                 .curriculum
                 .get(self.learner.stage + 1)
@@ -535,6 +560,7 @@ impl Trainer {
             self.window = EpisodeWindow::new(cfg.run.stats_window);
             self.window.total = total;
         }
+        Ok(())
     }
 
     /// Writes a final checkpoint (if there is a run folder).

@@ -27,12 +27,13 @@ use tokio_util::sync::CancellationToken;
 
 use boxpush_learner::config::TrainConfig;
 use boxpush_learner::ppo::Learner;
+use boxpush_learner::records::LedgerEntry;
 use boxpush_learner::train::{RunOptions, TrainSummary, Trainer};
 use prost::bytes::Bytes;
 
 use crate::error::{Result, ServerError};
 use crate::learner_service::{Admitted, LearnerState, LearnerSvc, Limits};
-use crate::policy_service::{DEFAULT_MAX_BATCH, PolicyState, PolicySvc};
+use crate::policy_service::{ActLimits, PolicyState, PolicySvc};
 use crate::transport::{ServeOptions, serve};
 use crate::weights::{Published, WeightsMsg, publish_final, read_hwm, write_hwm};
 
@@ -41,6 +42,8 @@ use crate::weights::{Published, WeightsMsg, publish_final, read_hwm, write_hwm};
 pub struct LearnerOptions {
     /// What peers may send and make the learner hold.
     pub limits: Limits,
+    /// What `Act` callers may ask of the policy service.
+    pub act: ActLimits,
     /// Keep serving `Policy` and health after the budget is spent (until a signal).
     pub serve_after_done: bool,
     /// How long actors get to hear that the run is complete before the learner exits.
@@ -53,6 +56,7 @@ impl Default for LearnerOptions {
     fn default() -> Self {
         Self {
             limits: Limits::default(),
+            act: ActLimits::default(),
             serve_after_done: false,
             done_grace: Duration::from_secs(2),
             summary_every: Duration::from_secs(10),
@@ -110,12 +114,13 @@ pub async fn run_learner(
         stage: trainer.learner.stage as u32,
     });
     if let Some(dir) = &run.run_dir {
-        std::fs::create_dir_all(dir).map_err(|source| ServerError::Io {
+        boxpush_learner::private::create_dir(dir).map_err(|source| ServerError::Io {
             path: dir.display().to_string(),
             source,
         })?;
         write_hwm(dir, first.version);
     }
+    tracing::debug!(version = first.version, "weights published");
     let (wtx, wrx) = watch::channel(first);
     // Room for two chunks: enough to keep actors busy during an update, small enough that
     // data never gets much staler than one version.
@@ -132,15 +137,19 @@ pub async fn run_learner(
     if let Some(std) = trainer.learner.action_std()? {
         state.note_policy_std(trainer.learner.version, std);
     }
+    // GetPolicyInfo names the run, never a server path.
+    let run_name = run
+        .run_dir
+        .as_ref()
+        .and_then(|p| p.file_name())
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let policy = PolicySvc::new(PolicyState::new(
         &cfg,
         env,
         wrx.clone(),
-        run.run_dir
-            .as_ref()
-            .map(|p| p.display().to_string())
-            .unwrap_or_default(),
-        DEFAULT_MAX_BATCH,
+        run_name,
+        opts.act.clone(),
     )?);
     // The core stops taking chunks on a signal (and drains), or by itself at the end.
     let drain = CancellationToken::new();
@@ -312,6 +321,9 @@ fn core_loop(
         }
     }
     let complete = trainer.done();
+    if complete {
+        state.budget_spent();
+    }
     // Nothing acked may be lost: stop the queue (senders now fail, so later chunks are not
     // acked), take what is in it, and train it with the partial batch.
     rx.close();
@@ -443,6 +455,12 @@ impl BatchFill {
     }
 }
 
+/// A session's name in the ledger and in logs: a hash of its token (a credential, never
+/// written down). The actor logs its acks under the same name.
+fn session_tag(token: &str) -> String {
+    format!("{:016x}", boxpush_policy::nets::name_hash(token))
+}
+
 /// One update that no chunk can make fail: if the update is refused as non-finite, every
 /// chunk is probed on its own, the ones that are non-finite alone are dropped (their
 /// sessions get a strike), and the update is redone with the rest once. Returns the env steps
@@ -454,17 +472,26 @@ fn train_robust(
     state: &LearnerState,
     publish: &dyn Fn(&Learner) -> boxpush_learner::Result<()>,
 ) -> Result<u64> {
+    let entry = |a: &Admitted| LedgerEntry {
+        actor: a.traj.actor_id.clone(),
+        session: session_tag(&a.session),
+        chunk: a.chunk_id,
+        steps: a.traj.env_steps() as u64,
+    };
+    let ledger: Vec<LedgerEntry> = batch.iter().map(entry).collect();
     let (sessions, trajs): (Vec<String>, Vec<Trajectory>) =
         batch.into_iter().map(|a| (a.session, a.traj)).unzip();
-    let stats = trainer.step_then(&trajs, wait_ms, publish)?;
+    let stats = trainer.step_then(&trajs, &ledger, wait_ms, publish)?;
     if stats.refused.is_none() {
         return Ok(0);
     }
     let mut keep = Vec::new();
+    let mut keep_ledger = Vec::new();
     let mut dropped = 0u64;
-    for (session, traj) in sessions.iter().zip(trajs) {
+    for ((session, traj), e) in sessions.iter().zip(trajs).zip(ledger) {
         if trainer.learner.probe(&traj)? {
             keep.push(traj);
+            keep_ledger.push(e);
         } else {
             dropped += traj.env_steps() as u64;
             if let Some((actor, strikes)) = state.strike(session) {
@@ -481,7 +508,7 @@ fn train_robust(
         return Ok(keep.iter().map(|t| t.env_steps() as u64).sum());
     }
     if !keep.is_empty() {
-        let stats = trainer.step_then(&keep, wait_ms, publish)?;
+        let stats = trainer.step_then(&keep, &keep_ledger, wait_ms, publish)?;
         if stats.refused.is_some() {
             tracing::warn!("update without the bad chunks still non-finite; batch skipped");
             dropped += keep.iter().map(|t| t.env_steps() as u64).sum::<u64>();
@@ -491,11 +518,11 @@ fn train_robust(
 }
 
 /// Runs the `Policy` service alone from a checkpoint (`boxpush serve`) until `shutdown`;
-/// `max_batch = 1` disables server-side batching (for benchmarks).
+/// `act.max_batch = 1` disables server-side batching (for benchmarks).
 pub async fn serve_checkpoint(
     path: &Path,
     net: ServeOptions,
-    max_batch: usize,
+    act: ActLimits,
     shutdown: CancellationToken,
 ) -> Result<()> {
     let path = boxpush_learner::checkpoint::resolve(path)?;
@@ -512,12 +539,16 @@ pub async fn serve_checkpoint(
         complete: false,
         stage: meta.stage as u32,
     }));
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let policy = PolicySvc::new(PolicyState::new(
         &meta.config,
         scenario.spec().clone(),
         wrx,
-        path.display().to_string(),
-        max_batch,
+        name,
+        act,
     )?);
     serve(&net, None, policy, shutdown).await
 }
@@ -529,6 +560,7 @@ mod tests {
     fn chunk(session: &str, id: u64) -> Admitted {
         Admitted {
             session: session.into(),
+            chunk_id: id,
             traj: Trajectory {
                 actor_id: session.into(),
                 steps: 64,
