@@ -360,30 +360,29 @@ async fn slow_message(
     head.resize(5 + sent, 0);
     body.reserve_capacity(head.len());
     body.send_data(bytes::Bytes::from(head), false).unwrap();
+    // Time for the server to read the header (and reserve), so that the order of the calls
+    // is the order of their reservations.
+    tokio::time::sleep(Duration::from_millis(500)).await;
     (resp, body)
 }
 
-/// The grpc-status of a response (headers of a trailers-only answer, or its trailers).
-async fn grpc_status(resp: h2::client::ResponseFuture) -> Option<i32> {
-    let r = tokio::time::timeout(Duration::from_secs(10), resp)
-        .await
-        .ok()?
-        .ok()?;
+/// The grpc-status of a response (headers of a trailers-only answer, or its trailers), or
+/// `None` when none comes within `secs`.
+async fn grpc_status(resp: h2::client::ResponseFuture, secs: u64) -> Option<i32> {
+    let t = Duration::from_secs(secs);
+    let r = tokio::time::timeout(t, resp).await.ok()?.ok()?;
     if let Some(v) = r.headers().get("grpc-status") {
         return v.to_str().ok()?.parse().ok();
     }
     let mut body = r.into_body();
-    while let Some(d) = tokio::time::timeout(Duration::from_secs(10), body.data())
-        .await
-        .ok()?
-    {
+    while let Some(d) = tokio::time::timeout(t, body.data()).await.ok()? {
         let _ = d;
     }
-    let t = tokio::time::timeout(Duration::from_secs(10), body.trailers())
+    let trailers = tokio::time::timeout(t, body.trailers())
         .await
         .ok()?
         .ok()??;
-    t.get("grpc-status")?.to_str().ok()?.parse().ok()
+    trailers.get("grpc-status")?.to_str().ok()?.parse().ok()
 }
 
 async fn h2_connect(port: u16) -> h2::client::SendRequest<bytes::Bytes> {
@@ -413,31 +412,33 @@ async fn messages_still_arriving_are_bounded_per_connection_and_in_total() {
     );
     let _honest = actor(port, &dir, "honest");
     wait_until(60, "training to start", || metrics(&dir).len() >= 3);
-    const REGISTER: &str = "/boxpush.v1.Learner/Register";
+    // Trajectory streams: a stream waits for its message as long as the session idle period
+    // allows (a unary call would end at the unary timeout and give its bytes back).
+    const PUSH: &str = "/boxpush.v1.Learner/PushTrajectories";
+    let exhausted = Some(Code::ResourceExhausted as i32);
     // Connection A announces 5 MB and sends 1 kB of it: held.
     let mut a = h2_connect(port).await;
-    let (ra1, _ka1) = slow_message(&mut a, port, REGISTER, 5_000_000, 1024).await;
+    let (ra1, ka1) = slow_message(&mut a, port, PUSH, 5_000_000, 1024).await;
     // A second 5 MB message on A would make A hold 10 MB: refused at once.
-    let (ra2, _ka2) = slow_message(&mut a, port, REGISTER, 5_000_000, 1024).await;
-    assert_eq!(grpc_status(ra2).await, Some(Code::ResourceExhausted as i32));
+    let (ra2, _ka2) = slow_message(&mut a, port, PUSH, 5_000_000, 1024).await;
+    assert_eq!(grpc_status(ra2, 20).await, exhausted);
     // Connection B holds 5 MB more (10 MB in all) ...
     let mut b = h2_connect(port).await;
-    let (rb, _kb) = slow_message(&mut b, port, REGISTER, 5_000_000, 1024).await;
+    let (rb, kb) = slow_message(&mut b, port, PUSH, 5_000_000, 1024).await;
     // ... and connection C's 5 MB would pass the 12 MB total: refused.
     let mut c = h2_connect(port).await;
-    let (rc, _kc) = slow_message(&mut c, port, REGISTER, 5_000_000, 1024).await;
-    assert_eq!(grpc_status(rc).await, Some(Code::ResourceExhausted as i32));
+    let (rc, _kc) = slow_message(&mut c, port, PUSH, 5_000_000, 1024).await;
+    assert_eq!(grpc_status(rc, 20).await, exhausted);
     // The held ones are still waiting for their bytes, and the honest actor trains.
     still_training(&dir, 3);
-    drop((ra1, _ka1, rb, _kb, a, b));
+    drop((ra1, ka1, rb, kb, a, b));
     // Once they are gone, their bytes are free again: a 5 MB announcement on C is not refused
     // for the budget (it waits for its bytes).
     tokio::time::sleep(Duration::from_millis(500)).await;
-    let (rc2, _kc2) = slow_message(&mut c, port, REGISTER, 5_000_000, 1024).await;
-    assert!(
-        tokio::time::timeout(Duration::from_secs(2), rc2)
-            .await
-            .is_err(),
+    let (rc2, _kc2) = slow_message(&mut c, port, PUSH, 5_000_000, 1024).await;
+    assert_eq!(
+        grpc_status(rc2, 3).await,
+        None,
         "a message within the budgets was answered before its bytes arrived"
     );
     assert!(l.alive(), "{}", l.log_text());
@@ -476,14 +477,21 @@ async fn ten_thousand_streams_and_squatters_do_not_stop_an_honest_actor() {
             }),
         ));
     }
-    // 1 000 squatting sessions: each registers and holds a weights stream it never reads.
+    // 1 000 squatting sessions: each registers and holds a weights stream it never reads
+    // (50 per connection). Registers go over a connection of their own: the unread weights
+    // fill a watching connection's flow-control window, which would hold back a Register's
+    // answer on it.
     let mut squat = Vec::new();
     let (mut refused, mut ok) = (0, 0);
+    let registers = channel(port).await;
     for k in 0..20 {
         let ch = channel(port).await;
         for i in 0..50 {
             let mut c = LearnerClient::new(ch.clone());
-            match c.register(register_req(&format!("squat-{k}-{i}"))).await {
+            let reg = LearnerClient::new(registers.clone())
+                .register(register_req(&format!("squat-{k}-{i}")))
+                .await;
+            match reg {
                 Ok(r) => {
                     ok += 1;
                     if let Ok(w) = c
