@@ -174,7 +174,10 @@ def main():
     p.add_argument("--steps", type=int, default=10**12, help="the learner's step budget")
     p.add_argument("--check", action="store_true", help="exit 1 unless the soak's invariants hold")
     p.add_argument("--min-eval", type=float, default=0.9, help="with --check: the least eval success")
-    p.add_argument("--binary", default=os.path.join(HERE, "..", "target", "release", "boxpush"))
+    # The static binary (.ci/test, build-image.sh) or a plain release build.
+    static = os.path.join(HERE, "..", "target", "x86_64-unknown-linux-gnu", "release", "boxpush")
+    plain = os.path.join(HERE, "..", "target", "release", "boxpush")
+    p.add_argument("--binary", default=static if os.access(static, os.X_OK) else plain)
     a = p.parse_args()
     a.token = "chaos-" + os.urandom(8).hex()
     out = os.path.abspath(a.out or f"runs/chaos-{int(time.time())}")

@@ -5,6 +5,8 @@
 # binary (for the final eval) when they are missing.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-[ -x target/release/boxpush ] || cargo build --release --bin boxpush
+# The image's static binary also serves the host side (queries, the final eval).
 docker image inspect boxpush:dev >/dev/null 2>&1 || bash deploy/build-image.sh
+[ -x target/x86_64-unknown-linux-gnu/release/boxpush ] || [ -x target/release/boxpush ] ||
+  bash deploy/build-image.sh
 exec python3 deploy/chaos.py "$@"

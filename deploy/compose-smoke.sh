@@ -8,13 +8,15 @@
 #   TLS=1 bash deploy/compose-smoke.sh   also makes certificates with `boxpush certs` and runs
 #                                        the cluster with deploy/docker-compose.tls.yml
 #                                        (mutual TLS, actors with their own certificate).
-# Needs the image from build-image.sh and the host binary (target/release/boxpush). Uses
+# Needs the image from build-image.sh and its binary on the host. Uses
 # `docker compose` (v2) where it exists, `docker-compose` (v1) otherwise.
 set -euo pipefail
 cd "$(dirname "$0")"
 source ./compose.sh
 export SCENARIO=push-one STEPS=${STEPS:-300000} PORT=${PORT:-50051}
-bp=../target/release/boxpush
+# The host side uses the image's static binary, or a plain release build.
+bp=../target/x86_64-unknown-linux-gnu/release/boxpush
+[ -x "$bp" ] || bp=../target/release/boxpush
 p=boxpush-smoke
 files=(-f docker-compose.yml)
 url=http://127.0.0.1:$PORT
