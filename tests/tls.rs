@@ -1,6 +1,7 @@
 //! TLS over real processes: certificates from `boxpush certs` work for the learner, actors,
 //! `boxpush act`, grpcurl 1.8 and a Python grpcio client; a certificate rustls refuses ends an
-//! actor at once with advice; mutual TLS refuses actors without a client certificate.
+//! actor at once with advice; mutual TLS refuses actors without a client certificate and
+//! still answers health probes.
 #![allow(clippy::unwrap_used)]
 
 mod common;
@@ -259,6 +260,16 @@ fn mutual_tls_refuses_actors_without_a_client_certificate() {
         std::net::TcpStream::connect(&addr).is_ok()
     });
     let url = format!("https://localhost:{port}");
+    // A probe holds no client certificate: health answers it, and nothing else does.
+    let probe = std::process::Command::new(env!("CARGO_BIN_EXE_boxpush"))
+        .args(["health", "--addr", &url, "--tls-ca", ca.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(
+        probe.status.success(),
+        "{}",
+        String::from_utf8_lossy(&probe.stderr)
+    );
     let mut anon = spawn(
         &[
             "actor",

@@ -79,22 +79,35 @@ impl Default for TransportLimits {
 
 /// Checks `authorization: Bearer TOKEN` when a token is configured. The comparison is
 /// constant-time, so response timing does not leak how much of a guess was right.
+///
+/// Under mutual TLS it also requires a verified client certificate. The TLS layer makes the
+/// certificate optional (it still verifies any certificate sent against the client CA), so
+/// that health probes, which hold no client certificate, can ask; every Learner and Policy
+/// RPC is refused here without one.
 #[derive(Clone)]
 pub struct Auth {
     token: Option<Arc<String>>,
+    client_cert: bool,
 }
 
 impl Auth {
-    /// An interceptor for `token` (none: every request passes).
-    pub fn new(token: Option<String>) -> Self {
+    /// An interceptor for `token` (none: every request passes), requiring a client
+    /// certificate when `client_cert`.
+    pub fn new(token: Option<String>, client_cert: bool) -> Self {
         Self {
             token: token.map(Arc::new),
+            client_cert,
         }
     }
 }
 
 impl tonic::service::Interceptor for Auth {
     fn call(&mut self, req: Request<()>) -> std::result::Result<Request<()>, Status> {
+        if self.client_cert && req.peer_certs().is_none_or(|c| c.is_empty()) {
+            return Err(Status::unauthenticated(
+                "this server requires a client certificate (mutual TLS), and this client sent none",
+            ));
+        }
         let Some(token) = &self.token else {
             return Ok(req);
         };
@@ -132,7 +145,7 @@ pub async fn serve(
         .await
         .map_err(listen_err)?;
     let bound = listener.local_addr().map_err(listen_err)?;
-    let auth = Auth::new(opts.token.clone());
+    let auth = Auth::new(opts.token.clone(), opts.tls_client_ca.is_some());
     let (health, health_svc) = tonic_health::server::health_reporter();
     health
         .set_serving::<pb::policy_server::PolicyServer<PolicySvc>>()
@@ -171,7 +184,11 @@ pub async fn serve(
             .identity(Identity::from_pem(cert, key))
             .timeout(lim.tls_handshake_timeout);
         if let Some(ca) = &opts.tls_client_ca {
-            tls = tls.client_ca_root(Certificate::from_pem(ca));
+            // Optional at the handshake (health probes hold no client certificate); `Auth`
+            // requires one for every Learner and Policy RPC.
+            tls = tls
+                .client_ca_root(Certificate::from_pem(ca))
+                .client_auth_optional(true);
         }
         builder = builder.tls_config(tls).map_err(|e| ServerError::Tls {
             reason: e.to_string(),
