@@ -70,11 +70,15 @@ def json_lines(text):
     for line in text.splitlines():
         stamp, _, rest = line.partition(" ")
         rest = rest.strip()
+        try:
+            ts = parse_ts(stamp)
+        except ValueError:
+            continue  # a blank or wrapped line
         if not rest.startswith("{"):
-            yield parse_ts(stamp), None, rest
+            yield ts, None, rest
             continue
         try:
-            yield parse_ts(stamp), json.loads(rest), rest
+            yield ts, json.loads(rest), rest
         except ValueError:
             continue
 
@@ -270,14 +274,18 @@ def account(a, out, faults, logs):
     kills = [f["wall"] for f in faults if f["kind"] == "kill_learner"]
     crash_windows = []
     for k in kills:
+        # The killed process lived from its start to the next process's start: `docker kill`
+        # returns after the signal, so acks logged a moment after the fault's time are still
+        # the killed process's.
         begun = max([s for s in starts if s <= k], default=0.0)
-        crash_windows.append((begun, k))
+        ended = min([s for s in starts if s > k], default=k + 30.0)
+        crash_windows.append((begun, ended))
     lost = sorted(set(acked) - trained_set)
     in_crash, outside = [], []
     per_crash = {}
     for key in lost:
         ts = acked[key][0]
-        hit = next((i for i, (b, e) in enumerate(crash_windows) if b <= ts <= e + 1.0), None)
+        hit = next((i for i, (b, e) in enumerate(crash_windows) if b <= ts <= e), None)
         if hit is None:
             outside.append(key)
         else:
