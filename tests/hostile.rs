@@ -521,6 +521,10 @@ async fn ten_thousand_streams_and_squatters_do_not_stop_an_honest_actor() {
         applied_version(&honest.log_text()) >= v + 3
     });
     let after = rss_kb(pid);
+    eprintln!(
+        "10 000 streams and {ok} squatting sessions ({refused} refused): RSS {before} -> {after} kB, honest actor at version {}",
+        applied_version(&honest.log_text())
+    );
     assert!(
         after < before + 50 * 1024,
         "RSS grew from {before} kB to {after} kB"
