@@ -132,34 +132,7 @@ impl Cdp {
 }
 
 fn train_fixture(run: &Path, algo: &str) {
-    let out = Command::new(env!("CARGO_BIN_EXE_boxpush"))
-        .args([
-            "train",
-            "--inline",
-            "--quiet",
-            "--scenario",
-            "push-one",
-            "--algo",
-            algo,
-            "--set",
-            "rollout.num_envs=4",
-            "--set",
-            "rollout.num_steps=32",
-            "--set",
-            "run.total_timesteps=2048",
-            "--set",
-            "run.checkpoint_interval=4",
-            "--run-dir",
-        ])
-        .arg(run)
-        .env("RAYON_NUM_THREADS", "1")
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    train_push_one(run, 2048, 4, &["--algo", algo]);
 }
 
 #[test]

@@ -168,15 +168,6 @@ fn register_bytes(id: &str) -> Vec<u8> {
     m
 }
 
-fn register_req(id: &str) -> pb::RegisterRequest {
-    pb::RegisterRequest {
-        protocol_version: boxpush_proto::PROTOCOL_VERSION,
-        actor_id: id.into(),
-        run_id: "r".into(),
-        capabilities: vec![],
-    }
-}
-
 async fn session(ch: &tonic::transport::Channel, id: &str) -> String {
     LearnerClient::new(ch.clone())
         .register(register_req(id))
@@ -811,28 +802,13 @@ async fn forged_episode_summaries_do_not_move_the_curriculum() {
     let feeder = tokio::spawn(async move {
         for i in 0..100_000u64 {
             let c = pb::TrajectoryChunk {
-                session: s.clone(),
                 actor_id: "forger".into(),
-                chunk_id: i,
                 policy_version: 1,
-                steps: 1,
-                envs: 1,
-                agents: 1,
-                obs_dim: 25,
-                state_dim: 18,
-                action_dim: 2,
-                group_size: 1,
-                obs: vec![0.1; 25],
-                state: vec![0.0; 18],
                 actions: vec![0.0, 0.0],
-                logp: vec![-1.0],
                 rewards: vec![0.0],
                 agent_rewards: vec![0.0],
                 terminated: vec![true],
-                truncated: vec![false],
-                valid: vec![true],
                 last_obs: vec![0.1; 25],
-                last_state: vec![0.0; 18],
                 episodes: vec![pb::EpisodeSummary {
                     env: 0,
                     group: 0,
@@ -844,7 +820,7 @@ async fn forged_episode_summaries_do_not_move_the_curriculum() {
                     large_frac: 1.0,
                     small_frac: 1.0,
                 }],
-                ..Default::default()
+                ..push_one_chunk(&s, i, 1)
             };
             if tx.send(c).await.is_err() {
                 break;
@@ -896,24 +872,18 @@ fn keys_checkpoints_and_run_folders_are_private() {
     let dir = tmp("modes");
     let certs = dir.join("certs");
     for extra in [&[][..], &["--force"][..]] {
-        let out = std::process::Command::new(env!("CARGO_BIN_EXE_boxpush"))
-            .args([
-                "certs",
-                "--hosts",
-                "localhost",
-                "--client",
-                "actor-0",
-                "--out",
-            ])
-            .arg(&certs)
-            .args(extra)
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        let mut args = vec![
+            "certs",
+            "--hosts",
+            "localhost",
+            "--client",
+            "actor-0",
+            "--out",
+        ];
+        let out = certs.display().to_string();
+        args.push(&out);
+        args.extend_from_slice(extra);
+        boxpush_ok(&args);
     }
     let mut keys = 0;
     for e in std::fs::read_dir(&certs).unwrap() {
@@ -937,32 +907,7 @@ fn keys_checkpoints_and_run_folders_are_private() {
     );
     // A training run's folder and files.
     let run = dir.join("run");
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_boxpush"))
-        .args([
-            "train",
-            "--inline",
-            "--quiet",
-            "--scenario",
-            "push-one",
-            "--set",
-            "rollout.num_envs=4",
-            "--set",
-            "rollout.num_steps=32",
-            "--set",
-            "run.total_timesteps=512",
-            "--set",
-            "run.checkpoint_interval=2",
-            "--run-dir",
-        ])
-        .arg(&run)
-        .env("RAYON_NUM_THREADS", "1")
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    train_push_one(&run, 512, 2, &[]);
     assert_eq!(mode(&run), 0o700);
     let mut files = 0;
     let mut stack = vec![run.clone()];

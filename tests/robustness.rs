@@ -12,47 +12,6 @@ use boxpush_proto::pb::learner_client::LearnerClient;
 use common::*;
 use safetensors::SafeTensors;
 
-fn register_req(id: &str) -> pb::RegisterRequest {
-    pb::RegisterRequest {
-        protocol_version: boxpush_proto::PROTOCOL_VERSION,
-        actor_id: id.into(),
-        run_id: "r".into(),
-        capabilities: vec![],
-    }
-}
-
-/// A one-step push-one chunk (obs 25, state 18, action 2).
-fn chunk(session: &str, id: u64, version: u64) -> pb::TrajectoryChunk {
-    pb::TrajectoryChunk {
-        session: session.into(),
-        actor_id: "hostile".into(),
-        chunk_id: id,
-        policy_version: version,
-        steps: 1,
-        envs: 1,
-        agents: 1,
-        obs_dim: 25,
-        state_dim: 18,
-        action_dim: 2,
-        group_size: 1,
-        obs: vec![0.1; 25],
-        state: vec![0.0; 18],
-        actions: vec![0.0, 0.5],
-        logp: vec![-1.0],
-        rewards: vec![0.1],
-        agent_rewards: vec![0.1],
-        terminated: vec![false],
-        truncated: vec![false],
-        valid: vec![true],
-        bootstrap: vec![],
-        last_obs: vec![0.2; 25],
-        last_state: vec![0.0; 18],
-        episodes: vec![],
-        stage: 0,
-        high: None,
-    }
-}
-
 /// Every float of a safetensors blob is finite.
 fn all_finite(bytes: &[u8]) -> bool {
     let st = SafeTensors::deserialize(bytes).unwrap();
@@ -106,7 +65,7 @@ async fn a_thousand_hostile_chunks_cannot_stop_or_corrupt_training() {
     // in-bounds but extreme ones that are accepted and must not break the update either.
     let mut chunks = Vec::new();
     for i in 0..1000u64 {
-        let mut c = chunk(&reg.session, i, version);
+        let mut c = push_one_chunk(&reg.session, i, version);
         match i % 10 {
             0 => c.rewards[0] = 1e30,
             1 => c.obs[3] = -1e30,

@@ -2,6 +2,8 @@
 #![allow(dead_code, clippy::unwrap_used)]
 
 use std::path::{Path, PathBuf};
+
+use boxpush_proto::pb;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -215,5 +217,90 @@ pub async fn channel(port: u16) -> tonic::transport::Channel {
                 tokio::time::sleep(Duration::from_millis(100)).await;
             }
         }
+    }
+}
+
+/// Runs `boxpush ARGS` to completion; panics with its stderr unless it succeeds.
+pub fn boxpush_ok<S: AsRef<std::ffi::OsStr>>(args: &[S]) -> std::process::Output {
+    let out = Command::new(env!("CARGO_BIN_EXE_boxpush"))
+        .args(args)
+        .env("RAYON_NUM_THREADS", "1")
+        .env_remove("BOXPUSH_TOKEN")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "boxpush {:?}: {}",
+        args.iter().map(|a| a.as_ref()).collect::<Vec<_>>(),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+/// `train --inline` on push-one into `run` (4 envs of 32 steps): `steps` env steps, a
+/// checkpoint every `every` updates, then `extra` flags.
+pub fn train_push_one(run: &Path, steps: u64, every: u64, extra: &[&str]) {
+    let total = format!("run.total_timesteps={steps}");
+    let interval = format!("run.checkpoint_interval={every}");
+    let mut args = vec![
+        "train",
+        "--inline",
+        "--quiet",
+        "--scenario",
+        "push-one",
+        "--set",
+        "rollout.num_envs=4",
+        "--set",
+        "rollout.num_steps=32",
+        "--set",
+        &total,
+        "--set",
+        &interval,
+    ];
+    args.extend_from_slice(extra);
+    let run = run.display().to_string();
+    args.extend(["--run-dir", &run]);
+    boxpush_ok(&args);
+}
+
+/// A RegisterRequest of this build's protocol for actor `id`.
+pub fn register_req(id: &str) -> pb::RegisterRequest {
+    pb::RegisterRequest {
+        protocol_version: boxpush_proto::PROTOCOL_VERSION,
+        actor_id: id.into(),
+        run_id: "r".into(),
+        capabilities: vec![],
+    }
+}
+
+/// A valid one-step push-one chunk (obs 25, state 18, action 2) of `session`.
+pub fn push_one_chunk(session: &str, id: u64, version: u64) -> pb::TrajectoryChunk {
+    pb::TrajectoryChunk {
+        session: session.into(),
+        actor_id: "hostile".into(),
+        chunk_id: id,
+        policy_version: version,
+        steps: 1,
+        envs: 1,
+        agents: 1,
+        obs_dim: 25,
+        state_dim: 18,
+        action_dim: 2,
+        group_size: 1,
+        obs: vec![0.1; 25],
+        state: vec![0.0; 18],
+        actions: vec![0.0, 0.5],
+        logp: vec![-1.0],
+        rewards: vec![0.1],
+        agent_rewards: vec![0.1],
+        terminated: vec![false],
+        truncated: vec![false],
+        valid: vec![true],
+        bootstrap: vec![],
+        last_obs: vec![0.2; 25],
+        last_state: vec![0.0; 18],
+        episodes: vec![],
+        stage: 0,
+        high: None,
     }
 }
