@@ -128,6 +128,7 @@ async fn a_thousand_hostile_chunks_cannot_stop_or_corrupt_training() {
         }
     }
     assert_eq!(n, 1000);
+    eprintln!("{rejected} of 1000 hostile chunks rejected");
     assert!(rejected >= 850, "{rejected} rejected");
     assert!(
         high_refused > 0,
