@@ -351,6 +351,26 @@ async fn a_token_guards_every_rpc_but_health() {
     ok.metadata_mut()
         .insert("authorization", "Bearer s3cret".parse().unwrap());
     assert!(LearnerClient::new(ch.clone()).register(ok).await.is_ok());
+    // Reflection is behind the token too.
+    let addr = format!("127.0.0.1:{port}");
+    let list = |header: &[&str]| {
+        std::process::Command::new(tool("grpcurl"))
+            .arg("-plaintext")
+            .args(header)
+            .args([&addr, "list"])
+            .output()
+            .unwrap()
+    };
+    assert!(
+        !list(&[]).status.success(),
+        "reflection answered without the token"
+    );
+    let out = list(&["-H", "authorization: Bearer s3cret"]);
+    assert!(
+        String::from_utf8_lossy(&out.stdout).contains("boxpush.v1.Learner"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let mut health = tonic_health::pb::health_client::HealthClient::new(ch);
     assert!(
         health

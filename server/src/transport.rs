@@ -203,8 +203,16 @@ pub async fn serve(
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
     let mut router = builder
         .add_service(health_svc)
-        .add_service(reflection_v1)
-        .add_service(reflection_v1alpha)
+        // Reflection describes the services to whoever may call them: behind the same token
+        // and client certificate; health alone stays open, for probes.
+        .add_service(tonic::service::interceptor::InterceptedService::new(
+            reflection_v1,
+            auth.clone(),
+        ))
+        .add_service(tonic::service::interceptor::InterceptedService::new(
+            reflection_v1alpha,
+            auth.clone(),
+        ))
         .add_service(tonic::service::interceptor::InterceptedService::new(
             policy_server,
             auth.clone(),
