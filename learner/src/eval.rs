@@ -38,6 +38,9 @@ pub struct EvalReport {
     pub mean_episode_steps: f32,
     /// Policy version of the checkpoint.
     pub policy_version: u64,
+    /// The episodes that did not deliver every box: how far they got, and whether they were
+    /// still delivering when time ran out.
+    pub unfinished: boxpush_sim::Unfinished,
 }
 
 /// A checkpoint's policy behind the simulator's [`ScriptedPolicy`] interface, so the
@@ -141,6 +144,7 @@ pub fn evaluate(
         small_delivered_frac: sm.small_delivered_frac,
         mean_episode_steps: sm.mean_episode_steps,
         policy_version: meta.version,
+        unfinished: sm.unfinished,
     })
 }
 

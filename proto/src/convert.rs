@@ -181,6 +181,8 @@ impl TryFrom<pb::TrajectoryChunk> for Trajectory {
                         large_frac: e.large_frac,
                         small_frac: e.small_frac,
                         components,
+                        // Not on the wire: only local evals read it.
+                        last_delivery: 0,
                     }
                 })
                 .collect(),

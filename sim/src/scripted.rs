@@ -321,6 +321,8 @@ pub struct RolloutReport {
     pub mean_episode_steps: f32,
     /// Mean return per reward component (see `REWARD_COMPONENTS`).
     pub mean_components: [f32; NUM_COMPONENTS],
+    /// The episodes that did not deliver every box (see [`crate::vec_env::Unfinished`]).
+    pub unfinished: crate::vec_env::Unfinished,
     /// Fingerprint of every env's whole trajectory (hex).
     pub state_hash: String,
     /// Env steps taken.
@@ -360,6 +362,7 @@ pub fn rollout(
         small_delivered_frac,
         mean_episode_steps,
         components: mean_components,
+        unfinished,
     } = summarize(&done);
     Ok(RolloutReport {
         scenario: name,
@@ -371,6 +374,7 @@ pub fn rollout(
         small_delivered_frac,
         mean_episode_steps,
         mean_components,
+        unfinished,
         state_hash: format!("{:016x}", env.state_hash()),
         env_steps: steps,
         env_steps_per_s: steps as f64 / secs.max(1e-9),

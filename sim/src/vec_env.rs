@@ -69,6 +69,9 @@ pub struct EpisodeStats {
     pub small_frac: f32,
     /// Return per reward component.
     pub components: [f32; NUM_COMPONENTS],
+    /// Step of the episode's last delivery (0: none).
+    #[serde(default)]
+    pub last_delivery: u32,
 }
 
 struct Slot {
@@ -80,6 +83,9 @@ struct Slot {
     hash: u64,
     active: bool,
     held: bool,
+    /// Boxes delivered so far, and the step of the last delivery.
+    delivered: usize,
+    last_delivery: u32,
 }
 
 /// Envs `[k·K, (k+1)·K)` and the rapier world they share (K = envs per world).
@@ -195,6 +201,8 @@ impl VecEnv {
                 hash: FNV_OFFSET,
                 active: true,
                 held: false,
+                delivered: 0,
+                last_delivery: 0,
             });
         }
         let mut v = Self {
@@ -342,6 +350,8 @@ impl VecEnv {
         self.scenario.init_memory(&s.world, &mut s.prev_dist);
         s.ret = 0.0;
         s.comps = [0.0; NUM_COMPONENTS];
+        s.delivered = 0;
+        s.last_delivery = 0;
         for a in 0..n {
             let at = (i * n + a) * od;
             self.scenario
@@ -544,6 +554,11 @@ fn finish_one(
     for (c, v) in s.comps.iter_mut().zip(r.components) {
         *c += v;
     }
+    let delivered = s.world.boxes.iter().filter(|b| b.delivered).count();
+    if delivered > s.delivered {
+        s.delivered = delivered;
+        s.last_delivery = s.world.t;
+    }
     s.world.hash_into(&mut s.hash);
     fnv(&mut s.hash, r.team.to_bits() as u64);
     for a in 0..n {
@@ -574,6 +589,7 @@ fn finish_one(
         small_frac: (info.delivered - info.delivered_large) as f32
             / (info.boxes - info.large).max(1) as f32,
         components: s.comps,
+        last_delivery: s.last_delivery,
     })
 }
 
@@ -594,6 +610,23 @@ pub struct Summary {
     pub mean_episode_steps: f32,
     /// Mean return per reward component (see `REWARD_COMPONENTS`).
     pub components: [f32; NUM_COMPONENTS],
+    /// What the episodes that did not deliver every box have in common.
+    pub unfinished: Unfinished,
+}
+
+/// The episodes that ran out of time before delivering every box: how far they got, and
+/// whether they were still delivering when time ran out (the time limit binds) or had
+/// stopped long before (stuck: a box against a wall, a pair that broke up, ...).
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Unfinished {
+    /// How many episodes.
+    pub episodes: usize,
+    /// Mean fraction of their boxes left undelivered.
+    pub boxes_left_frac: f32,
+    /// Mean step of their last delivery (0 for an episode with none).
+    pub last_delivery_step: f32,
+    /// Fraction of them whose last delivery came in the final quarter of the episode.
+    pub delivering_at_the_end: f32,
 }
 
 /// Summarises finished episodes.
@@ -614,5 +647,21 @@ pub fn summarize(eps: &[EpisodeStats]) -> Summary {
         small_delivered_frac: mean(|e| e.small_frac),
         mean_episode_steps: mean(|e| e.length as f32),
         components: comps,
+        unfinished: unfinished(eps),
+    }
+}
+
+fn unfinished(eps: &[EpisodeStats]) -> Unfinished {
+    let un: Vec<&EpisodeStats> = eps.iter().filter(|e| !e.success).collect();
+    let k = un.len().max(1) as f32;
+    Unfinished {
+        episodes: un.len(),
+        boxes_left_frac: un.iter().map(|e| 1.0 - e.delivered_frac).sum::<f32>() / k,
+        last_delivery_step: un.iter().map(|e| e.last_delivery as f32).sum::<f32>() / k,
+        delivering_at_the_end: un
+            .iter()
+            .filter(|e| e.last_delivery > 0 && 4 * e.last_delivery >= 3 * e.length)
+            .count() as f32
+            / k,
     }
 }

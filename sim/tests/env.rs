@@ -305,3 +305,33 @@ fn bad_configs_get_clear_errors() {
     assert_eq!(s.config().agents, 1);
     assert_eq!(s.config().large_box.mass, 40.0);
 }
+
+#[test]
+fn unfinished_episodes_say_how_far_they_got_and_whether_they_were_still_delivering() {
+    use boxpush_sim::{EpisodeStats, summarize};
+    let ep = |success, delivered_frac, length, last_delivery| EpisodeStats {
+        success,
+        delivered_frac,
+        length,
+        last_delivery,
+        ..EpisodeStats::default()
+    };
+    let s = summarize(&[
+        ep(true, 1.0, 200, 200),
+        // Still delivering in the last quarter (300 >= 3/4 of 400).
+        ep(false, 0.5, 400, 300),
+        // Stuck after an early delivery.
+        ep(false, 0.25, 400, 100),
+        // Nothing delivered at all.
+        ep(false, 0.0, 400, 0),
+    ]);
+    let u = s.unfinished;
+    assert_eq!(u.episodes, 3);
+    assert!((u.boxes_left_frac - (0.5 + 0.75 + 1.0) / 3.0).abs() < 1e-6);
+    assert!((u.last_delivery_step - 400.0 / 3.0).abs() < 1e-4);
+    assert!((u.delivering_at_the_end - 1.0 / 3.0).abs() < 1e-6);
+    // A real rollout records its deliveries' steps: every delivered episode has one.
+    let r = run("warehouse", "heuristic", 20, 3, &[]);
+    assert!(r.unfinished.episodes <= 20);
+    assert!(r.unfinished.last_delivery_step > 0.0 && r.unfinished.last_delivery_step <= 400.0);
+}
