@@ -22,6 +22,7 @@ spec:
         runAsNonRoot: true
         runAsUser: 65532
         runAsGroup: 65532
+        fsGroup: 65532                    # the token Secret's files are group-readable (0440)
         seccompProfile: {type: RuntimeDefault}
       containers:
         - name: actor
@@ -45,4 +46,4 @@ spec:
             - {name: token, mountPath: /secrets/token, readOnly: true}
       volumes:
         - name: token
-          secret: {secretName: boxpush-token, defaultMode: 0400}
+          secret: {secretName: boxpush-token, defaultMode: 0440}

@@ -22,7 +22,7 @@ spec:
         runAsNonRoot: true
         runAsUser: 65532
         runAsGroup: 65532
-        fsGroup: 65532
+        fsGroup: 65532                    # the run volume and the Secrets' files (0440) are its group's
         seccompProfile: {type: RuntimeDefault}
       containers:
         - name: learner
@@ -58,4 +58,4 @@ spec:
         - name: runs
           persistentVolumeClaim: {claimName: boxpush-runs}
         - name: token
-          secret: {secretName: boxpush-token, defaultMode: 0400}
+          secret: {secretName: boxpush-token, defaultMode: 0440}

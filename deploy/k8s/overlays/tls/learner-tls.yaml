@@ -21,6 +21,6 @@ spec:
             - {name: ca, mountPath: /ca, readOnly: true}
       volumes:
         - name: tls
-          secret: {secretName: boxpush-tls, defaultMode: 0400}
+          secret: {secretName: boxpush-tls, defaultMode: 0440}
         - name: ca
           secret: {secretName: boxpush-ca, defaultMode: 0444}
