@@ -8,7 +8,10 @@ Run it through deploy/chaos.sh, which builds what it needs. The faults:
   partition_actor  one actor off the network for 5-30 s (docker network disconnect/connect)
   pause            one container (learner or actor) paused for 3-10 s (docker pause/unpause)
   restart_all      every container restarted at once (SIGTERM, then start)
-Nothing is restarted by hand: recovery is the restart policy's and the processes' own.
+A kill is a SIGKILL of the container's process from the host, as a crash would be (`docker
+kill` counts as a manual stop, which restart policies leave stopped). Nothing is restarted by
+hand: recovery is the restart policy's and the processes' own. A killed container that is not
+running again within 60 s is started by hand and counted in `hand_restarts`.
 
 The account (DIR/chaos-report.json):
   acked_chunks      chunks the actors logged as acknowledged ("chunk acked", per actor and
@@ -29,6 +32,7 @@ import datetime as dt
 import json
 import os
 import random
+import signal
 import socket
 import subprocess
 import sys
@@ -123,17 +127,40 @@ class Cluster:
         return nets.split()[0]
 
 
+def running(cid):
+    return sh("docker", "inspect", "-f", "{{.State.Running}}", cid, check=False).strip() == "true"
+
+
+def kill9(cid):
+    """SIGKILLs the container's process from the host, as a crash would, and waits for the
+    restart policy to bring it back; starts it by hand (and says so) after 60 s."""
+    pid = sh("docker", "inspect", "-f", "{{.State.Pid}}", cid, check=False).strip()
+    start = time.time()
+    try:
+        os.kill(int(pid), signal.SIGKILL)
+    except (ValueError, ProcessLookupError):
+        pass  # not running: nothing to kill
+    # Wait for the process to be gone, then for the restart.
+    while time.time() - start < 5 and running(cid) and sh(
+            "docker", "inspect", "-f", "{{.State.Pid}}", cid, check=False).strip() == pid:
+        time.sleep(0.1)
+    while time.time() - start < 60:
+        if running(cid):
+            return {"restarted_s": round(time.time() - start, 2)}
+        time.sleep(0.5)
+    sh("docker", "start", cid, check=False)
+    return {"hand_restart": True}
+
+
 def inject(c, kind, rng, log):
     """Injects one fault; returns when the fault's own action is over."""
     actors = c.ids("actor")
     learner = c.ids("learner")
     if kind == "kill_actor":
         victim = rng.choice(actors)
-        sh("docker", "kill", "-s", "KILL", victim, check=False)
-        return {"target": victim[:12]}
+        return {"target": victim[:12], **kill9(victim)}
     if kind == "kill_learner":
-        sh("docker", "kill", "-s", "KILL", learner[0], check=False)
-        return {"target": "learner"}
+        return {"target": "learner", **kill9(learner[0])}
     if kind == "partition_actor":
         victim = rng.choice(actors)
         net = c.network()
@@ -168,6 +195,8 @@ def schedule(rng, minutes):
 
 
 def main():
+    # SIGTERM (an aborted soak) runs the `finally` that takes the cluster down.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--minutes", type=float, required=True)
     p.add_argument("--scenario", default="pair-large")
@@ -320,6 +349,7 @@ def account(a, out, faults, logs):
         "acked_not_trained_in_learner_crashes": len(in_crash),
         "acked_not_trained_outside_learner_crashes": len(outside),
         "learner_crashes": len(kills),
+        "hand_restarts": sum(1 for f in faults if f.get("hand_restart")),
         "max_lost_per_actor_per_crash": max(per_crash.values(), default=0),
         "trained_twice": len(trained) - len(trained_set),
         "versions_strictly_increasing": all(b > a_ for a_, b in zip(versions, versions[1:])),
@@ -337,6 +367,8 @@ def verdict(r, a):
         problems.append(f"{r['acked_not_trained_outside_learner_crashes']} acknowledged chunks lost outside learner crashes")
     if r["max_lost_per_actor_per_crash"] > 2:
         problems.append(f"a learner crash lost {r['max_lost_per_actor_per_crash']} chunks of one actor (> 2)")
+    if r["hand_restarts"]:
+        problems.append(f"{r['hand_restarts']} killed containers had to be started by hand")
     if not r["versions_strictly_increasing"]:
         problems.append("weight versions did not increase strictly")
     if r["acked_chunks"] == 0 or r["trained_chunks"] == 0:
