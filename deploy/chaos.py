@@ -140,16 +140,20 @@ def kill9(cid):
         os.kill(int(pid), signal.SIGKILL)
     except (ValueError, ProcessLookupError):
         pass  # not running: nothing to kill
+    # The crash's own time: the fault's start is earlier by the compose queries before it (a
+    # second or more with docker-compose v1), enough to fall before a just-restarted learner's
+    # start and so to credit the killed process's last acks to the one before it.
+    killed = time.time()
     # Wait for the process to be gone, then for the restart.
     while time.time() - start < 5 and running(cid) and sh(
             "docker", "inspect", "-f", "{{.State.Pid}}", cid, check=False).strip() == pid:
         time.sleep(0.1)
     while time.time() - start < 60:
         if running(cid):
-            return {"restarted_s": round(time.time() - start, 2)}
+            return {"restarted_s": round(time.time() - start, 2), "killed": killed}
         time.sleep(0.5)
     sh("docker", "start", cid, check=False)
-    return {"hand_restart": True}
+    return {"hand_restart": True, "killed": killed}
 
 
 def inject(c, kind, rng, log):
@@ -236,7 +240,8 @@ def main():
             detail = inject(c, kind, rng, faults)
             faults.append({"kind": kind, "at_s": round(start - t0, 2), "wall": start,
                            "done": time.time(), **detail})
-            print(f"{start - t0:7.1f} s  {kind} {detail}", flush=True)
+            shown = {k: v for k, v in detail.items() if k != "killed"}
+            print(f"{start - t0:7.1f} s  {kind} {shown}", flush=True)
         end = t0 + a.minutes * 60
         if end > time.time():
             time.sleep(end - time.time())
@@ -265,7 +270,7 @@ def main():
     report = account(a, out, faults, logs)
     with open(os.path.join(out, "chaos-report.json"), "w") as f:
         json.dump(report, f, indent=2)
-    print(json.dumps({k: v for k, v in report.items() if k != "faults"}, indent=2))
+    print(json.dumps({k: v for k, v in report.items() if k not in ("faults", "lost")}, indent=2))
     if a.check:
         problems = verdict(report, a)
         for pr in problems:
@@ -300,7 +305,7 @@ def account(a, out, faults, logs):
             versions.append(int(f["version"]))
         if f.get("message") == "update done" and "update" in f:
             updates.append(ts)
-    kills = [f["wall"] for f in faults if f["kind"] == "kill_learner"]
+    kills = [f.get("killed", f["wall"]) for f in faults if f["kind"] == "kill_learner"]
     crash_windows = []
     for k in kills:
         # The killed process lived from its start to the next process's start: `docker kill`
@@ -320,6 +325,10 @@ def account(a, out, faults, logs):
         else:
             in_crash.append(key)
             per_crash[(hit, key[0])] = per_crash.get((hit, key[0]), 0) + 1
+    t0 = faults[0]["wall"] - faults[0]["at_s"] if faults else 0.0
+    lost_rows = [{"actor": k[0], "session": k[1], "chunk": k[2],
+                  "acked_at_s": round(acked[k][0] - t0, 2), "in_learner_crash": k in in_crash}
+                 for k in lost]
     report_faults = []
     for f in faults:
         nxt = next((u for u in updates if u > f["done"]), None)
@@ -327,7 +336,7 @@ def account(a, out, faults, logs):
             "kind": f["kind"],
             "at_s": f["at_s"],
             "recovered_s": round(nxt - f["wall"], 2) if nxt else None,
-            **{k: v for k, v in f.items() if k not in ("kind", "at_s", "wall", "done")},
+            **{k: v for k, v in f.items() if k not in ("kind", "at_s", "wall", "done", "killed")},
         })
     eval_success = None
     try:
@@ -348,6 +357,7 @@ def account(a, out, faults, logs):
         "acked_not_trained": len(lost),
         "acked_not_trained_in_learner_crashes": len(in_crash),
         "acked_not_trained_outside_learner_crashes": len(outside),
+        "lost": lost_rows,
         "learner_crashes": len(kills),
         "hand_restarts": sum(1 for f in faults if f.get("hand_restart")),
         "max_lost_per_actor_per_crash": max(per_crash.values(), default=0),
