@@ -308,9 +308,9 @@ def account(a, out, faults, logs):
     kills = [f.get("killed", f["wall"]) for f in faults if f["kind"] == "kill_learner"]
     crash_windows = []
     for k in kills:
-        # The killed process lived from its start to the next process's start: `docker kill`
-        # returns after the signal, so acks logged a moment after the fault's time are still
-        # the killed process's.
+        # The killed process lived from its start to the next process's start: acks logged a
+        # moment after the kill (in flight when the signal landed) are still the killed
+        # process's.
         begun = max([s for s in starts if s <= k], default=0.0)
         ended = min([s for s in starts if s > k], default=k + 30.0)
         crash_windows.append((begun, ended))
@@ -326,8 +326,9 @@ def account(a, out, faults, logs):
             in_crash.append(key)
             per_crash[(hit, key[0])] = per_crash.get((hit, key[0]), 0) + 1
     t0 = faults[0]["wall"] - faults[0]["at_s"] if faults else 0.0
+    outside_set = set(outside)
     lost_rows = [{"actor": k[0], "session": k[1], "chunk": k[2],
-                  "acked_at_s": round(acked[k][0] - t0, 2), "in_learner_crash": k in in_crash}
+                  "acked_at_s": round(acked[k][0] - t0, 2), "in_learner_crash": k not in outside_set}
                  for k in lost]
     report_faults = []
     for f in faults:

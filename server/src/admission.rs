@@ -147,9 +147,9 @@ pub struct ChunkBounds {
     /// box by at most `action_slack + action_sigmas × σ`, where σ is the std of the policy
     /// version that produced the chunk (the policy's mean may drift past the box by up to
     /// `action_slack`, and a sample lies within `action_sigmas` stds of its mean). Beta
-    /// actions must stay inside the box (up to 1e-3). The drift is an assumption that a long
-    /// Normal run can break: its mean can pass the slack, and its honest chunks are then
-    /// refused (docs/results.md, "Reliability", the chaos soak).
+    /// actions must stay inside the box (up to 1e-3). The drift is an assumption that a Normal
+    /// run can break: its mean can pass the slack, and its honest chunks are then refused
+    /// (docs/results.md, "Reliability", the chaos soak).
     pub action_slack: f32,
     /// See `action_slack`: 8 stds, so an honest sample is refused with probability about
     /// 1e-15 per dimension.
