@@ -550,6 +550,27 @@ impl Actor {
     pub fn spec(&self) -> &NetSpec {
         &self.spec
     }
+
+    /// A bound, per action dimension, on |mean| of this Normal policy over every possible
+    /// observation, read off its weights: the head is a linear layer over `tanh` features
+    /// (each in [−1, 1]), so `|mean_d| ≤ max_g (|b_gd| + Σ_j |W_gjd|)`. `None` for a Beta
+    /// policy or a head without a `tanh` layer before it. Admission bounds a Normal chunk's
+    /// actions by it, however far the mean has drifted past the action box.
+    pub fn mean_bound(&self) -> Result<Option<Vec<f32>>> {
+        if self.dist != DistKind::Normal {
+            return Ok(None);
+        }
+        let head = match &self.trunk.graph {
+            Some((_, head)) => head.layers().last(),
+            None if self.trunk.mlp.layers().len() >= 2 => self.trunk.mlp.layers().last(),
+            None => None,
+        };
+        let Some(l) = head else { return Ok(None) };
+        // weight [G, in, out], bias [G, 1, out] → per group Σ_j |W| + |b|, then the max over G.
+        let per_group = (l.weight().abs()?.sum_keepdim(1)? + l.bias().abs()?)?;
+        let bound = per_group.max(0)?.squeeze(0)?.to_dtype(DType::F32)?;
+        Ok(Some(bound.to_vec1()?))
+    }
 }
 
 /// The Normal's log-std as the policy uses it: the parameter, capped at `max` (a cap at or

@@ -143,13 +143,12 @@ pub struct ChunkBounds {
     pub min_logp: f32,
     /// See `min_logp`.
     pub max_logp: f32,
-    /// Normal actions are sampled unbounded and clipped by the env: they may leave the action
-    /// box by at most `action_slack + action_sigmas × σ`, where σ is the std of the policy
-    /// version that produced the chunk (the policy's mean may drift past the box by up to
-    /// `action_slack`, and a sample lies within `action_sigmas` stds of its mean). Beta
-    /// actions must stay inside the box (up to 1e-3). The drift is an assumption that a Normal
-    /// run can break: its mean can pass the slack, and its honest chunks are then refused
-    /// (docs/results.md, "Reliability", the chaos soak).
+    /// Normal actions are sampled unbounded and clipped by the env, and the policy's mean may
+    /// drift past the box. An action of dimension d may lie up to `action_sigmas × σ_d` past
+    /// `[−M_d, M_d]`, where σ is the std of the policy version that produced the chunk and
+    /// `M_d` the larger of the box widened by `action_slack` and that version's bound on its
+    /// mean over every observation ([`ActionEnvelope`]). Beta actions must stay inside the box
+    /// (up to 1e-3).
     pub action_slack: f32,
     /// See `action_slack`: 8 stds, so an honest sample is refused with probability about
     /// 1e-15 per dimension.
@@ -165,6 +164,43 @@ impl Default for ChunkBounds {
             max_logp: 20.0,
             action_slack: 10.0,
             action_sigmas: 8.0,
+        }
+    }
+}
+
+/// What a Normal policy version can sample, for bounding its chunks' actions: its std and a
+/// bound on its mean over every observation, per action dimension (both computed by the
+/// learner from its own weights, never taken from a peer).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ActionEnvelope {
+    /// The policy's state-independent std.
+    pub std: Vec<f32>,
+    /// A bound on |mean| (`Actor::mean_bound`); empty when the network gives none.
+    pub mean_bound: Vec<f32>,
+}
+
+impl ActionEnvelope {
+    fn std(&self, d: usize) -> f32 {
+        self.std.get(d).copied().unwrap_or(0.0)
+    }
+
+    fn mean_bound(&self, d: usize) -> f32 {
+        self.mean_bound.get(d).copied().unwrap_or(0.0)
+    }
+
+    /// The wider of two envelopes, entry by entry.
+    fn widest(self, other: &Self) -> Self {
+        let max = |a: &[f32], b: &[f32]| -> Vec<f32> {
+            (0..a.len().max(b.len()))
+                .map(|i| {
+                    let x = a.get(i).copied().unwrap_or(0.0);
+                    x.max(b.get(i).copied().unwrap_or(0.0))
+                })
+                .collect()
+        };
+        Self {
+            std: max(&self.std, &other.std),
+            mean_bound: max(&self.mean_bound, &other.mean_bound),
         }
     }
 }
@@ -334,13 +370,17 @@ impl ChunkRules {
     }
 
     /// Every content rule, in one pass: structure, the run's shape and the value bounds.
-    /// `action_std` is the per-dimension std of the Normal policy version that produced the
-    /// chunk (`None` when unknown or for a Beta policy: the fixed slack alone applies).
-    pub fn check(&self, t: &Trajectory, action_std: Option<&[f32]>) -> Result<(), Rejection> {
+    /// `envelope` describes the Normal policy version that produced the chunk (`None` when
+    /// unknown or for a Beta policy: the box and its fixed slack alone apply).
+    pub fn check(
+        &self,
+        t: &Trajectory,
+        envelope: Option<&ActionEnvelope>,
+    ) -> Result<(), Rejection> {
         structure(t).map_err(|m| Rejection::new(RejectReason::Malformed, m))?;
         self.shape(t)
             .map_err(|m| Rejection::new(RejectReason::Shape, m))?;
-        self.bounds(t, action_std)
+        self.bounds(t, envelope)
             .map_err(|m| Rejection::new(RejectReason::Bounds, m))
     }
 
@@ -397,7 +437,7 @@ impl ChunkRules {
     }
 
     /// Values no behaviour policy on this scenario produces.
-    fn bounds(&self, t: &Trajectory, action_std: Option<&[f32]>) -> Result<(), String> {
+    fn bounds(&self, t: &Trajectory, envelope: Option<&ActionEnvelope>) -> Result<(), String> {
         let (s, b) = (&self.spec, &self.bounds);
         let over = |name: &str, v: &[f32], lim: f32| -> Result<(), String> {
             match first_where(v, |x| x.abs() > lim) {
@@ -423,29 +463,39 @@ impl ChunkRules {
                 t.logp[i], t.action_dim, self.dist
             ));
         }
-        let slack: Vec<f32> = (0..s.action_dim)
+        // Per dimension, the range an honest sample can take (see `ChunkBounds::action_slack`).
+        let range: Vec<(f32, f32)> = (0..s.action_dim)
             .map(|d| match self.dist {
                 DistKind::Normal => {
-                    b.action_slack
-                        + b.action_sigmas * action_std.and_then(|v| v.get(d)).unwrap_or(&0.0)
+                    let m = envelope.map_or(0.0, |e| e.mean_bound(d));
+                    let sd = b.action_sigmas * envelope.map_or(0.0, |e| e.std(d));
+                    (
+                        (s.low[d] - b.action_slack).min(-m) - sd,
+                        (s.high[d] + b.action_slack).max(m) + sd,
+                    )
                 }
-                DistKind::Beta => 1e-3,
+                DistKind::Beta => (s.low[d] - 1e-3, s.high[d] + 1e-3),
             })
             .collect();
         for (k, x) in t.actions.iter().enumerate() {
             let d = k % s.action_dim;
-            if *x < s.low[d] - slack[d] || *x > s.high[d] + slack[d] {
+            let (lo, hi) = range[d];
+            if *x < lo || *x > hi {
                 return Err(format!(
-                    "actions[{k}] = {x} is outside [{}, {}] by more than {}{}",
+                    "actions[{k}] = {x} is outside [{lo}, {hi}]: the box [{}, {}]{}",
                     s.low[d],
                     s.high[d],
-                    slack[d],
-                    match (self.dist, action_std.and_then(|v| v.get(d))) {
-                        (DistKind::Normal, Some(sd)) => format!(
-                            " ({} + {} stds of policy version {}, std {sd})",
-                            b.action_slack, b.action_sigmas, t.policy_version
+                    match (self.dist, envelope) {
+                        (DistKind::Normal, Some(e)) => format!(
+                            " widened by {} or to the mean bound {} of policy version {}, plus {} stds of it (std {})",
+                            b.action_slack,
+                            e.mean_bound(d),
+                            t.policy_version,
+                            b.action_sigmas,
+                            e.std(d)
                         ),
-                        _ => String::new(),
+                        (DistKind::Normal, None) => format!(" widened by {}", b.action_slack),
+                        (DistKind::Beta, _) => " of a Beta policy".into(),
                     }
                 ));
             }
@@ -505,17 +555,17 @@ pub struct RunState {
     pub complete: bool,
 }
 
-/// The learner's door: the session and version rules plus the content rules, and the policy
-/// stds that bound a Normal chunk's actions by the version that made them.
+/// The learner's door: the session and version rules plus the content rules, and the action
+/// envelopes that bound a Normal chunk's actions by the version that made them.
 #[derive(Debug)]
 pub struct Gate {
     rules: ChunkRules,
     max_policy_lag: u64,
     max_strikes: u32,
     idle_secs: u64,
-    /// The Normal policy's std per published version, for the versions still within
+    /// The Normal policy's envelope per published version, for the versions still within
     /// `max_policy_lag` (oldest first).
-    stds: Mutex<VecDeque<(u64, Vec<f32>)>>,
+    envelopes: Mutex<VecDeque<(u64, ActionEnvelope)>>,
 }
 
 impl Gate {
@@ -527,32 +577,32 @@ impl Gate {
             max_policy_lag,
             max_strikes,
             idle_secs,
-            stds: Mutex::new(VecDeque::new()),
+            envelopes: Mutex::new(VecDeque::new()),
         }
     }
 
-    /// Records the std of the Normal policy published as `version` (call it for every
+    /// Records the envelope of the Normal policy published as `version` (call it for every
     /// published version; versions past `max_policy_lag` are forgotten).
-    pub fn note_policy_std(&self, version: u64, std: Vec<f32>) {
-        let mut q = self.stds.lock().unwrap_or_else(|p| p.into_inner());
+    pub fn note_policy(&self, version: u64, envelope: ActionEnvelope) {
+        let mut q = self.envelopes.lock().unwrap_or_else(|p| p.into_inner());
         q.retain(|(v, _)| *v != version);
-        q.push_back((version, std));
+        q.push_back((version, envelope));
         while q.len() as u64 > self.max_policy_lag + 1 {
             q.pop_front();
         }
     }
 
-    /// The std of policy `version`: its own if recorded, else the widest recorded (a version
-    /// from before a restart), else `None` (a Beta policy, or none recorded yet).
-    fn policy_std(&self, version: u64) -> Option<Vec<f32>> {
-        let q = self.stds.lock().unwrap_or_else(|p| p.into_inner());
-        if let Some((_, s)) = q.iter().find(|(v, _)| *v == version) {
-            return Some(s.clone());
+    /// The envelope of policy `version`: its own if recorded, else the widest recorded (a
+    /// version from before a restart), else `None` (a Beta policy, or none recorded yet).
+    fn envelope(&self, version: u64) -> Option<ActionEnvelope> {
+        let q = self.envelopes.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some((_, e)) = q.iter().find(|(v, _)| *v == version) {
+            return Some(e.clone());
         }
         q.iter()
-            .map(|(_, s)| s)
+            .map(|(_, e)| e)
             .cloned()
-            .reduce(|a, b| a.iter().zip(&b).map(|(x, y)| x.max(*y)).collect())
+            .reduce(|a, b| a.widest(&b))
     }
 
     /// Admits one wire chunk or says why not. `sessions` is locked only for the session rules
@@ -637,8 +687,8 @@ impl Gate {
                 ),
             ));
         }
-        let std = self.policy_std(t.policy_version);
-        self.rules.check(&t, std.as_deref())?;
+        let envelope = self.envelope(t.policy_version);
+        self.rules.check(&t, envelope.as_ref())?;
         Ok(t)
     }
 }

@@ -14,6 +14,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use boxpush_learner::config::TrainConfig;
+use boxpush_learner::ppo::Learner;
 use boxpush_policy::model::NetSpec;
 use boxpush_proto::PROTOCOL_VERSION;
 use boxpush_proto::pb;
@@ -24,7 +25,9 @@ use tokio_stream::StreamExt;
 use tokio_util::sync::CancellationToken;
 use tonic::{Request, Response, Status, Streaming};
 
-use crate::admission::{ChunkBounds, ChunkRules, Gate, RejectReason, Rejection, RunState};
+use crate::admission::{
+    ActionEnvelope, ChunkBounds, ChunkRules, Gate, RejectReason, Rejection, RunState,
+};
 use crate::internal;
 use crate::metrics as series;
 use crate::sessions::{Caps, Sessions};
@@ -180,9 +183,15 @@ impl LearnerState {
         self.finished.store(true, Ordering::SeqCst);
     }
 
-    /// Records the std of the Normal policy published as `version` (see [`Gate`]).
-    pub fn note_policy_std(&self, version: u64, std: Vec<f32>) {
-        self.gate.note_policy_std(version, std);
+    /// Records what the learner's current Normal policy, published as `version`, can sample
+    /// (see [`Gate`]); nothing for a Beta policy.
+    pub fn note_policy(&self, version: u64, learner: &Learner) -> boxpush_learner::Result<()> {
+        if let Some(std) = learner.action_std()? {
+            let mean_bound = learner.model.actor.mean_bound()?.unwrap_or_default();
+            self.gate
+                .note_policy(version, ActionEnvelope { std, mean_bound });
+        }
+        Ok(())
     }
 
     fn sessions(&self) -> std::sync::MutexGuard<'_, Sessions> {

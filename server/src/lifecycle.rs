@@ -134,9 +134,7 @@ pub async fn run_learner(
         ctx,
         stop.clone(),
     );
-    if let Some(std) = trainer.learner.action_std()? {
-        state.note_policy_std(trainer.learner.version, std);
-    }
+    state.note_policy(trainer.learner.version, &trainer.learner)?;
     // GetPolicyInfo names the run, never a server path.
     let run_name = run
         .run_dir
@@ -256,9 +254,7 @@ fn core_loop(
         if let Some(dir) = &run_dir {
             write_hwm(dir, version);
         }
-        if let Some(std) = learner.action_std()? {
-            state.note_policy_std(version, std);
-        }
+        state.note_policy(version, learner)?;
         tracing::debug!(version, "weights published");
         weights.send_replace(Arc::new(Published {
             version,

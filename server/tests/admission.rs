@@ -6,7 +6,7 @@ use boxpush_learner::config::TrainConfig;
 use boxpush_learner::ppo::Learner;
 use boxpush_learner::train::{LocalLink, Worker, scenario_for};
 use boxpush_policy::hierarchy::HL_PER_BOX;
-use boxpush_server::admission::{ChunkBounds, ChunkRules, RejectReason};
+use boxpush_server::admission::{ActionEnvelope, ChunkBounds, ChunkRules, RejectReason};
 use boxpush_sim::Trajectory;
 
 fn cfg(scenario: &str, set: &[&str]) -> TrainConfig {
@@ -27,9 +27,21 @@ fn rules_and_chunk(c: &TrainConfig) -> (ChunkRules, Trajectory, Learner) {
     (ChunkRules::new(c, spec, ChunkBounds::default()), t, learner)
 }
 
-fn refused(rules: &ChunkRules, t: &Trajectory, std: Option<&[f32]>) -> (RejectReason, String) {
-    let r = rules.check(t, std).unwrap_err();
+fn refused(
+    rules: &ChunkRules,
+    t: &Trajectory,
+    env: Option<&ActionEnvelope>,
+) -> (RejectReason, String) {
+    let r = rules.check(t, env).unwrap_err();
     (r.reason, r.message)
+}
+
+/// An envelope of std `sd` and mean bound `m` in every one of `dims` dimensions.
+fn envelope(dims: usize, sd: f32, m: f32) -> ActionEnvelope {
+    ActionEnvelope {
+        std: vec![sd; dims],
+        mean_bound: vec![m; dims],
+    }
 }
 
 #[test]
@@ -146,38 +158,52 @@ fn a_teachers_choices_are_required_and_checked() {
     off_rules.check(&none, None).unwrap();
 }
 
-/// A wide honest Normal policy's actions pass (the bound scales with the std of the version
-/// that sampled them); the same action under a narrow policy, or one far past any std, is
-/// refused; a Beta policy's actions must stay in the box.
+/// A Normal chunk's actions may leave the box by the slack or to the behaviour policy's
+/// mean bound, plus 8 of its stds (what a transport policy of std 2 samples is accepted under
+/// the std that sampled it, and so is a drifted mean's); the same action under a narrow policy
+/// with no drift, or one far past any std, is refused; a Beta policy's actions must stay in
+/// the box.
 #[test]
-fn action_bounds_follow_the_behaviour_policys_std() {
+fn action_bounds_follow_the_behaviour_policys_std_and_mean() {
     let c = cfg("pair-large", &["rollout.num_envs=2", "rollout.num_steps=4"]);
     let (rules, mut t, learner) = rules_and_chunk(&c);
     let std = learner.action_std().unwrap().unwrap();
-    rules.check(&t, Some(&std)).unwrap();
+    let mean_bound = learner.model.actor.mean_bound().unwrap().unwrap();
+    let own = ActionEnvelope { std, mean_bound };
+    rules.check(&t, Some(&own)).unwrap();
     let spec = &learner.spec;
+    let a = spec.action_dim;
     // −11.36: what a transport policy of std 2 sampled (refused by a fixed ±10).
     t.actions[0] = -11.36;
     // Refused under std 0.01: the bound is 1 + 10 + 8·0.01 = 11.08 (by hand).
     assert_eq!((spec.low[0], spec.high[0]), (-1.0, 1.0));
-    let narrow = vec![0.01; spec.action_dim];
-    let (why, msg) = refused(&rules, &t, Some(&narrow));
+    let (why, msg) = refused(&rules, &t, Some(&envelope(a, 0.01, 0.0)));
     assert_eq!(why, RejectReason::Bounds);
-    assert!(msg.contains("stds of policy version"), "{msg}");
-    assert!(msg.contains("std 0.01"), "{msg}");
+    assert!(msg.contains("stds of it (std 0.01)"), "{msg}");
+    assert!(msg.contains("[-11.08, 11.08]"), "{msg}");
     // Accepted under std 0.05: 1 + 10 + 8·0.05 = 11.4.
-    let five = vec![0.05; spec.action_dim];
-    rules.check(&t, Some(&five)).unwrap();
-    let wide = vec![2.0; spec.action_dim];
+    rules.check(&t, Some(&envelope(a, 0.05, 0.0))).unwrap();
+    let wide = envelope(a, 2.0, 0.0);
     rules.check(&t, Some(&wide)).unwrap();
     t.actions[0] = -1e6;
     assert!(rules.check(&t, Some(&wide)).is_err());
-    // Without a known std the fixed slack alone applies.
+    // A mean drifted to ±14 at std 0.37 (what a 60-minute pair-large run reached): its samples
+    // near ±14.5 are honest. Refused by the box and slack alone (1 + 10 + 8·0.37 = 13.96),
+    // accepted under the version's mean bound of 14 (14 + 2.96 = 16.96); not at 17.
+    t.actions[0] = 14.5;
+    assert!(rules.check(&t, Some(&envelope(a, 0.37, 0.0))).is_err());
+    rules.check(&t, Some(&envelope(a, 0.37, 14.0))).unwrap();
+    t.actions[0] = -16.9;
+    rules.check(&t, Some(&envelope(a, 0.37, 14.0))).unwrap();
+    t.actions[0] = 17.0;
+    let (_, msg) = refused(&rules, &t, Some(&envelope(a, 0.37, 14.0)));
+    assert!(msg.contains("mean bound 14"), "{msg}");
+    // Without a known envelope the fixed slack alone applies.
     t.actions[0] = -11.5;
     assert!(rules.check(&t, None).is_err());
     t.actions[0] = -10.9;
     rules.check(&t, None).unwrap();
-    // Beta: inside the box up to 1e-3, whatever std is passed.
+    // Beta: inside the box up to 1e-3, whatever envelope is passed.
     let beta = cfg(
         "pair-large",
         &[
@@ -189,6 +215,68 @@ fn action_bounds_follow_the_behaviour_policys_std() {
     let beta_rules = ChunkRules::new(&beta, spec.clone(), ChunkBounds::default());
     t.actions[0] = spec.low[0] - 0.01;
     assert!(beta_rules.check(&t, Some(&wide)).is_err());
+}
+
+/// The mean bound holds for every observation, however large (the head reads `tanh`
+/// features), and is the head's Σ_j |W_gjd| + |b_gd|, maximised over groups, by hand: for a
+/// shared MLP (mappo) and per-robot graph networks (hetgppo), with their head scaled up so
+/// the bound is far from the box.
+#[test]
+fn the_mean_bound_holds_for_every_observation() {
+    for (algo, head) in [("mappo", "actor.mlp.l2"), ("hetgppo", "actor.head.l0")] {
+        let c = TrainConfig::resolve(Some("pair-large"), Some(algo.parse().unwrap()), None, &[])
+            .unwrap();
+        let (_, spec) = scenario_for(&c).unwrap();
+        let learner = Learner::new(c.clone(), spec.clone()).unwrap();
+        let (w, b) = {
+            let data = learner.model.varmap.data().lock().unwrap();
+            let (w, b) = (
+                &data[&format!("{head}.weight")],
+                &data[&format!("{head}.bias")],
+            );
+            w.set(&(w.as_tensor() * 300.0).unwrap()).unwrap();
+            let ones = b.as_tensor().ones_like().unwrap();
+            b.set(&(ones * 0.5).unwrap()).unwrap();
+            (
+                w.as_tensor().to_vec3::<f32>().unwrap(),
+                b.as_tensor().to_vec3::<f32>().unwrap(),
+            )
+        };
+        let got = learner.model.actor.mean_bound().unwrap().unwrap();
+        assert_eq!(got.len(), spec.action_dim);
+        for (d, &g) in got.iter().enumerate() {
+            let want = (0..w.len())
+                .map(|grp| w[grp].iter().map(|row| row[d].abs()).sum::<f32>() + b[grp][0][d].abs())
+                .fold(f32::MIN, f32::max);
+            assert!(
+                (g - want).abs() <= 1e-4 * want,
+                "{algo} dim {d}: {g} vs {want}"
+            );
+            assert!(
+                g > 5.0,
+                "{algo}: the scaled head's bound {g} should be far past the box"
+            );
+        }
+        // Observations of every size: no mean passes the bound.
+        let n = spec.agents * spec.obs_dim;
+        let mut seen = 0f32;
+        for (i, scale) in [0.1f32, 1.0, 10.0, 1e3].iter().enumerate() {
+            let obs: Vec<f32> = (0..64 * n)
+                .map(|k| scale * (((k * 7919 + i * 104_729) % 2001) as f32 / 1000.0 - 1.0))
+                .collect();
+            let (mean, _) = learner.model.actor.dist_params(&obs).unwrap();
+            for (k, m) in mean.iter().enumerate() {
+                let d = k % spec.action_dim;
+                assert!(
+                    m.abs() <= got[d] * (1.0 + 1e-5),
+                    "{algo}: |{m}| > {}",
+                    got[d]
+                );
+                seen = seen.max(m.abs() / got[d]);
+            }
+        }
+        assert!(seen > 0.05, "{algo}: means reach {seen} of the bound");
+    }
 }
 
 #[test]
