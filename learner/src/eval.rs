@@ -41,6 +41,10 @@ pub struct EvalReport {
     /// The episodes that did not deliver every box: how far they got, and whether they were
     /// still delivering when time ran out.
     pub unfinished: boxpush_sim::Unfinished,
+    /// When each episode's first, second, ... delivery came (see
+    /// [`boxpush_sim::DeliveryTimes`]); not read back from JSON.
+    #[serde(default, skip_deserializing)]
+    pub delivery_times: boxpush_sim::DeliveryTimes,
 }
 
 /// A checkpoint's policy behind the simulator's [`ScriptedPolicy`] interface, so the
@@ -145,6 +149,7 @@ pub fn evaluate(
         mean_episode_steps: sm.mean_episode_steps,
         policy_version: meta.version,
         unfinished: sm.unfinished,
+        delivery_times: sm.delivery_times,
     })
 }
 

@@ -181,8 +181,9 @@ impl TryFrom<pb::TrajectoryChunk> for Trajectory {
                         large_frac: e.large_frac,
                         small_frac: e.small_frac,
                         components,
-                        // Not on the wire: only local evals read it.
+                        // Not on the wire: only local evals read them.
                         last_delivery: 0,
+                        delivery_steps: Default::default(),
                     }
                 })
                 .collect(),

@@ -26,4 +26,7 @@ pub use config::{Drive, ScenarioConfig};
 pub use error::{Result, SimError};
 pub use scenario::{EnvSpec, Info, REWARD_COMPONENTS, RewardBreakdown, Scenario};
 pub use trajectory::{HighLevelSteps, Trajectory};
-pub use vec_env::{EpisodeStats, Summary, Unfinished, VecEnv, VecEnvConfig, summarize};
+pub use vec_env::{
+    DeliveryTimes, EpisodeStats, Summary, TRACKED_DELIVERIES, Unfinished, VecEnv, VecEnvConfig,
+    summarize,
+};

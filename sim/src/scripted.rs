@@ -323,6 +323,8 @@ pub struct RolloutReport {
     pub mean_components: [f32; NUM_COMPONENTS],
     /// The episodes that did not deliver every box (see [`crate::vec_env::Unfinished`]).
     pub unfinished: crate::vec_env::Unfinished,
+    /// When each episode's first, second, ... delivery came.
+    pub delivery_times: crate::vec_env::DeliveryTimes,
     /// Fingerprint of every env's whole trajectory (hex).
     pub state_hash: String,
     /// Env steps taken.
@@ -363,6 +365,7 @@ pub fn rollout(
         mean_episode_steps,
         components: mean_components,
         unfinished,
+        delivery_times,
     } = summarize(&done);
     Ok(RolloutReport {
         scenario: name,
@@ -375,6 +378,7 @@ pub fn rollout(
         mean_episode_steps,
         mean_components,
         unfinished,
+        delivery_times,
         state_hash: format!("{:016x}", env.state_hash()),
         env_steps: steps,
         env_steps_per_s: steps as f64 / secs.max(1e-9),

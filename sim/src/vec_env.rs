@@ -72,7 +72,14 @@ pub struct EpisodeStats {
     /// Step of the episode's last delivery (0: none).
     #[serde(default)]
     pub last_delivery: u32,
+    /// `delivery_steps[k]`: the step of the episode's (k+1)-th delivery (0: none), for the
+    /// first [`TRACKED_DELIVERIES`].
+    #[serde(default)]
+    pub delivery_steps: [u32; TRACKED_DELIVERIES],
 }
+
+/// How many deliveries per episode [`EpisodeStats::delivery_steps`] times.
+pub const TRACKED_DELIVERIES: usize = 16;
 
 struct Slot {
     world: World,
@@ -86,6 +93,7 @@ struct Slot {
     /// Boxes delivered so far, and the step of the last delivery.
     delivered: usize,
     last_delivery: u32,
+    delivery_steps: [u32; TRACKED_DELIVERIES],
 }
 
 /// Envs `[k·K, (k+1)·K)` and the rapier world they share (K = envs per world).
@@ -203,6 +211,7 @@ impl VecEnv {
                 held: false,
                 delivered: 0,
                 last_delivery: 0,
+                delivery_steps: [0; TRACKED_DELIVERIES],
             });
         }
         let mut v = Self {
@@ -352,6 +361,7 @@ impl VecEnv {
         s.comps = [0.0; NUM_COMPONENTS];
         s.delivered = 0;
         s.last_delivery = 0;
+        s.delivery_steps = [0; TRACKED_DELIVERIES];
         for a in 0..n {
             let at = (i * n + a) * od;
             self.scenario
@@ -556,6 +566,9 @@ fn finish_one(
     }
     let delivered = s.world.boxes.iter().filter(|b| b.delivered).count();
     if delivered > s.delivered {
+        for k in s.delivered..delivered.min(TRACKED_DELIVERIES) {
+            s.delivery_steps[k] = s.world.t;
+        }
         s.delivered = delivered;
         s.last_delivery = s.world.t;
     }
@@ -590,6 +603,7 @@ fn finish_one(
             / (info.boxes - info.large).max(1) as f32,
         components: s.comps,
         last_delivery: s.last_delivery,
+        delivery_steps: s.delivery_steps,
     })
 }
 
@@ -612,6 +626,56 @@ pub struct Summary {
     pub components: [f32; NUM_COMPONENTS],
     /// What the episodes that did not deliver every box have in common.
     pub unfinished: Unfinished,
+    /// When the first, second, ... delivery of an episode came.
+    pub delivery_times: DeliveryTimes,
+}
+
+/// Per delivery rank k (the episode's k-th box, whichever it was): the fraction of episodes
+/// that delivered at least k boxes, and the mean step of their k-th delivery. A time limit that
+/// binds shows as late last ranks; a team that gets stuck, as ranks that stop being reached
+/// long before the end. Serialised as a list, one entry per rank reached by some episode.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct DeliveryTimes {
+    /// Fraction of episodes with at least k+1 deliveries.
+    pub reached: [f32; TRACKED_DELIVERIES],
+    /// Mean step of the (k+1)-th delivery over those episodes (0 when none).
+    pub mean_step: [f32; TRACKED_DELIVERIES],
+}
+
+impl Serialize for DeliveryTimes {
+    fn serialize<S: serde::Serializer>(&self, ser: S) -> std::result::Result<S::Ok, S::Error> {
+        #[derive(Serialize)]
+        struct Rank {
+            k: usize,
+            episodes_frac: f32,
+            mean_step: f32,
+        }
+        let ranks: Vec<Rank> = (0..TRACKED_DELIVERIES)
+            .filter(|&k| self.reached[k] > 0.0)
+            .map(|k| Rank {
+                k: k + 1,
+                episodes_frac: self.reached[k],
+                mean_step: self.mean_step[k],
+            })
+            .collect();
+        ranks.serialize(ser)
+    }
+}
+
+fn delivery_times(eps: &[EpisodeStats]) -> DeliveryTimes {
+    let mut t = DeliveryTimes::default();
+    let k = eps.len().max(1) as f32;
+    for r in 0..TRACKED_DELIVERIES {
+        let steps: Vec<f32> = eps
+            .iter()
+            .map(|e| e.delivery_steps[r])
+            .filter(|&s| s > 0)
+            .map(|s| s as f32)
+            .collect();
+        t.reached[r] = steps.len() as f32 / k;
+        t.mean_step[r] = steps.iter().sum::<f32>() / steps.len().max(1) as f32;
+    }
+    t
 }
 
 /// The episodes that ran out of time before delivering every box: how far they got, and
@@ -648,6 +712,7 @@ pub fn summarize(eps: &[EpisodeStats]) -> Summary {
         mean_episode_steps: mean(|e| e.length as f32),
         components: comps,
         unfinished: unfinished(eps),
+        delivery_times: delivery_times(eps),
     }
 }
 

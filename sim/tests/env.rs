@@ -335,3 +335,39 @@ fn unfinished_episodes_say_how_far_they_got_and_whether_they_were_still_deliveri
     assert!(r.unfinished.episodes <= 20);
     assert!(r.unfinished.last_delivery_step > 0.0 && r.unfinished.last_delivery_step <= 400.0);
 }
+
+/// Delivery times by rank, by hand: three episodes with 2, 1 and 0 deliveries.
+#[test]
+fn delivery_times_say_when_each_rank_of_delivery_came() {
+    use boxpush_sim::{EpisodeStats, summarize};
+    let ep = |steps: &[u32]| {
+        let mut e = EpisodeStats::default();
+        e.delivery_steps[..steps.len()].copy_from_slice(steps);
+        e
+    };
+    let t = summarize(&[ep(&[50, 120]), ep(&[90]), ep(&[])]).delivery_times;
+    assert!((t.reached[0] - 2.0 / 3.0).abs() < 1e-6);
+    assert!((t.reached[1] - 1.0 / 3.0).abs() < 1e-6);
+    assert_eq!(t.reached[2], 0.0);
+    assert_eq!(t.mean_step[0], 70.0);
+    assert_eq!(t.mean_step[1], 120.0);
+    let json = serde_json::to_value(t).unwrap();
+    assert_eq!(
+        json,
+        serde_json::json!([
+            {"k": 1, "episodes_frac": t.reached[0], "mean_step": 70.0},
+            {"k": 2, "episodes_frac": t.reached[1], "mean_step": 120.0},
+        ])
+    );
+    // A real rollout: ranks are reached by fewer episodes and later, one after another, and
+    // the last delivery is the last rank's step.
+    let r = run("warehouse", "heuristic", 20, 3, &[]);
+    let d = r.delivery_times;
+    for k in 1..6 {
+        assert!(d.reached[k] <= d.reached[k - 1]);
+        if d.reached[k] > 0.0 {
+            assert!(d.mean_step[k] > d.mean_step[k - 1] - 1e-3 || d.reached[k] < d.reached[k - 1]);
+        }
+    }
+    assert!(d.reached[0] > 0.0);
+}
