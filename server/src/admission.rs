@@ -584,6 +584,12 @@ impl Gate {
     /// Records the envelope of the Normal policy published as `version` (call it for every
     /// published version; versions past `max_policy_lag` are forgotten).
     pub fn note_policy(&self, version: u64, envelope: ActionEnvelope) {
+        tracing::debug!(
+            version,
+            std_max = envelope.std.iter().copied().fold(0.0f32, f32::max),
+            mean_bound_max = envelope.mean_bound.iter().copied().fold(0.0f32, f32::max),
+            "action envelope"
+        );
         let mut q = self.envelopes.lock().unwrap_or_else(|p| p.into_inner());
         q.retain(|(v, _)| *v != version);
         q.push_back((version, envelope));
