@@ -104,12 +104,12 @@ pub fn run(cmd: SimCmd) -> Result<()> {
                 println!("{}", serde_json::to_string_pretty(&rows)?);
             } else {
                 println!(
-                    "{:<14} {:>6} {:>5} {:>7} {:>9} {:>10}  about",
+                    "{:<17} {:>6} {:>5} {:>7} {:>9} {:>10}  about",
                     "scenario", "agents", "boxes", "obs_dim", "state_dim", "action_dim"
                 );
                 for r in rows {
                     println!(
-                        "{:<14} {:>6} {:>5} {:>7} {:>9} {:>10}  {}",
+                        "{:<17} {:>6} {:>5} {:>7} {:>9} {:>10}  {}",
                         r["name"].as_str().unwrap_or(""),
                         r["agents"],
                         r["boxes"],

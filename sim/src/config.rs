@@ -147,6 +147,37 @@ pub struct ArenaConfig {
     pub height: f32,
 }
 
+/// Static shelves: fixed rectangles, axis-aligned, that neither boxes nor robots pass through,
+/// drawn anew (seeded) for every episode. A straight push to a goal behind one fails.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ShelfConfig {
+    /// Number of shelves (0: an open floor).
+    pub count: usize,
+    /// Long side (m).
+    pub length: f32,
+    /// Short side (m).
+    pub thickness: f32,
+    /// Free space kept between a shelf and a wall or another shelf (m): an aisle wide enough
+    /// for a large box with a robot beside it.
+    pub aisle: f32,
+    /// At least this many boxes (spread evenly over the small and the large ones) start with
+    /// a shelf across the straight line to their goal.
+    pub min_blocked: usize,
+}
+
+impl Default for ShelfConfig {
+    fn default() -> Self {
+        Self {
+            count: 0,
+            length: 2.0,
+            thickness: 0.3,
+            aisle: 1.1,
+            min_blocked: 0,
+        }
+    }
+}
+
 /// Everything a scenario needs. Named scenarios are presets; `--set` changes any field.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -186,6 +217,9 @@ pub struct ScenarioConfig {
     pub remove_delivered: bool,
     /// Reward weights.
     pub reward: RewardConfig,
+    /// Static shelves (none by default).
+    #[serde(default)]
+    pub shelves: ShelfConfig,
 }
 
 impl Default for ScenarioConfig {
@@ -219,6 +253,7 @@ impl Default for ScenarioConfig {
             gravity: 9.81,
             remove_delivered: true,
             reward: RewardConfig::default(),
+            shelves: ShelfConfig::default(),
         }
     }
 }
@@ -383,6 +418,38 @@ impl ScenarioConfig {
         let biggest = self.small_box.size.max(self.large_box.size);
         if biggest * std::f32::consts::SQRT_2 + 0.1 >= self.arena.width.min(self.arena.height) {
             return bad("arena", "a box does not fit in the arena".into());
+        }
+        let sh = &self.shelves;
+        if sh.count > 0 {
+            pos("shelves.length", sh.length)?;
+            pos("shelves.thickness", sh.thickness)?;
+            nonneg("shelves.aisle", sh.aisle)?;
+            if sh.count > 16 {
+                return bad(
+                    "shelves.count",
+                    format!("{} exceeds the limit of 16", sh.count),
+                );
+            }
+            if sh.length + 2.0 * sh.aisle >= self.arena.width.min(self.arena.height) {
+                return bad(
+                    "shelves.length",
+                    format!(
+                        "a shelf of {} m with aisles of {} m on both sides does not fit in the {}x{} arena",
+                        sh.length, sh.aisle, self.arena.width, self.arena.height
+                    ),
+                );
+            }
+            if sh.min_blocked > self.boxes() {
+                return bad(
+                    "shelves.min_blocked",
+                    format!("{} exceeds the {} boxes", sh.min_blocked, self.boxes()),
+                );
+            }
+        } else if sh.min_blocked > 0 {
+            return bad(
+                "shelves.min_blocked",
+                "needs shelves (shelves.count > 0)".into(),
+            );
         }
         Ok(())
     }

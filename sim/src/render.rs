@@ -32,6 +32,8 @@ pub struct Recording {
     pub boxes: Vec<(f32, bool)>,
     /// Goals.
     pub goals: Vec<[f32; 2]>,
+    /// Static shelves.
+    pub shelves: Vec<crate::world::Shelf>,
     /// Per frame: robot poses then box poses.
     pub frames: Vec<(Vec<Pose>, Vec<Pose>)>,
     /// Control period (s).
@@ -86,6 +88,7 @@ pub fn record(
         radii: w.robots.iter().map(|r| r.params.radius).collect(),
         boxes: w.boxes.iter().map(|b| (b.size, b.large)).collect(),
         goals: w.boxes.iter().map(|b| b.goal).collect(),
+        shelves: w.shelves.clone(),
         frames: vec![snap(&env)],
         dt,
     };
@@ -143,6 +146,16 @@ pub fn to_svg(rec: &Recording) -> String {
         2.0 * hw,
         2.0 * hh
     );
+    for sh in &rec.shelves {
+        let _ = write!(
+            s,
+            "<rect x=\"{}\" y=\"{}\" width=\"{}\" height=\"{}\" fill=\"#333\"/>",
+            sh.centre[0] - sh.half[0],
+            sh.centre[1] - sh.half[1],
+            2.0 * sh.half[0],
+            2.0 * sh.half[1]
+        );
+    }
     for (b, g) in rec.goals.iter().enumerate() {
         let r = rec.boxes[b].0 * 0.35;
         let _ = write!(
@@ -258,6 +271,15 @@ fn gif(rec: &Recording, path: &Path) -> Result<()> {
                 }
             }
         };
+        for sh in &rec.shelves {
+            let (cx, cy) = to_px(sh.centre);
+            let (ex, ey) = (sh.half[0] * px, sh.half[1] * px);
+            paint(
+                &|x, y| (x - cx).abs() <= ex && (y - cy).abs() <= ey,
+                1,
+                (cx, cy, ex.max(ey)),
+            );
+        }
         for (b, g) in rec.goals.iter().enumerate() {
             let (cx, cy) = to_px(*g);
             let r = rec.boxes[b].0 * 0.35 * px;

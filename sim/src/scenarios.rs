@@ -48,6 +48,11 @@ pub const REGISTRY: &[Entry] = &[
         about: "warehouse with robots that differ in drive, force, speed and sensing radius",
         preset: warehouse_het,
     },
+    Entry {
+        name: "warehouse-clutter",
+        about: "warehouse with 3 static shelves (seeded per episode); at least 3 boxes have a shelf across the straight line to their goal",
+        preset: warehouse_clutter,
+    },
 ];
 
 /// The scenario `boxpush train` and `sim rollout` use when none is named.
@@ -93,6 +98,25 @@ pub fn build(name: &str, cfg: ScenarioConfig) -> Result<Arc<dyn Scenario>> {
 fn warehouse() -> ScenarioConfig {
     let mut c = ScenarioConfig::default();
     c.reward.credit = crate::config::Credit::Target;
+    c
+}
+
+/// The warehouse with shelves: 2 m × 0.3 m, 1.1 m aisles (a large box and a robot side by
+/// side), horizontal or vertical, redrawn every episode; three boxes (one small, two large)
+/// start with a shelf across the straight line to their goal. A 7 m floor (the warehouse's is
+/// 6 m) leaves room for the shelves and their aisles; a longer episode, for the detours.
+fn warehouse_clutter() -> ScenarioConfig {
+    let mut c = warehouse();
+    c.arena.width = 7.0;
+    c.arena.height = 7.0;
+    c.max_steps = 500;
+    c.shelves = crate::config::ShelfConfig {
+        count: 3,
+        length: 2.0,
+        thickness: 0.3,
+        aisle: 1.1,
+        min_blocked: 3,
+    };
     c
 }
 

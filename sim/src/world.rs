@@ -30,6 +30,71 @@ pub struct Layout {
     pub boxes: Vec<([f32; 2], f32)>,
     /// One goal per box.
     pub goals: Vec<[f32; 2]>,
+    /// Static shelves (`ShelfConfig::count` of them).
+    pub shelves: Vec<Shelf>,
+}
+
+/// An axis-aligned static shelf.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Shelf {
+    /// Centre (env frame).
+    pub centre: [f32; 2],
+    /// Half extents along x and y.
+    pub half: [f32; 2],
+}
+
+impl Shelf {
+    /// Distance from `p` to the shelf (0 inside).
+    pub fn distance(&self, p: [f32; 2]) -> f32 {
+        let dx = ((p[0] - self.centre[0]).abs() - self.half[0]).max(0.0);
+        let dy = ((p[1] - self.centre[1]).abs() - self.half[1]).max(0.0);
+        (dx * dx + dy * dy).sqrt()
+    }
+
+    /// The point of the shelf nearest to `p`.
+    pub fn nearest(&self, p: [f32; 2]) -> [f32; 2] {
+        let c = self.centre;
+        [
+            p[0].clamp(c[0] - self.half[0], c[0] + self.half[0]),
+            p[1].clamp(c[1] - self.half[1], c[1] + self.half[1]),
+        ]
+    }
+
+    /// Whether the segment `a`→`b` passes within `margin` of the shelf (slab test on the
+    /// shelf grown by `margin` along both axes).
+    pub fn crosses(&self, a: [f32; 2], b: [f32; 2], margin: f32) -> bool {
+        let (mut t0, mut t1) = (0.0f32, 1.0f32);
+        for ax in 0..2 {
+            let (lo, hi) = (
+                self.centre[ax] - self.half[ax] - margin,
+                self.centre[ax] + self.half[ax] + margin,
+            );
+            let d = b[ax] - a[ax];
+            if d.abs() < 1e-9 {
+                if a[ax] < lo || a[ax] > hi {
+                    return false;
+                }
+                continue;
+            }
+            let (mut u, mut v) = ((lo - a[ax]) / d, (hi - a[ax]) / d);
+            if u > v {
+                std::mem::swap(&mut u, &mut v);
+            }
+            t0 = t0.max(u);
+            t1 = t1.min(v);
+            if t0 > t1 {
+                return false;
+            }
+        }
+        true
+    }
+
+    /// Gap between two shelves (0 when they overlap).
+    fn gap(&self, o: &Shelf) -> f32 {
+        let dx = ((self.centre[0] - o.centre[0]).abs() - self.half[0] - o.half[0]).max(0.0);
+        let dy = ((self.centre[1] - o.centre[1]).abs() - self.half[1] - o.half[1]).max(0.0);
+        (dx * dx + dy * dy).sqrt()
+    }
 }
 
 impl Layout {
@@ -45,6 +110,31 @@ impl Layout {
 
     fn try_sample(cfg: &ScenarioConfig, rng: &mut impl Rng) -> Option<Self> {
         let (hw, hh) = (cfg.arena.width / 2.0, cfg.arena.height / 2.0);
+        // Shelves first (none on an open floor, and then no draw is taken from the stream).
+        let sc = &cfg.shelves;
+        let mut shelves: Vec<Shelf> = Vec::with_capacity(sc.count);
+        for _ in 0..sc.count {
+            let mut found = None;
+            for _ in 0..TRIES_PER_OBJECT {
+                let half = if rng.random_bool(0.5) {
+                    [sc.length / 2.0, sc.thickness / 2.0]
+                } else {
+                    [sc.thickness / 2.0, sc.length / 2.0]
+                };
+                let (mx, my) = (hw - half[0] - sc.aisle, hh - half[1] - sc.aisle);
+                if mx <= 0.0 || my <= 0.0 {
+                    continue;
+                }
+                let c = [rng.random_range(-mx..mx), rng.random_range(-my..my)];
+                let s = Shelf { centre: c, half };
+                if shelves.iter().all(|o| s.gap(o) >= sc.aisle) {
+                    found = Some(s);
+                    break;
+                }
+            }
+            shelves.push(found?);
+        }
+        let shelves_ref = &shelves;
         // Each placed object is a (centre, clearance radius).
         let mut placed: Vec<([f32; 2], f32)> = Vec::new();
         let draw =
@@ -54,7 +144,9 @@ impl Layout {
                     if p[0].abs() > hw - r || p[1].abs() > hh - r {
                         continue;
                     }
-                    if placed.iter().all(|(q, rq)| dist(p, *q) > r + rq + 0.05) {
+                    if placed.iter().all(|(q, rq)| dist(p, *q) > r + rq + 0.05)
+                        && shelves_ref.iter().all(|s| s.distance(p) > r + 0.05)
+                    {
                         placed.push((p, r));
                         return Some(p);
                     }
@@ -81,6 +173,10 @@ impl Layout {
             for (b, (start, _)) in boxes.iter().enumerate() {
                 let size = box_size(cfg, b);
                 let m = size * std::f32::consts::FRAC_1_SQRT_2 + 0.05;
+                // `min_blocked` boxes, spread evenly over the small and the large ones, get a
+                // goal with a shelf across the way.
+                let n = cfg.boxes();
+                let blocked = (b + 1) * sc.min_blocked / n > b * sc.min_blocked / n;
                 let mut goal = None;
                 for _ in 0..TRIES_PER_OBJECT {
                     let g = [
@@ -91,6 +187,8 @@ impl Layout {
                         && goals
                             .iter()
                             .all(|q: &[f32; 2]| dist(g, *q) > 2.0 * cfg.goal_tolerance)
+                        && shelves.iter().all(|s| s.distance(g) > m)
+                        && (!blocked || shelves.iter().any(|s| s.crosses(*start, g, size / 2.0)))
                     {
                         goal = Some(g);
                         break;
@@ -110,6 +208,7 @@ impl Layout {
             robots,
             boxes,
             goals,
+            shelves,
         })
     }
 
@@ -135,6 +234,14 @@ impl Layout {
                 .map(|(p, a)| (flip(*p), turn(*a)))
                 .collect(),
             goals: self.goals.iter().map(|g| flip(*g)).collect(),
+            shelves: self
+                .shelves
+                .iter()
+                .map(|s| Shelf {
+                    centre: flip(s.centre),
+                    half: s.half,
+                })
+                .collect(),
         }
     }
 }
@@ -151,6 +258,22 @@ pub fn box_size(cfg: &ScenarioConfig, b: usize) -> f32 {
     } else {
         cfg.large_box.size
     }
+}
+
+/// The pose of shelf `s` of an env at `origin`: its centre on the quantum grid, turned a
+/// quarter when its long side is along y.
+fn shelf_pose(origin: Vector, s: &Shelf, quantum: f32) -> Pose {
+    let c = origin
+        + Vector::new(
+            (s.centre[0] / quantum).round() * quantum,
+            (s.centre[1] / quantum).round() * quantum,
+        );
+    let angle = if s.half[1] > s.half[0] {
+        std::f32::consts::FRAC_PI_2
+    } else {
+        0.0
+    };
+    Pose::new(c, angle)
 }
 
 fn dist(a: [f32; 2], b: [f32; 2]) -> f32 {
@@ -220,6 +343,10 @@ pub struct World {
     pub t: u32,
     /// Box each robot is assigned to by a high-level layer (hierarchy), if any; shapes rewards.
     pub targets: Vec<Option<usize>>,
+    /// Static shelves, as placed by the current layout.
+    pub shelves: Vec<Shelf>,
+    /// Their fixed bodies.
+    shelf_bodies: Vec<RigidBodyHandle>,
     /// Where this env's arena centre sits in its shard.
     origin: Vector,
     /// Boxes delivered and removed since the last physics step, still to be taken out of it.
@@ -346,6 +473,23 @@ impl Shard {
                 Some(body),
             );
         }
+        // Shelves: fixed cuboids of the long side along x, turned a quarter for a vertical one
+        // (so a reset to a layout of other orientations only moves them).
+        let mut shelf_bodies = Vec::with_capacity(layout.shelves.len());
+        for s in &layout.shelves {
+            let body = physics.insert_body(RigidBodyBuilder::fixed().pose(shelf_pose(
+                origin,
+                s,
+                self.quantum,
+            )));
+            physics.insert_collider(
+                ColliderBuilder::cuboid(cfg.shelves.length / 2.0, cfg.shelves.thickness / 2.0)
+                    .friction(0.3)
+                    .user_data(TAG_WALL),
+                Some(body),
+            );
+            shelf_bodies.push(body);
+        }
         let ground = physics.insert_body(RigidBodyBuilder::fixed().translation(origin));
 
         let mut boxes = Vec::with_capacity(layout.boxes.len());
@@ -436,6 +580,8 @@ impl Shard {
             half: [hw, hh],
             t: 0,
             targets: vec![None; layout.robots.len()],
+            shelves: layout.shelves.clone(),
+            shelf_bodies,
             origin,
             pending_removal: Vec::new(),
         };
@@ -483,6 +629,12 @@ impl Shard {
             b.delivered = false;
             b.removed = false;
         }
+        for (body, s) in w.shelf_bodies.iter().zip(&layout.shelves) {
+            if let Some(rb) = self.physics.bodies.get_mut(*body) {
+                rb.set_position(shelf_pose(o, s, self.quantum), true);
+            }
+        }
+        w.shelves.clone_from(&layout.shelves);
         w.touching.fill(0);
         w.t = 0;
         w.targets.fill(None);

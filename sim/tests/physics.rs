@@ -21,6 +21,7 @@ fn push(agents: usize, large: bool, steps: usize) -> f32 {
         _ => vec![([x, -size / 4.0], 0.0), ([x, size / 4.0], 0.0)],
     };
     let layout = Layout {
+        shelves: vec![],
         robots,
         boxes: vec![(bx, 0.0)],
         goals: vec![[1.5, 0.0]],
@@ -63,6 +64,7 @@ fn the_large_box_threshold_follows_friction_not_a_flag() {
     cfg.agents = 1;
     let size = cfg.large_box.size;
     let layout = Layout {
+        shelves: vec![],
         robots: vec![([-1.0 - size / 2.0 - cfg.robot.radius - 0.005, 0.0], 0.0)],
         boxes: vec![([-1.0, 0.0], 0.0)],
         goals: vec![[1.5, 0.0]],
@@ -103,6 +105,7 @@ fn contact_graph_reports_pushers() {
     let size = cfg.large_box.size;
     let x = -1.0 - size / 2.0 - cfg.robot.radius - 0.005;
     let layout = Layout {
+        shelves: vec![],
         robots: vec![([x, -size / 4.0], 0.0), ([x, size / 4.0], 0.0)],
         boxes: vec![([-1.0, 0.0], 0.0)],
         goals: vec![[1.5, 0.0]],
@@ -127,6 +130,7 @@ fn robots_driven_head_on_never_pass_through_each_other_or_a_box() {
         let size = cfg.small_box.size.min(cfg.large_box.size);
         // Robots 1.2 m apart on the x axis, a box between them off to the side (y = 0.6).
         let layout = Layout {
+            shelves: vec![],
             robots: vec![([-0.6, 0.0], 0.0), ([0.6, 0.0], std::f32::consts::PI)],
             boxes: vec![([0.0, 0.6], 0.0); cfg.boxes()],
             goals: vec![[1.0, 1.0]; cfg.boxes()],
@@ -150,6 +154,7 @@ fn robots_driven_head_on_never_pass_through_each_other_or_a_box() {
         }
         // A robot driven flat out at a box from 1 m away stops at its face.
         let one = Layout {
+            shelves: vec![],
             robots: vec![([-1.0, 0.0], 0.0)],
             boxes: vec![([0.0, 0.0], 0.0)],
             goals: vec![[0.0, 1.0]],

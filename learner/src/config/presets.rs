@@ -34,6 +34,10 @@ pub const FILES: &[(&str, &str)] = &[
         "scenarios/warehouse-het",
         include_str!("../../presets/scenarios/warehouse-het.toml"),
     ),
+    (
+        "scenarios/warehouse-clutter",
+        include_str!("../../presets/scenarios/warehouse-clutter.toml"),
+    ),
 ];
 
 fn file(name: &str) -> Option<&'static str> {

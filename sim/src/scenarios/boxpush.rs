@@ -11,6 +11,7 @@
 //! | `self.time` | 1 | fraction of the episode left, 1 − t / max_steps |
 //! | `box[k]` × boxes | 14 | rel pos (2), velocity (2), goal rel. to box (2), goal rel. to robot (2), cos 4θ, sin 4θ (2), large, touching me, delivered, visible |
 //! | `robot[k]` × (agents − 1) | 5 | rel pos (2), rel velocity (2), visible |
+//! | `shelf[k]` × shelves | 7 | nearest point rel. to me (2), centre rel. to me (2), half extents (2), visible |
 //!
 //! Tokens are in a fixed entity order (box k is always token k; other robots in index order,
 //! skipping the observer), so a token never changes identity as robots move. A box is visible
@@ -25,7 +26,10 @@
 //! # Global state
 //! per robot: pos (2), vel (2), cos/sin heading (2); per box: pos (2), vel (2), goal (2),
 //! cos/sin 4θ (2), large flag, delivered flag, robots touching / agents; then elapsed-time
-//! fraction (1).
+//! fraction (1); then per shelf: centre (2, / arena half-size), half extents (2).
+//!
+//! Shelves (`ShelfConfig`, `warehouse-clutter`) are static: a shelf is visible when its
+//! nearest point is within the sensing radius.
 //!
 //! # Reward (team, the box-pushing study's)
 //! `R = w_dist·R_dist + β·R_coop + γ·R_goal + α·R_explore + w_approach·R_approach − time`, where R_dist is the decrease
@@ -66,6 +70,14 @@ pub const PER_ROBOT: usize = 5;
 pub const STATE_PER_BOX: usize = 11;
 /// Floats per robot in the global state.
 pub const STATE_PER_ROBOT: usize = 6;
+/// Floats per shelf token.
+pub const PER_SHELF: usize = 7;
+/// Floats per shelf in the global state.
+pub const STATE_PER_SHELF: usize = 4;
+/// Names of a shelf token's features.
+pub const SHELF_FEATURES: [&str; PER_SHELF] = [
+    "near_x", "near_y", "rel_x", "rel_y", "half_x", "half_y", "visible",
+];
 
 /// Names of a box token's features.
 pub const BOX_FEATURES: [&str; PER_BOX] = [
@@ -134,6 +146,10 @@ impl BoxPush {
         for k in 0..n - 1 {
             seg(&mut obs_layout, format!("robot[{k}]"), PER_ROBOT);
         }
+        let shelves = cfg.shelves.count;
+        for k in 0..shelves {
+            seg(&mut obs_layout, format!("shelf[{k}]"), PER_SHELF);
+        }
         let obs_dim = off;
         let mut entities = vec![EntityBlock {
             kind: "box".into(),
@@ -155,6 +171,17 @@ impl BoxPush {
                 features: ROBOT_FEATURES.iter().map(|f| f.to_string()).collect(),
             });
         }
+        if shelves > 0 {
+            entities.push(EntityBlock {
+                kind: "shelf".into(),
+                offset: OWN + m * PER_BOX + (n - 1) * PER_ROBOT,
+                count: shelves,
+                width: PER_SHELF,
+                mask: 6,
+                flags: vec![6],
+                features: SHELF_FEATURES.iter().map(|f| f.to_string()).collect(),
+            });
+        }
         let mut state_layout = Vec::new();
         off = 0;
         let mut seg = |layout: &mut Vec<Segment>, name: String, len: usize| {
@@ -172,6 +199,9 @@ impl BoxPush {
             seg(&mut state_layout, format!("box[{b}]"), STATE_PER_BOX);
         }
         seg(&mut state_layout, "time".into(), 1);
+        for k in 0..shelves {
+            seg(&mut state_layout, format!("shelf[{k}]"), STATE_PER_SHELF);
+        }
         let state_dim = off;
         let spec = EnvSpec {
             scenario: name.to_string(),
@@ -375,6 +405,16 @@ impl Scenario for BoxPush {
                 out[at..at + PER_ROBOT].copy_from_slice(&[rel[0], rel[1], rv[0], rv[1], 1.0]);
             }
         }
+        let o = o + (w.robots.len() - 1) * PER_ROBOT;
+        for (k, sh) in w.shelves.iter().enumerate() {
+            let near = sub(sh.nearest(me.pos), me.pos);
+            if near[0] * near[0] + near[1] * near[1] <= r2 {
+                let c = sub(sh.centre, me.pos);
+                let at = o + k * PER_SHELF;
+                out[at..at + PER_SHELF]
+                    .copy_from_slice(&[near[0], near[1], c[0], c[1], sh.half[0], sh.half[1], 1.0]);
+            }
+        }
     }
 
     fn global_state(&self, w: &World, out: &mut [f32]) {
@@ -413,6 +453,16 @@ impl Scenario for BoxPush {
             o += STATE_PER_BOX;
         }
         out[o] = w.t as f32 / self.cfg.max_steps as f32;
+        o += 1;
+        for sh in &w.shelves {
+            out[o..o + STATE_PER_SHELF].copy_from_slice(&[
+                sh.centre[0] / w.half[0],
+                sh.centre[1] / w.half[1],
+                sh.half[0],
+                sh.half[1],
+            ]);
+            o += STATE_PER_SHELF;
+        }
     }
 
     fn memory_len(&self) -> usize {
