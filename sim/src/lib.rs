@@ -14,6 +14,7 @@
 
 pub mod config;
 pub mod error;
+pub mod plan;
 pub mod render;
 pub mod scenario;
 pub mod scenarios;

@@ -36,6 +36,9 @@ pub enum Baseline {
     Zero,
     /// Go behind the box and push; pair up on large boxes.
     Heuristic,
+    /// The heuristic pushing each box toward its next sub-goal around the shelves (a path
+    /// planned on a grid, `plan::waypoint`) instead of straight at its goal.
+    HeuristicWaypoints,
 }
 
 impl FromStr for Baseline {
@@ -45,9 +48,10 @@ impl FromStr for Baseline {
             "random" => Ok(Self::Random),
             "zero" => Ok(Self::Zero),
             "heuristic" => Ok(Self::Heuristic),
+            "heuristic-waypoints" => Ok(Self::HeuristicWaypoints),
             _ => Err(SimError::UnknownPolicy {
                 name: s.to_string(),
-                valid: "random, zero, heuristic".into(),
+                valid: "random, zero, heuristic, heuristic-waypoints".into(),
             }),
         }
     }
@@ -62,6 +66,10 @@ impl Baseline {
             }),
             Self::Zero => Box::new(ZeroPolicy),
             Self::Heuristic => Box::new(Heuristic::default()),
+            Self::HeuristicWaypoints => Box::new(Heuristic {
+                waypoints: true,
+                ..Heuristic::default()
+            }),
         }
     }
 }
@@ -100,6 +108,12 @@ struct Plan {
     assign: Vec<Option<(usize, usize)>>,
     /// Face of each box being pushed (0..4, in the box frame), kept with hysteresis.
     face: Vec<Option<usize>>,
+    /// Where each box is pushed toward (its goal, or its next sub-goal), and the box position
+    /// and step it was planned at.
+    sub_goal: Vec<(V2, V2, u32)>,
+    /// Per robot, with waypoints: where it heads next on its way to a target around the
+    /// shelves, and the target, its position and the step it was planned at.
+    route: Vec<(V2, V2, V2, u32)>,
     last_t: u32,
 }
 
@@ -107,6 +121,8 @@ struct Plan {
 #[derive(Default)]
 pub struct Heuristic {
     plans: Vec<Plan>,
+    /// Push toward sub-goals around the shelves, not straight at the goal.
+    waypoints: bool,
 }
 
 type V2 = [f32; 2];
@@ -146,17 +162,52 @@ impl Heuristic {
     /// Re-plans robot-to-box assignment: keeps existing assignments to undelivered boxes, then
     /// gives free robots to boxes in order (large boxes first, each needing two robots), nearest
     /// robot first.
-    fn plan(plan: &mut Plan, w: &World) {
+    fn plan(plan: &mut Plan, w: &World, waypoints: bool) {
         let n = w.robots.len();
         if plan.assign.len() != n || w.t < plan.last_t || w.t == 0 {
             plan.assign = vec![None; n];
             plan.face = vec![None; w.boxes.len()];
+            plan.sub_goal = vec![([0.0; 2], [f32::INFINITY; 2], 0); w.boxes.len()];
+            plan.route = vec![([0.0; 2], [f32::INFINITY; 2], [f32::INFINITY; 2], 0); n];
+        }
+        for (b, sg) in plan.sub_goal.iter_mut().enumerate() {
+            let (bx, at) = (&w.boxes[b], w.box_states[b].pos);
+            if !waypoints || w.shelves.is_empty() {
+                sg.0 = bx.goal;
+                continue;
+            }
+            // Re-plan when the box has moved on, reached its sub-goal, or every 20 steps. The
+            // other boxes still in the world are in the way too (as squares that hold any
+            // rotation).
+            if len(sub(at, sg.1)) > 0.2 || len(sub(at, sg.0)) < 0.3 || w.t >= sg.2 + 20 {
+                let clearance = bx.size / 2.0 + 0.1;
+                let mut obstacles = w.shelves.clone();
+                obstacles.extend(
+                    w.boxes
+                        .iter()
+                        .zip(&w.box_states)
+                        .enumerate()
+                        .filter(|(o, (ob, _))| *o != b && !ob.removed && !ob.delivered)
+                        .map(|(_, (ob, st))| {
+                            let h = ob.size * std::f32::consts::FRAC_1_SQRT_2;
+                            crate::world::Shelf {
+                                centre: st.pos,
+                                half: [h, h],
+                            }
+                        }),
+                );
+                *sg = (
+                    crate::plan::waypoint(&obstacles, w.half, at, bx.goal, clearance),
+                    at,
+                    w.t,
+                );
+            }
         }
         // A square box slides well only along a face normal, so robots push along the face
         // normal closest to the goal direction (Manhattan-style) and switch faces only when
         // another normal is clearly better: this avoids pushing on corners.
         for (b, face) in plan.face.iter_mut().enumerate() {
-            let d = unit(sub(w.boxes[b].goal, w.box_states[b].pos));
+            let d = unit(sub(plan.sub_goal[b].0, w.box_states[b].pos));
             let score = |k: usize| dot(face_normal(w.box_states[b].angle, k), d);
             let best = (0..4)
                 .max_by(|&i, &j| score(i).total_cmp(&score(j)))
@@ -205,7 +256,7 @@ impl Heuristic {
     }
 
     /// World-frame command (a force direction scaled to ≤ 1) for robot `i`.
-    fn command(plan: &Plan, w: &World, i: usize) -> V2 {
+    fn command(plan: &mut Plan, w: &World, i: usize, waypoints: bool) -> V2 {
         let me = w.robot_states[i];
         let r = w.robots[i].params.radius;
         let vmax = w.robots[i].params.max_speed;
@@ -235,7 +286,25 @@ impl Heuristic {
         let rel = sub(me.pos, bp);
         let along = dot(rel, d);
         let side = dot(rel, perp);
-        let go_to = |target: V2, speed: f32| -> V2 {
+        let route = &mut plan.route;
+        let mut go_to = |target: V2, speed: f32| -> V2 {
+            // Around the shelves: head for the route's next corner (re-planned when the target
+            // or the robot has moved on, or every 10 steps).
+            let target = if waypoints && !w.shelves.is_empty() {
+                let rt = &mut route[i];
+                if len(sub(target, rt.1)) > 0.2
+                    || len(sub(me.pos, rt.2)) > 0.3
+                    || len(sub(me.pos, rt.0)) < 0.1
+                    || w.t >= rt.3 + 10
+                {
+                    let wp = crate::plan::waypoint(&w.shelves, w.half, me.pos, target, r + 0.05);
+                    *rt = (wp, target, me.pos, w.t);
+                }
+                // A clear line at planning time: follow the target itself as it moves.
+                if rt.0 == rt.1 { target } else { rt.0 }
+            } else {
+                target
+            };
             let want = sub(target, me.pos);
             let dist = len(want);
             let v_des = scale(unit(want), (2.0 * dist).min(speed));
@@ -271,9 +340,9 @@ impl ScriptedPolicy for Heuristic {
         self.plans.resize(env.num_envs(), Plan::default());
         for (e, plan) in self.plans.iter_mut().enumerate() {
             let w = env.world(e);
-            Self::plan(plan, w);
+            Self::plan(plan, w, self.waypoints);
             for i in 0..n {
-                let f = Self::command(plan, w, i);
+                let f = Self::command(plan, w, i, self.waypoints);
                 let out = &mut actions[(e * n + i) * ad..(e * n + i + 1) * ad];
                 match w.robots[i].params.drive {
                     Drive::Holonomic => {
