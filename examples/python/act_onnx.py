@@ -203,17 +203,47 @@ def fill_idle(view, assign, allowed):
             assign[i] = best[1]
 
 
+def blocked(spec, view, b):
+    """Whether box b's straight path to its goal passes through another present box
+    (Hierarchy::blocked: footprints inflated by a robot's width overlap along the way)."""
+    v = view.boxes[b]
+    if v is None:
+        return False
+    sizes = spec["view"]["box_sizes"]
+    p, g = v.pos, v.goal
+    d = (F(g[0] - p[0]), F(g[1] - p[1]))
+    len2 = F(F(d[0] * d[0]) + F(d[1] * d[1]))
+    if len2 < F(1e-6):
+        return False
+    for k, o in enumerate(view.boxes):
+        if o is None or k == b:
+            continue
+        t = F(F(F(F(o.pos[0] - p[0]) * d[0]) + F(F(o.pos[1] - p[1]) * d[1])) / len2)
+        t = min(max(t, F(0.0)), F(1.0))
+        closest = (F(p[0] + F(t * d[0])), F(p[1] + F(t * d[1])))
+        clear = F(F(F(np.sqrt(F(0.5))) * F(F(sizes[b]) + F(sizes[k]))) + F(0.15))
+        if t > F(0.0) and dist(closest, o.pos) < clear:
+            return True
+    return False
+
+
 def scripted_assign(spec, view, current):
     hl = spec["high_level"]["assignment"]
     keep_bonus, goal_weight = F(hl["keep_bonus"]), F(hl["goal_weight"])
+    blocked_penalty, large_penalty = F(hl["blocked_penalty"]), F(hl["large_penalty"])
     n = view.robots.shape[0]
     if all(v is None for v in view.boxes):
         return [-1] * n
+    box_cost = []
+    for b, v in enumerate(view.boxes):
+        c = blocked_penalty if blocked_penalty != F(0.0) and blocked(spec, view, b) else F(0.0)
+        box_cost.append(F(c + (large_penalty if v is not None and v.large else F(0.0))))
 
     def cost(i, b, share):
         v = view.boxes[b]
         keep = keep_bonus if i < len(current) and current[i] == b else F(0.0)
-        return F(F(dist(view.robots[i], v.pos) + F(F(goal_weight * dist(v.pos, v.goal)) * share)) - keep)
+        c = F(F(dist(view.robots[i], v.pos) + F(F(goal_weight * dist(v.pos, v.goal)) * share)) - keep)
+        return F(c + box_cost[b])
 
     a = assign_slots(view, n, cost, lambda i: IDLE_COST, False)
     fill_idle(view, a, lambda i, b: True)

@@ -412,14 +412,15 @@ fn high_level_json(h: &Hierarchy, info: &ExportInfo) -> Value {
             v["assignment"] = json!({
                 "minimises": "the sum over robots of cost(i, slot) over slot assignments (scipy.optimize.linear_sum_assignment on the integer weights), over every subset of the first 10 present large boxes taken on (in box order, subsets in increasing bit order, at most agents/2 of them)",
                 "slots": "two per large box of the subset (share 0.5), one per present small box (share 1), then idle slots up to one slot per robot",
-                "cost": "cost(i, b) = dist(robot_i, box_b) + goal_weight * dist(box_b, goal_b) * share - (keep_bonus if b is robot i's current box); dist(p, q) = sqrt((p_x - q_x)^2 + (p_y - q_y)^2); all in float32 in this order",
+                "cost": "cost(i, b) = dist(robot_i, box_b) + goal_weight * dist(box_b, goal_b) * share - (keep_bonus if b is robot i's current box) + box_cost(b); box_cost(b) = (blocked_penalty if blocked(b) else 0) + (large_penalty if b is large else 0); blocked(b): some other present box k has t in (0, 1] and dist(p + t d, pos_k) < sqrt(0.5) * (size_b + size_k) + 0.15, with p = pos_b, d = goal_b - p, t = clamp(((pos_k - p) . d) / (d . d), 0, 1) (never when d . d < 1e-6); dist(p, q) = sqrt((p_x - q_x)^2 + (p_y - q_y)^2); all in float32 in this order",
                 "idle_cost": 100.0,
                 "weights": "w = -trunc(cost * 1000) as int64 (cost * 1000 in float32); the solver maximises the summed w",
                 "plan_total": "total = float32(-sum w) / 1000 + 100 * (number of subset boxes with fewer than two robots), float32; the first subset with the smallest total wins",
                 "idle_robots": "a robot left idle (-1) joins the nearest large box some robot is on (the first in robot order when tied), or the nearest present box when none is",
                 "goal_weight": c.goal_weight,
                 "keep_bonus": c.keep_bonus,
-                "not_in_the_cost": {"blocked_penalty": c.blocked_penalty, "large_penalty": c.large_penalty},
+                "blocked_penalty": c.blocked_penalty,
+                "large_penalty": c.large_penalty,
             });
         }
         HierarchyKind::Learned => {

@@ -142,6 +142,22 @@ impl Hierarchy {
         if visible.is_empty() {
             return vec![-1; n];
         }
+        // Per box, the parts of the cost every robot pays alike: a blocked straight path and a
+        // large box (each robot on it pays the penalty in full).
+        let box_cost: Vec<f32> = (0..self.boxes)
+            .map(|b| {
+                let blocked = if self.cfg.blocked_penalty != 0.0 && self.blocked(view, b) {
+                    self.cfg.blocked_penalty
+                } else {
+                    0.0
+                };
+                let large = match view.boxes[b] {
+                    Some(v) if v.large => self.cfg.large_penalty,
+                    _ => 0.0,
+                };
+                blocked + large
+            })
+            .collect();
         let cost_of = |i: usize, b: usize, share: f32| -> f32 {
             let v = view.boxes[b].map_or(
                 BoxView {
@@ -159,6 +175,7 @@ impl Hierarchy {
                 0.0
             };
             dist(view.robots[i], v.pos) + self.cfg.goal_weight * dist(v.pos, v.goal) * share - keep
+                + box_cost[b]
         };
         let mut assign = self.assign_slots(view, cost_of, |_| IDLE_COST, false);
         self.fill_idle(view, &mut assign, |_, _| true);
