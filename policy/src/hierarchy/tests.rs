@@ -115,6 +115,47 @@ fn large_boxes_get_two_robots_and_nobody_is_idle() {
     assert_eq!(h3.scripted_assign(&view, &[]), vec![0, 1, 1]);
 }
 
+/// By hand: box 0's straight path to its goal runs through box 1, so with the blocked penalty
+/// the robot takes box 1 first. Costs (goal_weight 0.5): box 0: 0.5 + 0.5 · 2.5 = 1.75 (+ 2
+/// blocked = 3.75); box 1: 1.5 + 0.5 · 2 = 2.5 (clear: its own path points away from box 0).
+#[test]
+fn a_blocked_box_pays_its_penalty() {
+    let (h, _) = layer("pair-large");
+    let bx = |pos: [f32; 2], goal: [f32; 2], large: bool| {
+        Some(BoxView {
+            pos,
+            vel: [0.0; 2],
+            goal,
+            orient: [1.0, 0.0],
+            large,
+        })
+    };
+    let view = TeamView {
+        robots: vec![[0.0, 0.0]],
+        boxes: vec![
+            bx([0.5, 0.0], [3.0, 0.0], false),
+            bx([1.5, 0.0], [1.5, -2.0], false),
+        ],
+        delivered: 0,
+        episode_start: false,
+    };
+    let with = |blocked_penalty: f32| Hierarchy {
+        agents: 1,
+        boxes: 2,
+        cfg: HierarchyConfig {
+            blocked_penalty,
+            ..h.cfg.clone()
+        },
+        ..h.clone()
+    };
+    assert!(with(2.0).blocked(&view, 0));
+    assert!(!with(2.0).blocked(&view, 1));
+    assert_eq!(with(0.0).scripted_assign(&view, &[]), vec![0]);
+    assert_eq!(with(2.0).scripted_assign(&view, &[]), vec![1]);
+    // 0.7 of penalty leaves box 0 the cheaper (2.45 < 2.5).
+    assert_eq!(with(0.7).scripted_assign(&view, &[]), vec![0]);
+}
+
 #[test]
 fn the_teacher_weight_falls_linearly_to_zero() {
     let mut c = HierarchyConfig {
