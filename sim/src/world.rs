@@ -260,20 +260,15 @@ pub fn box_size(cfg: &ScenarioConfig, b: usize) -> f32 {
     }
 }
 
-/// The pose of shelf `s` of an env at `origin`: its centre on the quantum grid, turned a
-/// quarter when its long side is along y.
-fn shelf_pose(origin: Vector, s: &Shelf, quantum: f32) -> Pose {
-    let c = origin
-        + Vector::new(
-            (s.centre[0] / quantum).round() * quantum,
-            (s.centre[1] / quantum).round() * quantum,
-        );
+/// The pose of shelf `s` with its centre at `at` (shard frame): turned a quarter when its long
+/// side is along y.
+fn shelf_pose(at: Vector, s: &Shelf) -> Pose {
     let angle = if s.half[1] > s.half[0] {
         std::f32::consts::FRAC_PI_2
     } else {
         0.0
     };
-    Pose::new(c, angle)
+    Pose::new(at, angle)
 }
 
 fn dist(a: [f32; 2], b: [f32; 2]) -> f32 {
@@ -453,6 +448,11 @@ impl Shard {
             .iter()
             .map(|(p, _)| self.place(origin, *p))
             .collect();
+        let shelf_at: Vec<Pose> = layout
+            .shelves
+            .iter()
+            .map(|s| shelf_pose(self.place(origin, s.centre), s))
+            .collect();
         let physics = &mut self.physics;
         let (hw, hh) = (cfg.arena.width / 2.0, cfg.arena.height / 2.0);
 
@@ -476,12 +476,8 @@ impl Shard {
         // Shelves: fixed cuboids of the long side along x, turned a quarter for a vertical one
         // (so a reset to a layout of other orientations only moves them).
         let mut shelf_bodies = Vec::with_capacity(layout.shelves.len());
-        for s in &layout.shelves {
-            let body = physics.insert_body(RigidBodyBuilder::fixed().pose(shelf_pose(
-                origin,
-                s,
-                self.quantum,
-            )));
+        for pose in shelf_at {
+            let body = physics.insert_body(RigidBodyBuilder::fixed().pose(pose));
             physics.insert_collider(
                 ColliderBuilder::cuboid(cfg.shelves.length / 2.0, cfg.shelves.thickness / 2.0)
                     .friction(0.3)
@@ -630,8 +626,9 @@ impl Shard {
             b.removed = false;
         }
         for (body, s) in w.shelf_bodies.iter().zip(&layout.shelves) {
+            let pose = shelf_pose(self.place(o, s.centre), s);
             if let Some(rb) = self.physics.bodies.get_mut(*body) {
-                rb.set_position(shelf_pose(o, s, self.quantum), true);
+                rb.set_position(pose, true);
             }
         }
         w.shelves.clone_from(&layout.shelves);
