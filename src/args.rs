@@ -29,6 +29,9 @@ pub struct ConfigArgs {
     /// Box-assignment layer (`hierarchy.kind`).
     #[arg(long, value_enum)]
     pub hierarchy: Option<HierarchyKind>,
+    /// Seed of the run (`seed`): envs, initial weights and minibatch order.
+    #[arg(long)]
+    pub seed: Option<u64>,
     /// Warm-start from another run's checkpoint (file, checkpoints/ or run folder): tensors
     /// with the same name and shape are copied; recorded in config.json as `run.init_from`.
     #[arg(long)]
@@ -42,7 +45,7 @@ pub struct ConfigArgs {
     pub set: Vec<String>,
     /// A resolved config, used as it is (a run's `config.json`, as `train --actors N` writes
     /// it for its learner and `study` for its cells): no preset, file or override applies.
-    #[arg(long, conflicts_with_all = ["scenario", "algo", "dist", "hierarchy", "init_from", "config", "set"])]
+    #[arg(long, conflicts_with_all = ["scenario", "algo", "dist", "hierarchy", "seed", "init_from", "config", "set"])]
     pub config_json: Option<PathBuf>,
 }
 
@@ -55,6 +58,9 @@ impl ConfigArgs {
         }
         if let Some(h) = self.hierarchy {
             set.push(format!("hierarchy.kind={h}"));
+        }
+        if let Some(k) = self.seed {
+            set.push(format!("seed={k}"));
         }
         if let Some(p) = &self.init_from {
             if !p.exists() {

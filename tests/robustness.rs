@@ -350,10 +350,15 @@ fn a_resume_needs_no_flags_and_never_reuses_a_weight_version() {
             "push-one",
             "--set",
             "ppo.learning_rate=0.001",
+            "--seed",
+            "7",
         ])
         .output()
         .unwrap();
     assert!(ok.status.success());
+    // `--seed K` is `--set seed=K`.
+    let shown = String::from_utf8_lossy(&ok.stdout);
+    assert!(shown.lines().any(|l| l == "seed = 7"), "{shown}");
 }
 
 #[test]
