@@ -1,126 +1,125 @@
-//! Sub-goals around the shelves: where to push a box next on its way to the goal.
+//! Routes around the shelves: where to push a box next on its way to its goal, and how far
+//! it has to go.
 //!
-//! A box's centre must keep `clearance` from every shelf and wall. [`waypoint`] plans on a
-//! grid of [`CELL`]-metre cells over the arena (A*, 8-connected, Euclidean costs, from the
-//! `pathfinding` crate) and returns the farthest point of the path that the box can reach in a
-//! straight line from where it is: the goal itself when nothing is in the way (so on an open
-//! floor the sub-goal is the goal), else a corner of the detour.
+//! A box's centre must keep `clearance` from every obstacle (shelves, and for the scripted
+//! heuristic the other boxes, all axis-aligned rectangles) and from the walls. The shortest
+//! such path bends only at the corners of the obstacles grown by the clearance, so [`route`]
+//! searches the visibility graph of those corners (Dijkstra, from the `pathfinding` crate):
+//! exact where a grid is not, and a few microseconds per query with three shelves, so the
+//! simulator's rewards and the box-assignment layer can call it every step. A route's `next`
+//! point is the box's sub-goal: the goal itself when nothing is in the way (so on an open floor
+//! the sub-goal is the goal), else the first corner of the detour.
 
-use pathfinding::prelude::astar;
+use pathfinding::prelude::dijkstra;
 
 use crate::world::Shelf;
 
-/// Grid cell side (m).
-pub const CELL: f32 = 0.1;
-
 type V2 = [f32; 2];
 
-fn blocked(shelves: &[Shelf], a: V2, b: V2, margin: f32) -> bool {
-    shelves.iter().any(|s| s.crosses(a, b, margin))
+/// Where a box goes next and how far its goal is along the way.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Route {
+    /// The sub-goal: the first point of the path (the goal when the line to it is clear).
+    pub next: V2,
+    /// Length of the path to the goal (m); the straight distance when no path exists.
+    pub length: f32,
 }
 
-/// The next sub-goal for a box at `from` (centre) with goal `goal`, in an arena of half
-/// extents `half`, keeping the box centre `clearance` from shelves and walls. `goal` when the
-/// straight line is clear or no path exists.
-pub fn waypoint(shelves: &[Shelf], half: V2, from: V2, goal: V2, clearance: f32) -> V2 {
-    // A box touching a shelf's grown outline is still free to slide along it: test lines a
-    // little inside the clearance, so the box's own position does not count as blocked.
-    let margin = 0.9 * clearance;
-    if shelves.is_empty() || !blocked(shelves, from, goal, margin) {
-        return goal;
+fn dist(a: V2, b: V2) -> f32 {
+    (a[0] - b[0]).hypot(a[1] - b[1])
+}
+
+/// The route of a box at `from` (centre) to `goal` in an arena of half extents `half`, its
+/// centre kept `clearance` from every obstacle and wall. A box pressed closer to an obstacle
+/// than the clearance may still slide away from it: legs that start at `from` (or end at
+/// `goal`) are tested against the smaller margin that the point itself leaves. With no path
+/// (obstacles wall to wall) the route is the straight line.
+pub fn route(obstacles: &[Shelf], half: V2, from: V2, goal: V2, clearance: f32) -> Route {
+    let straight = Route {
+        next: goal,
+        length: dist(from, goal),
+    };
+    if obstacles.is_empty() {
+        return straight;
     }
-    let nx = (2.0 * half[0] / CELL).floor() as i32;
-    let ny = (2.0 * half[1] / CELL).floor() as i32;
-    let centre = |c: (i32, i32)| -> V2 {
-        [
-            -half[0] + (c.0 as f32 + 0.5) * CELL,
-            -half[1] + (c.1 as f32 + 0.5) * CELL,
-        ]
-    };
-    let free = |c: (i32, i32)| -> bool {
-        if c.0 < 0 || c.1 < 0 || c.0 >= nx || c.1 >= ny {
-            return false;
-        }
-        let p = centre(c);
-        p[0].abs() <= half[0] - clearance
-            && p[1].abs() <= half[1] - clearance
-            && shelves.iter().all(|s| s.distance(p) > clearance)
-    };
-    let cell_of = |p: V2| -> (i32, i32) {
-        (
-            (((p[0] + half[0]) / CELL).floor() as i32).clamp(0, nx - 1),
-            (((p[1] + half[1]) / CELL).floor() as i32).clamp(0, ny - 1),
-        )
-    };
-    // The nearest free cell to a point (the box may sit closer to a shelf than the clearance).
-    let nearest_free = |p: V2| -> Option<(i32, i32)> {
-        let c = cell_of(p);
-        (0..=8).find_map(|r: i32| {
-            let mut best: Option<((i32, i32), f32)> = None;
-            for dx in -r..=r {
-                for dy in -r..=r {
-                    if dx.abs().max(dy.abs()) != r {
-                        continue;
-                    }
-                    let q = (c.0 + dx, c.1 + dy);
-                    if free(q) {
-                        let d = {
-                            let m = centre(q);
-                            (m[0] - p[0]).hypot(m[1] - p[1])
-                        };
-                        if best.is_none_or(|(_, bd)| d < bd) {
-                            best = Some((q, d));
-                        }
-                    }
-                }
+    // Legs are tested a little inside the clearance, so that a leg along a grown side (two
+    // corners of one obstacle) does not count as crossing it.
+    let margin = 0.9 * clearance;
+    let end_margin: Vec<(f32, f32)> = obstacles
+        .iter()
+        .map(|o| {
+            (
+                margin.min(0.9 * o.distance(from)),
+                margin.min(0.9 * o.distance(goal)),
+            )
+        })
+        .collect();
+    // Nodes: 0 the box, 1 the goal, then the corners of every grown obstacle that lie inside
+    // the arena's free part and outside every other obstacle.
+    let mut nodes: Vec<V2> = vec![from, goal];
+    let grow = clearance * 1.02;
+    for o in obstacles {
+        for (sx, sy) in [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)] {
+            let p = [
+                o.centre[0] + sx * (o.half[0] + grow),
+                o.centre[1] + sy * (o.half[1] + grow),
+            ];
+            if p[0].abs() <= half[0] - clearance
+                && p[1].abs() <= half[1] - clearance
+                && obstacles.iter().all(|q| q.distance(p) > margin)
+            {
+                nodes.push(p);
             }
-            best.map(|(q, _)| q)
+        }
+    }
+    let visible = |a: usize, b: usize| -> bool {
+        obstacles.iter().zip(&end_margin).all(|(o, &(mf, mg))| {
+            let mut m = margin;
+            if a == 0 || b == 0 {
+                m = m.min(mf);
+            }
+            if a == 1 || b == 1 {
+                m = m.min(mg);
+            }
+            !o.crosses(nodes[a], nodes[b], m)
         })
     };
-    let (Some(start), Some(end)) = (nearest_free(from), nearest_free(goal)) else {
-        return goal;
-    };
-    // Costs in millimetres: straight 100, diagonal 141.
-    let path = astar(
-        &start,
-        |&(x, y)| {
-            let mut next = Vec::with_capacity(8);
-            for (dx, dy) in [
-                (1, 0),
-                (-1, 0),
-                (0, 1),
-                (0, -1),
-                (1, 1),
-                (1, -1),
-                (-1, 1),
-                (-1, -1),
-            ] {
-                let q = (x + dx, y + dy);
-                // A diagonal step must not cut a blocked corner.
-                if free(q) && (dx == 0 || dy == 0 || (free((x + dx, y)) && free((x, y + dy)))) {
-                    next.push((q, if dx == 0 || dy == 0 { 100u32 } else { 141 }));
-                }
-            }
-            next
+    if visible(0, 1) {
+        return straight;
+    }
+    // Costs in tenths of a millimetre (the search wants integers); the length is summed in
+    // metres from the path found.
+    let path = dijkstra(
+        &0usize,
+        |&u| {
+            (0..nodes.len())
+                .filter(|&v| v != u && v != 0 && visible(u, v))
+                .map(|v| (v, (dist(nodes[u], nodes[v]) * 1.0e4) as u32))
+                .collect::<Vec<_>>()
         },
-        |&(x, y)| {
-            let (dx, dy) = ((x - end.0).abs(), (y - end.1).abs());
-            (100 * dx.max(dy) + 41 * dx.min(dy)) as u32
-        },
-        |&c| c == end,
+        |&u| u == 1,
     );
-    let Some((cells, _)) = path else {
-        return goal;
+    let Some((path, _)) = path else {
+        return straight;
     };
-    // The farthest point along the path (the goal counts as its end) seen in a straight line.
-    let mut points: Vec<V2> = cells.iter().map(|&c| centre(c)).collect();
-    points.push(goal);
-    points
+    let length = path
+        .windows(2)
+        .map(|w| dist(nodes[w[0]], nodes[w[1]]))
+        .sum();
+    // The first point of the path that is not where the box already is (a box sitting on a
+    // corner goes on to the next one).
+    let next = path
         .iter()
-        .rev()
-        .find(|p| !blocked(shelves, from, **p, margin))
-        .copied()
-        .unwrap_or_else(|| points[points.len().min(2) - 1])
+        .skip(1)
+        .map(|&k| nodes[k])
+        .find(|&p| dist(p, from) > 1.0e-3)
+        .unwrap_or(goal);
+    Route { next, length }
+}
+
+/// The sub-goal of [`route`].
+pub fn waypoint(obstacles: &[Shelf], half: V2, from: V2, goal: V2, clearance: f32) -> V2 {
+    route(obstacles, half, from, goal, clearance).next
 }
 
 #[cfg(test)]
@@ -161,6 +160,38 @@ mod tests {
             [1.5, 2.5]
         );
         assert_eq!(waypoint(&[], half, from, goal, 0.4), goal);
+    }
+
+    /// The route's length, by hand: around one shelf the shortest path runs from the box to a
+    /// corner of the grown shelf, along its short side to the next corner, then to the goal;
+    /// the sub-goal is the first corner. With the line clear, the straight distance.
+    #[test]
+    fn the_route_is_the_shortest_path_over_the_grown_corners() {
+        let half = [3.5, 3.5];
+        let shelf = Shelf {
+            centre: [0.0, 0.0],
+            half: [0.15, 1.0],
+        };
+        let (from, goal, c): (V2, V2, f32) = ([-1.5, 0.0], [1.5, 0.0], 0.4);
+        let g = 1.02 * c;
+        let corner = [-(0.15 + g), 1.0 + g];
+        let leg = (corner[0] - from[0]).hypot(corner[1] - from[1]);
+        let expected = 2.0 * leg + 2.0 * (0.15 + g);
+        let r = route(&[shelf], half, from, goal, c);
+        assert!(
+            (r.length - expected).abs() < 1e-4,
+            "{r:?} against {expected}"
+        );
+        // Either way round is as short; the sub-goal is that side's first corner.
+        assert!((r.next[0] - corner[0]).abs() < 1e-6, "{r:?}");
+        assert!((r.next[1].abs() - corner[1]).abs() < 1e-6, "{r:?}");
+        let clear = route(&[shelf], half, [-1.5, 2.5], [1.5, 2.0], c);
+        assert_eq!(clear.next, [1.5, 2.0]);
+        assert!((clear.length - 3.0f32.hypot(0.5)).abs() < 1e-6);
+        // A box pressed against the shelf (closer than the clearance) still gets a route.
+        let pressed = route(&[shelf], half, [-0.3, 0.5], goal, c);
+        assert!(pressed.length > 1.8 && pressed.length < 4.0, "{pressed:?}");
+        assert!(pressed.next[1] > 1.0, "{pressed:?}");
     }
 
     /// Shelves that close the arena off (wall to wall): no path, so the goal is returned.
