@@ -164,6 +164,15 @@ pub struct ShelfConfig {
     /// At least this many boxes (spread evenly over the small and the large ones) start with
     /// a shelf across the straight line to their goal.
     pub min_blocked: usize,
+    /// Rewards follow the route around the shelves (`plan::route`): R_dist is the decrease of
+    /// a box's path length to its goal, and the push point and occlusion credit face its
+    /// sub-goal. `false`: straight lines, as on an open floor.
+    #[serde(default = "route_default")]
+    pub route: bool,
+}
+
+fn route_default() -> bool {
+    true
 }
 
 impl Default for ShelfConfig {
@@ -174,6 +183,7 @@ impl Default for ShelfConfig {
             thickness: 0.3,
             aisle: 1.1,
             min_blocked: 0,
+            route: true,
         }
     }
 }

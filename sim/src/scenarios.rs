@@ -116,6 +116,7 @@ fn warehouse_clutter() -> ScenarioConfig {
         thickness: 0.3,
         aisle: 1.1,
         min_blocked: 3,
+        route: true,
     };
     c
 }

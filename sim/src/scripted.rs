@@ -180,7 +180,7 @@ impl Heuristic {
             // other boxes still in the world are in the way too (as squares that hold any
             // rotation).
             if len(sub(at, sg.1)) > 0.2 || len(sub(at, sg.0)) < 0.3 || w.t >= sg.2 + 20 {
-                let clearance = bx.size / 2.0 + 0.1;
+                let clearance = crate::scenarios::boxpush::box_clearance(bx.size);
                 let mut obstacles = w.shelves.clone();
                 obstacles.extend(
                     w.boxes

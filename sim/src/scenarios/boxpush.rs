@@ -33,7 +33,7 @@
 //!
 //! # Reward (team, the box-pushing study's)
 //! `R = w_dist·R_dist + β·R_coop + γ·R_goal + α·R_explore + w_approach·R_approach − time`, where R_dist is the decrease
-//! of Σ_b‖y_b − g_b‖, R_coop counts large boxes touched by ≥ 2 robots, R_goal counts boxes
+//! of Σ_b‖y_b − g_b‖ (on a floor with shelves, of each box's route length around them), R_coop counts large boxes touched by ≥ 2 robots, R_goal counts boxes
 //! delivered this step (paid once), and R_explore is an **occlusion-based contact heuristic**
 //! (after Chen et al. 2015): each robot touching an undelivered box scores
 //! `max(0, cos∠(box − robot, goal − box))`, i.e. 1 when it pushes from the side occluded from the
@@ -55,6 +55,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::config::{ApproachTo, Credit, Drive, ScenarioConfig};
 use crate::error::{Result, SimError};
+use crate::plan::Route;
 use crate::scenario::{
     EntityBlock, EnvSpec, Info, ObsStructure, RewardBreakdown, Scenario, Segment,
 };
@@ -252,9 +253,9 @@ fn gap(w: &World, i: usize, b: usize) -> f32 {
 /// moves the box straight at its goal. On a large box shared by several robots (same focus),
 /// the `slot`-th of `of` robots (in robot order) takes a point shifted sideways along the
 /// face, so a pair stands side by side instead of on top of each other.
-fn push_gap(w: &World, i: usize, b: usize, slot: usize, of: usize) -> f32 {
+fn push_gap(w: &World, routes: &[Route], i: usize, b: usize, slot: usize, of: usize) -> f32 {
     let bs = w.box_states[b].pos;
-    let to_goal = sub(w.boxes[b].goal, bs);
+    let to_goal = sub(routes[b].next, bs);
     let len = norm(to_goal);
     let u = if len > 1e-6 {
         [to_goal[0] / len, to_goal[1] / len]
@@ -277,7 +278,7 @@ fn push_gap(w: &World, i: usize, b: usize, slot: usize, of: usize) -> f32 {
 }
 
 /// Every robot's approach distance (to its focus box, per `approach_to`) and focus box.
-fn approach_gaps(w: &World, to: ApproachTo, out: &mut [(f32, Option<usize>)]) {
+fn approach_gaps(w: &World, routes: &[Route], to: ApproachTo, out: &mut [(f32, Option<usize>)]) {
     let n = w.robots.len().min(out.len());
     for (i, o) in out.iter_mut().enumerate().take(n) {
         *o = (0.0, focus(w, i));
@@ -290,7 +291,7 @@ fn approach_gaps(w: &World, to: ApproachTo, out: &mut [(f32, Option<usize>)]) {
                 let sharing = (0..n).filter(|&j| out[j].1 == Some(b));
                 let of = sharing.clone().count();
                 let slot = sharing.take_while(|&j| j < i).count();
-                push_gap(w, i, b, slot, of)
+                push_gap(w, routes, i, b, slot, of)
             }
         };
     }
@@ -311,19 +312,58 @@ fn focus(w: &World, i: usize) -> Option<usize> {
 }
 
 /// `max(0, cos∠(box − robot, goal − box))` for robot `i` touching box `b` (0 if not touching).
-fn occlusion(w: &World, i: usize, b: usize) -> f32 {
+fn occlusion(w: &World, routes: &[Route], i: usize, b: usize) -> f32 {
     let bx = &w.boxes[b];
     if bx.delivered || w.touching[b] & (1 << i) == 0 {
         return 0.0;
     }
     let push = sub(w.box_states[b].pos, w.robot_states[i].pos);
-    let to_goal = sub(bx.goal, w.box_states[b].pos);
+    let to_goal = sub(routes[b].next, w.box_states[b].pos);
     let denom = norm(push) * norm(to_goal);
     if denom > 1e-6 {
         ((push[0] * to_goal[0] + push[1] * to_goal[1]) / denom).max(0.0)
     } else {
         0.0
     }
+}
+
+/// Boxes whose routes a step computes (the scenario's limit on boxes is lower).
+const MAX_ROUTED: usize = 64;
+const NO_ROUTE: Route = Route {
+    next: [0.0; 2],
+    length: 0.0,
+};
+
+impl BoxPush {
+    /// Every box's route to its goal: around the shelves ([`crate::plan::route`], the box's
+    /// centre kept half its side plus 0.1 m from shelves and walls) when the floor has them and
+    /// `shelves.route` is on, else the straight line. R_dist is the decrease of its length,
+    /// and the push point and occlusion credit face its sub-goal.
+    fn routes(&self, w: &World, out: &mut [Route]) {
+        for (b, o) in out.iter_mut().enumerate().take(w.boxes.len()) {
+            let (pos, goal) = (w.box_states[b].pos, w.boxes[b].goal);
+            *o = if self.cfg.shelves.route && !w.shelves.is_empty() && !w.boxes[b].delivered {
+                crate::plan::route(
+                    &w.shelves,
+                    w.half,
+                    pos,
+                    goal,
+                    box_clearance(w.boxes[b].size),
+                )
+            } else {
+                Route {
+                    next: goal,
+                    length: norm(sub(pos, goal)),
+                }
+            };
+        }
+    }
+}
+
+/// How far a box's centre keeps from shelves and walls on its route: half its side (its
+/// half-diagonal less a rotation's worth of slack) plus 0.1 m.
+pub fn box_clearance(size: f32) -> f32 {
+    size / 2.0 + 0.1
 }
 
 impl Scenario for BoxPush {
@@ -473,11 +513,13 @@ impl Scenario for BoxPush {
     fn init_memory(&self, w: &World, memory: &mut [f32]) {
         let (boxes, robots) = memory.split_at_mut(self.spec.boxes);
         let (gaps, which) = robots.split_at_mut(self.spec.agents);
+        let mut routes = [NO_ROUTE; MAX_ROUTED];
+        self.routes(w, &mut routes);
         for (b, d) in boxes.iter_mut().enumerate() {
-            *d = norm(sub(w.box_states[b].pos, w.boxes[b].goal));
+            *d = routes[b].length;
         }
         let mut ap = [(0.0f32, None); 32];
-        approach_gaps(w, self.cfg.reward.approach_to, &mut ap);
+        approach_gaps(w, &routes, self.cfg.reward.approach_to, &mut ap);
         for i in 0..self.spec.agents {
             gaps[i] = ap[i].0;
             which[i] = ap[i].1.map_or(-1.0, |b| b as f32);
@@ -493,8 +535,10 @@ impl Scenario for BoxPush {
         let mut box_terms = [0.0f32; 64];
         let (mut dist, mut coop, mut goal) = (0.0, 0.0, 0.0);
         let mut delivered_now = Vec::new();
+        let mut routes = [NO_ROUTE; MAX_ROUTED];
+        self.routes(w, &mut routes);
         for (b, prev) in prev_dist.iter_mut().enumerate() {
-            let d = norm(sub(w.box_states[b].pos, w.boxes[b].goal));
+            let d = routes[b].length;
             let progress = *prev - d;
             *prev = d;
             let c = if w.boxes[b].large && w.contacts(b) >= 2 {
@@ -502,7 +546,9 @@ impl Scenario for BoxPush {
             } else {
                 0.0
             };
-            let g = if !w.boxes[b].delivered && d <= self.cfg.goal_tolerance {
+            let at_goal =
+                norm(sub(w.box_states[b].pos, w.boxes[b].goal)) <= self.cfg.goal_tolerance;
+            let g = if !w.boxes[b].delivered && at_goal {
                 w.boxes[b].delivered = true;
                 delivered_now.push(b);
                 1.0
@@ -520,7 +566,7 @@ impl Scenario for BoxPush {
         let mut approach_total = 0.0;
         let shared = rw.dist * dist + rw.coop * coop + rw.goal * goal - rw.time;
         let mut ap = [(0.0f32, None); 32];
-        approach_gaps(w, rw.approach_to, &mut ap);
+        approach_gaps(w, &routes, rw.approach_to, &mut ap);
         for (i, slot) in per_agent.iter_mut().enumerate() {
             let (now, f) = ap[i];
             // Potential-based: progress toward the same box as last step; when the focus box
@@ -537,8 +583,10 @@ impl Scenario for BoxPush {
             approach_total += approach;
             let target = w.targets.get(i).copied().flatten().filter(|&b| b < m);
             let explore = match target {
-                Some(b) => occlusion(w, i, b),
-                None => (0..m).map(|b| occlusion(w, i, b)).fold(0.0, f32::max),
+                Some(b) => occlusion(w, &routes, i, b),
+                None => (0..m)
+                    .map(|b| occlusion(w, &routes, i, b))
+                    .fold(0.0, f32::max),
             };
             explore_total += explore;
             let own_shaping = rw.explore * explore + rw.approach * approach;
