@@ -20,6 +20,12 @@
 //! decision is also handed to the simulator (`VecEnv::set_targets`) so each robot's approach
 //! shaping and `target` credit refer to its own box.
 //!
+//! On a floor with shelves (`warehouse-clutter`) the layer also rebuilds the shelves its
+//! robots see and, with `sub_goals` (the default), gives each box a **sub-goal**: the next
+//! corner of its shortest route around them (`boxpush_sim::plan::route`). The target block's
+//! "goal" is then that sub-goal, so the low level pushes toward it, and the scripted cost and
+//! the learned level's distance feature are the route's length.
+//!
 //! Decisions are made at the start of an episode, whenever a box is delivered, when a robot's
 //! box drops out of view, and every `decide_every` steps; in between the assignment is held
 //! (a [`Plan`] carries it from step to step, and `Policy.Act` clients can pass it back).
@@ -42,6 +48,8 @@ mod decide;
 mod tests;
 
 use boxpush_sim::EnvSpec;
+use boxpush_sim::plan::Route;
+use boxpush_sim::world::Shelf;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{PolicyError, Result};
@@ -152,6 +160,12 @@ pub struct HierarchyConfig {
     /// Learned, training only: the entropy bonus of the high level's choices.
     #[serde(default = "hundredth")]
     pub ent_coef: f32,
+    /// On a floor with shelves, each box's goal in the low level's target block is its
+    /// sub-goal (the next corner of its route around the shelves the team sees,
+    /// `boxpush_sim::plan::route`), and the scripted cost and the learned level's distance
+    /// measure the route's length. `false`, or no shelves: the goal and straight lines.
+    #[serde(default = "yes")]
+    pub sub_goals: bool,
 }
 
 /// What the learned high level's options are rewarded with.
@@ -233,6 +247,7 @@ impl Default for HierarchyConfig {
             teacher_coef: None,
             teacher_frac: 1.0,
             ent_coef: 0.01,
+            sub_goals: true,
         }
     }
 }
@@ -242,6 +257,8 @@ pub const TARGET_DIM: usize = 18;
 /// The target block's 0/1 flags: large, touching me, delivered, visible (the box part mirrors
 /// a box token), partner present, has target.
 pub const TARGET_FLAGS: [usize; 6] = [10, 11, 12, 13, 16, 17];
+/// Floats per shelf token of the raw observation the layer reads.
+const SHELF_WIDTH: usize = 7;
 /// Floats per box in the learned high level's observation.
 pub const HL_PER_BOX: usize = 10;
 
@@ -309,6 +326,8 @@ pub struct TeamView {
     pub delivered: u64,
     /// The first step of an episode (time left = 1).
     pub episode_start: bool,
+    /// Shelves some robot sees (absolute).
+    pub shelves: Vec<Shelf>,
 }
 
 /// The box-assignment layer for one scenario.
@@ -326,6 +345,8 @@ pub struct Hierarchy {
     pub(crate) time_offset: usize,
     pub(crate) half: [f32; 2],
     pub(crate) sizes: Vec<f32>,
+    /// Offset and count of the shelf tokens in the raw observation, if the scenario has any.
+    pub(crate) shelf_block: Option<(usize, usize)>,
 }
 
 fn dist(a: [f32; 2], b: [f32; 2]) -> f32 {
@@ -376,6 +397,11 @@ impl Hierarchy {
             time_offset: find("self.time")?,
             half: env.arena_half,
             sizes: env.box_sizes.clone(),
+            shelf_block: env
+                .obs_structure
+                .block("shelf")
+                .filter(|b| b.width == SHELF_WIDTH && b.count > 0)
+                .map(|b| (b.offset, b.count)),
         }))
     }
 
@@ -441,6 +467,11 @@ impl Hierarchy {
         }
     }
 
+    /// Whether the scenario's observation carries shelves (sub-goals apply).
+    pub fn has_shelves(&self) -> bool {
+        self.shelf_block.is_some()
+    }
+
     /// Robots per env.
     pub fn agents(&self) -> usize {
         self.agents
@@ -492,12 +523,54 @@ impl Hierarchy {
             }
         }
         let episode_start = raw[self.time_offset] >= 0.9999;
+        // Shelf tokens: nearest point rel. to the robot (2), centre rel. to it (2), half
+        // extents (2), visible.
+        let mut shelves = Vec::new();
+        if let Some((offset, count)) = self.shelf_block {
+            for k in 0..count {
+                let seen = robots.iter().enumerate().find_map(|(i, p)| {
+                    let o = i * od + offset + k * SHELF_WIDTH;
+                    let t = &raw[o..o + SHELF_WIDTH];
+                    (t[6] > 0.5).then(|| Shelf {
+                        centre: [p[0] + t[2], p[1] + t[3]],
+                        half: [t[4], t[5]],
+                    })
+                });
+                shelves.extend(seen);
+            }
+        }
         TeamView {
             robots,
             boxes,
             delivered,
             episode_start,
+            shelves,
         }
+    }
+
+    /// Box `b`'s route to its goal around the shelves the team sees (`sub_goals`; the goal and
+    /// the straight line without shelves, with `sub_goals` off, or for a box not in view).
+    pub fn route(&self, view: &TeamView, b: usize) -> Route {
+        let Some(v) = view.boxes.get(b).copied().flatten() else {
+            return Route {
+                next: [0.0; 2],
+                length: 0.0,
+            };
+        };
+        if !self.cfg.sub_goals || view.shelves.is_empty() {
+            return Route {
+                next: v.goal,
+                length: dist(v.pos, v.goal),
+            };
+        }
+        let size = self.sizes.get(b).copied().unwrap_or(0.5);
+        boxpush_sim::plan::route(
+            &view.shelves,
+            self.half,
+            v.pos,
+            v.goal,
+            boxpush_sim::scenarios::boxpush::box_clearance(size),
+        )
     }
 
     /// Whether `plan` must be re-decided for `view`.
@@ -524,6 +597,7 @@ impl Hierarchy {
     pub fn low_level(&self, raw: &[f32], view: &TeamView, plan: &Plan, out: &mut [f32]) {
         let (od, ld) = (self.obs_dim, self.ll_dim());
         let targets = plan.targets();
+        let mut sub_goals: Vec<(usize, [f32; 2])> = Vec::with_capacity(self.agents);
         for i in 0..self.agents {
             let src = &raw[i * od..(i + 1) * od];
             let dst = &mut out[i * ld..(i + 1) * ld];
@@ -536,15 +610,24 @@ impl Hierarchy {
                 && let Some(v) = view.boxes.get(b).copied().flatten()
             {
                 let own_token = self.token(src, b);
+                // The box's goal, or around shelves its sub-goal (one route per box a step).
+                let goal = match sub_goals.iter().find(|(k, _)| *k == b) {
+                    Some(&(_, g)) => g,
+                    None => {
+                        let g = self.route(view, b).next;
+                        sub_goals.push((b, g));
+                        g
+                    }
+                };
                 tb[..14].copy_from_slice(&[
                     v.pos[0] - me[0],
                     v.pos[1] - me[1],
                     v.vel[0],
                     v.vel[1],
-                    v.goal[0] - v.pos[0],
-                    v.goal[1] - v.pos[1],
-                    v.goal[0] - me[0],
-                    v.goal[1] - me[1],
+                    goal[0] - v.pos[0],
+                    goal[1] - v.pos[1],
+                    goal[0] - me[0],
+                    goal[1] - me[1],
                     v.orient[0],
                     v.orient[1],
                     if v.large { 1.0 } else { 0.0 },

@@ -99,7 +99,7 @@ impl Hierarchy {
                     v.goal[1] - v.pos[1],
                     if v.large { 1.0 } else { 0.0 },
                     if self.blocked(view, b) { 1.0 } else { 0.0 },
-                    dist(v.pos, v.goal),
+                    self.route(view, b).length,
                     others / n,
                     if targets.get(i).copied().flatten() == Some(b) {
                         1.0
@@ -144,6 +144,10 @@ impl Hierarchy {
         }
         // Per box, the parts of the cost every robot pays alike: a blocked straight path and a
         // large box (each robot on it pays the penalty in full).
+        // Each box's distance to its goal: around the shelves, its route's length.
+        let to_goal: Vec<f32> = (0..self.boxes)
+            .map(|b| self.route(view, b).length)
+            .collect();
         let box_cost: Vec<f32> = (0..self.boxes)
             .map(|b| {
                 let blocked = if self.cfg.blocked_penalty != 0.0 && self.blocked(view, b) {
@@ -174,7 +178,7 @@ impl Hierarchy {
             } else {
                 0.0
             };
-            dist(view.robots[i], v.pos) + self.cfg.goal_weight * dist(v.pos, v.goal) * share - keep
+            dist(view.robots[i], v.pos) + self.cfg.goal_weight * to_goal[b] * share - keep
                 + box_cost[b]
         };
         let mut assign = self.assign_slots(view, cost_of, |_| IDLE_COST, false);

@@ -51,6 +51,7 @@ fn four_robots_three_boxes() -> (Hierarchy, TeamView) {
         ],
         delivered: 0,
         episode_start: false,
+        shelves: vec![],
     };
     let h4 = Hierarchy {
         agents: 4,
@@ -106,6 +107,7 @@ fn large_boxes_get_two_robots_and_nobody_is_idle() {
         ],
         delivered: 0,
         episode_start: false,
+        shelves: vec![],
     };
     let h3 = Hierarchy {
         agents: 3,
@@ -138,6 +140,7 @@ fn a_blocked_box_pays_its_penalty() {
         ],
         delivered: 0,
         episode_start: false,
+        shelves: vec![],
     };
     let with = |blocked_penalty: f32| Hierarchy {
         agents: 1,
@@ -302,4 +305,59 @@ fn the_low_level_view_holds_target_obstacles_and_mates() {
     later.delivered = 1;
     assert!(h.step_scripted(&later, &mut plan));
     assert_eq!(plan.age, 0);
+}
+
+/// On `warehouse-clutter` the view rebuilds the shelves the team sees, and a box whose
+/// straight line to its goal crosses a shelf gets its route's first corner as the goal of the
+/// low level's target block; with `sub_goals` off, the goal itself.
+#[test]
+fn around_shelves_the_target_block_holds_the_sub_goal() {
+    let (h, env) = layer("warehouse-clutter");
+    let v = h.view(&env.obs);
+    let w = env.world(0);
+    assert!(h.has_shelves() && !v.shelves.is_empty());
+    for s in &v.shelves {
+        let same = w
+            .shelves
+            .iter()
+            .any(|t| dist(s.centre, t.centre) < 1e-4 && dist(s.half, t.half) < 1e-4);
+        assert!(same, "{s:?} is not one of {:?}", w.shelves);
+    }
+    let mut plan = Plan::default();
+    assert!(h.step_scripted(&v, &mut plan));
+    let (od, ld) = (h.obs_dim(), h.ll_dim());
+    let mut out = vec![0.0; h.agents() * ld];
+    h.low_level(&env.obs, &v, &plan, &mut out);
+    let off = Hierarchy {
+        cfg: HierarchyConfig {
+            sub_goals: false,
+            ..h.cfg.clone()
+        },
+        ..h.clone()
+    };
+    let mut straight = vec![0.0; h.agents() * ld];
+    off.low_level(&env.obs, &v, &plan, &mut straight);
+    let targets = plan.targets();
+    let mut detours = 0;
+    for i in 0..h.agents() {
+        let Some(b) = targets[i] else { continue };
+        let bv = v.boxes[b].unwrap();
+        let r = h.route(&v, b);
+        let tb = &out[i * ld + 11..i * ld + 11 + TARGET_DIM];
+        assert!((tb[4] - (r.next[0] - bv.pos[0])).abs() < 1e-5);
+        assert!((tb[5] - (r.next[1] - bv.pos[1])).abs() < 1e-5);
+        let sb = &straight[i * ld + 11..i * ld + 11 + TARGET_DIM];
+        assert!((sb[4] - (bv.goal[0] - bv.pos[0])).abs() < 1e-5);
+        assert_eq!(&out[i * ld..i * ld + 11], &env.obs[i * od..i * od + 11]);
+    }
+    for (b, bv) in v.boxes.iter().enumerate() {
+        let (Some(bv), r) = (bv, h.route(&v, b)) else {
+            continue;
+        };
+        if dist(r.next, bv.goal) > 1e-3 {
+            detours += 1;
+            assert!(r.length > dist(bv.pos, bv.goal) + 1e-3, "{r:?}");
+        }
+    }
+    assert!(detours > 0, "some box starts behind a shelf");
 }
