@@ -96,6 +96,17 @@ pub fn export(agent: &Agent, env: &EnvSpec, info: &ExportInfo, opset: i64) -> Re
         });
     }
     let h = agent.hierarchy();
+    if let Some(h) = h
+        && h.config().sub_goals
+        && h.has_shelves()
+    {
+        return Err(PolicyError::UnsupportedScenario {
+            reason: "the box-assignment layer routes boxes around shelves (hierarchy.sub_goals), \
+                     which policy.json does not describe yet; export a policy trained with \
+                     hierarchy.sub_goals = false or on a floor without shelves"
+                .into(),
+        });
+    }
     let meta = metadata(agent, env, info, "low_level");
     let model = model_of(low_graph(agent, env)?, meta, opset).encode_to_vec();
     let high = match (agent.high(), h) {
