@@ -137,6 +137,10 @@ pub struct Learner {
     /// Inline training stops a diverging run; the learner process never stops because of
     /// data a peer sent (it drops the culprits instead).
     pub stop_on_bad_updates: bool,
+    /// The share of the run's wall-time budget (`run.max_wall_secs`) already used, set by the
+    /// trainer before each update; the annealed learning rate follows whichever of it and the
+    /// share of the step budget is further along.
+    pub wall_frac: f64,
     pool: Pool,
 }
 
@@ -187,6 +191,7 @@ impl Learner {
             env_steps: 0,
             bad_updates: 0,
             stop_on_bad_updates: true,
+            wall_frac: 0.0,
             stage: 0,
             high,
         };
@@ -377,12 +382,16 @@ impl Learner {
     }
 
     /// The learning rate of the next update: cleanrl's `anneal_lr` decays it linearly to 0
-    /// over the planned number of updates.
+    /// over the planned number of updates, or, when the wall-time budget will end the run
+    /// first, over that budget ([`Learner::wall_frac`]): a run the cap stops still ends at a
+    /// rate of 0. Only such a run depends on the machine's speed; a run its step budget ends is
+    /// the same on every machine.
     pub fn learning_rate(&self) -> f64 {
         let cfg = &self.cfg;
         let total_updates = (cfg.run.total_timesteps / cfg.batch_env_steps().max(1) as u64).max(1);
         if cfg.ppo.anneal_lr {
-            cfg.ppo.learning_rate * (1.0 - self.updates as f64 / total_updates as f64).max(0.0)
+            let done = (self.updates as f64 / total_updates as f64).max(self.wall_frac);
+            cfg.ppo.learning_rate * (1.0 - done).max(0.0)
         } else {
             cfg.ppo.learning_rate
         }

@@ -456,6 +456,10 @@ impl Trainer {
     ) -> Result<crate::ppo::UpdateStats> {
         let version = self.learner.version;
         let ok = batch;
+        let wall = self.learner.cfg.run.max_wall_secs;
+        if wall > 0.0 {
+            self.learner.wall_frac = (self.wall_s() / wall).min(1.0);
+        }
         let t1 = Instant::now();
         let (stats, times) = self.learner.update(ok)?;
         let update_ms = t1.elapsed().as_secs_f64() * 1e3;

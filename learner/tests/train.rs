@@ -963,3 +963,37 @@ fn a_joint_decision_obeys_the_pairing_rules_and_records_each_robots_own_choice()
     );
     eprintln!("{decisions} decisions, {paired} pairs on large boxes, {none} robots on none");
 }
+
+/// The annealed rate, by hand: 1e-3 over 4 planned updates falls to 7.5e-4 after one; when
+/// half the wall-time budget is gone it follows the wall (5e-4), and at the cap it is 0.
+#[test]
+fn the_annealed_rate_follows_the_steps_or_the_wall_whichever_is_further() {
+    let c = cfg(
+        "pair-large",
+        "mappo",
+        &[
+            "rollout.num_envs=8",
+            "rollout.num_steps=16",
+            "run.total_timesteps=512",
+            "ppo.anneal_lr=true",
+            "ppo.learning_rate=0.001",
+        ],
+    );
+    let (_, spec) = scenario_for(&c).unwrap();
+    let mut l = Learner::new(c, spec).unwrap();
+    assert!((l.learning_rate() - 1e-3).abs() < 1e-12);
+    l.updates = 1;
+    assert!((l.learning_rate() - 7.5e-4).abs() < 1e-12);
+    l.wall_frac = 0.1;
+    assert!(
+        (l.learning_rate() - 7.5e-4).abs() < 1e-12,
+        "the steps are further"
+    );
+    l.wall_frac = 0.5;
+    assert!(
+        (l.learning_rate() - 5e-4).abs() < 1e-12,
+        "the wall is further"
+    );
+    l.wall_frac = 1.0;
+    assert_eq!(l.learning_rate(), 0.0);
+}
