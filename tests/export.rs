@@ -502,7 +502,7 @@ fn warehouse_scripted_hierarchy_mlp_and_entity_encoder() {
     let hl = &spec["high_level"];
     assert_eq!(hl["kind"], "scripted");
     assert_eq!(hl["decide_every"], 25);
-    assert_eq!(hl["hysteresis"]["keep_bonus"], 0.5);
+    assert_eq!(hl["hysteresis"]["keep_bonus"], 0.0);
     assert!(
         hl["assignment"]["cost"]
             .as_str()

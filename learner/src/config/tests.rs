@@ -15,12 +15,13 @@ fn presets_keep_the_documented_defaults() {
     assert!(wh.ppo.anneal_lr);
     assert_eq!(
         (wh.run.total_timesteps, wh.run.max_wall_secs),
-        (20_000_000, 840.0)
+        (60_000_000, 840.0)
     );
+    assert_eq!(wh.hierarchy.keep_bonus, 0.0);
     let het = TrainConfig::preset("warehouse-het", Algo::Mappo).unwrap();
     assert_eq!(
         (het.model.dist, het.hierarchy.kind, het.run.total_timesteps),
-        (DistKind::Beta, HierarchyKind::Scripted, 20_000_000)
+        (DistKind::Beta, HierarchyKind::Scripted, 60_000_000)
     );
     let pl = TrainConfig::preset("pair-large", Algo::Mappo).unwrap();
     assert_eq!((pl.ppo.ent_coef, pl.run.total_timesteps), (0.01, 5_000_000));
@@ -44,7 +45,7 @@ fn presets_keep_the_documented_defaults() {
             gw.rollout.group_size,
             gw.ppo.learning_rate
         ),
-        (20_000_000, 8, 1e-3)
+        (60_000_000, 8, 1e-3)
     );
     let po = TrainConfig::preset("push-one", Algo::Ippo).unwrap();
     assert_eq!(
