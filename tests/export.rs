@@ -789,6 +789,12 @@ fn bad_checkpoints_get_clear_errors_and_leave_nothing_behind() {
         .map(|d| d.map(|e| e.unwrap().path()).collect())
         .unwrap_or_default();
     assert!(leftovers.is_empty(), "{leftovers:?}");
+    // A policy whose box-assignment layer routes boxes around shelves is refused, with the
+    // way out named: policy.json does not describe routes.
+    let clutter = train(&dir.join("clutter"), &["--scenario", "warehouse-clutter"]);
+    let e = err(&clutter);
+    assert!(e.contains("hierarchy.sub_goals = false"), "{e}");
+    assert!(!out.exists());
     // And the same checkpoint exports at the lowest and highest opsets.
     for opset in ["13", "21"] {
         let sub = dir.join(format!("opset{opset}"));
