@@ -36,8 +36,8 @@ pub enum Baseline {
     Zero,
     /// Go behind the box and push; pair up on large boxes.
     Heuristic,
-    /// The heuristic pushing each box toward its next sub-goal around the shelves (a path
-    /// planned on a grid, `plan::waypoint`) instead of straight at its goal.
+    /// The heuristic pushing each box toward its next sub-goal around the shelves (the
+    /// shortest route around them, `plan::route`) instead of straight at its goal.
     HeuristicWaypoints,
 }
 
