@@ -96,6 +96,10 @@ pub enum ApproachTo {
     /// The point behind its box from which a push moves the box straight toward its goal
     /// (for a large box shared by two robots, one of two points side by side).
     PushPoint,
+    /// The push point, along the shortest way there around the box (`plan::route` in the
+    /// box's frame, keeping the robot's centre its radius off the box), so that walking
+    /// through the box toward a point behind it earns nothing.
+    PushPointAround,
 }
 
 /// Weights of the box-pushing study's reward components. Each component is also reported on its own.

@@ -253,7 +253,13 @@ fn gap(w: &World, i: usize, b: usize) -> f32 {
 /// moves the box straight at its goal. On a large box shared by several robots (same focus),
 /// the `slot`-th of `of` robots (in robot order) takes a point shifted sideways along the
 /// face, so a pair stands side by side instead of on top of each other.
-fn push_gap(w: &World, routes: &[Route], i: usize, b: usize, slot: usize, of: usize) -> f32 {
+fn push_gap(
+    w: &World,
+    routes: &[Route],
+    (i, b): (usize, usize),
+    (slot, of): (usize, usize),
+    around: bool,
+) -> f32 {
     let bs = w.box_states[b].pos;
     let to_goal = sub(routes[b].next, bs);
     let len = norm(to_goal);
@@ -274,7 +280,29 @@ fn push_gap(w: &World, routes: &[Route], i: usize, b: usize, slot: usize, of: us
         bs[0] - back * u[0] + side * perp[0],
         bs[1] - back * u[1] + side * perp[1],
     ];
-    norm(sub(w.robot_states[i].pos, p))
+    let me = w.robot_states[i].pos;
+    if !around {
+        return norm(sub(me, p));
+    }
+    // In the box's frame the box is an axis-aligned square; distances do not change.
+    let (sn, cs) = w.box_states[b].angle.sin_cos();
+    let local = |q: [f32; 2]| {
+        let d = sub(q, bs);
+        [cs * d[0] + sn * d[1], -sn * d[0] + cs * d[1]]
+    };
+    let square = crate::world::Shelf {
+        centre: [0.0, 0.0],
+        half: [size / 2.0, size / 2.0],
+    };
+    let far = 2.0 * w.half[0].max(w.half[1]) + size;
+    crate::plan::route(
+        &[square],
+        [far, far],
+        local(me),
+        local(p),
+        w.robots[i].params.radius,
+    )
+    .length
 }
 
 /// Every robot's approach distance (to its focus box, per `approach_to`) and focus box.
@@ -287,11 +315,12 @@ fn approach_gaps(w: &World, routes: &[Route], to: ApproachTo, out: &mut [(f32, O
         let Some(b) = out[i].1 else { continue };
         out[i].0 = match to {
             ApproachTo::Box => gap(w, i, b),
-            ApproachTo::PushPoint => {
+            ApproachTo::PushPoint | ApproachTo::PushPointAround => {
                 let sharing = (0..n).filter(|&j| out[j].1 == Some(b));
                 let of = sharing.clone().count();
                 let slot = sharing.take_while(|&j| j < i).count();
-                push_gap(w, routes, i, b, slot, of)
+                let around = to == ApproachTo::PushPointAround;
+                push_gap(w, routes, (i, b), (slot, of), around)
             }
         };
     }
@@ -638,5 +667,53 @@ impl Scenario for BoxPush {
                 .map(|(b, s)| norm(sub(s.pos, b.goal)))
                 .sum(),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+    use crate::world::Shard;
+
+    /// By hand: a robot on the goal side of its box, straight in line. The push point lies
+    /// behind the box, `back = h + r + 0.02` from its centre (h half the box's side, r the
+    /// robot's radius); straight, the robot is `x0 + back` from it. Around the box (its square
+    /// grown by 1.02 r, g = h + 1.02 r) the way runs to a near corner, along a side and down
+    /// to the point: hypot(x0 − g, g) + 2 g + hypot(g − back, g).
+    #[test]
+    fn the_push_point_around_the_box_is_the_way_round() {
+        let mut cfg = crate::scenarios::preset("warehouse").unwrap();
+        cfg.agents = 1;
+        cfg.small_boxes = 1;
+        cfg.large_boxes = 0;
+        let x0 = 0.6;
+        let layout = Layout {
+            robots: vec![([x0, 0.0], 0.0)],
+            boxes: vec![([0.0, 0.0], 0.0)],
+            goals: vec![[2.0, 0.0]],
+            shelves: vec![],
+        };
+        let (_, mut w) = Shard::single(&cfg, &layout);
+        let (h, r) = (w.boxes[0].size / 2.0, w.robots[0].params.radius);
+        let back = h + r + 0.02;
+        let g = h + 1.02 * r;
+        let routes = [Route {
+            next: [2.0, 0.0],
+            length: 2.0,
+        }];
+        let mut out = [(0.0f32, None); 1];
+        approach_gaps(&w, &routes, ApproachTo::PushPoint, &mut out);
+        assert!((out[0].0 - (x0 + back)).abs() < 1e-4, "{out:?}");
+        approach_gaps(&w, &routes, ApproachTo::PushPointAround, &mut out);
+        let expected = (x0 - g).hypot(g) + 2.0 * g + (g - back).hypot(g);
+        assert!(
+            (out[0].0 - expected).abs() < 1e-3,
+            "{out:?} against {expected}"
+        );
+        // From behind the box nothing is in the way: the straight distance.
+        w.robot_states[0].pos = [-x0, 0.0];
+        approach_gaps(&w, &routes, ApproachTo::PushPointAround, &mut out);
+        assert!((out[0].0 - (x0 - back)).abs() < 1e-4, "{out:?}");
     }
 }
