@@ -127,20 +127,15 @@ pub fn waypoint(obstacles: &[Shelf], half: V2, from: V2, goal: V2, clearance: f3
 mod tests {
     use super::*;
 
-    /// A 7 m arena with one 0.3 m × 2 m shelf across its centre.
-    fn one_shelf() -> (V2, Shelf) {
-        let shelf = Shelf {
-            centre: [0.0, 0.0],
-            half: [0.15, 1.0],
-        };
-        ([3.5, 3.5], shelf)
-    }
-
     /// A wall-like shelf between box and goal: the sub-goal is beside its end, on the box's
     /// line of sight, and on the far side the goal itself.
     #[test]
     fn the_sub_goal_goes_around_a_shelf_and_is_the_goal_when_clear() {
-        let (half, shelf) = one_shelf();
+        let half = [3.5, 3.5];
+        let shelf = Shelf {
+            centre: [0.0, 0.0],
+            half: [0.15, 1.0],
+        };
         let (from, goal) = ([-1.5, 0.0], [1.5, 0.0]);
         let w = waypoint(&[shelf], half, from, goal, 0.4);
         // Past the shelf's end, clear of it, not beyond it in x yet, and reachable.
@@ -172,7 +167,11 @@ mod tests {
     /// the sub-goal is the first corner. With the line clear, the straight distance.
     #[test]
     fn the_route_is_the_shortest_path_over_the_grown_corners() {
-        let (half, shelf) = one_shelf();
+        let half = [3.5, 3.5];
+        let shelf = Shelf {
+            centre: [0.0, 0.0],
+            half: [0.15, 1.0],
+        };
         let (from, goal, c): (V2, V2, f32) = ([-1.5, 0.0], [1.5, 0.0], 0.4);
         let g = 1.02 * c;
         let corner = [-(0.15 + g), 1.0 + g];

@@ -78,16 +78,12 @@ impl Hierarchy {
         let (od, hd) = (self.obs_dim, self.hl_dim());
         let targets = plan.targets();
         let n = self.agents as f32;
-        // What every robot sees alike of each box: computed once per box, not per robot.
-        let per_box: Vec<(bool, f32)> = (0..self.boxes)
-            .map(|b| (self.blocked(view, b), self.route(view, b).length))
-            .collect();
         for i in 0..self.agents {
             let dst = &mut out[i * hd..(i + 1) * hd];
             dst.fill(0.0);
             dst[..self.own].copy_from_slice(&raw[i * od..i * od + self.own]);
             let me = view.robots[i];
-            for (b, &(blocked, to_goal)) in per_box.iter().enumerate() {
+            for b in 0..self.boxes {
                 let Some(v) = view.boxes[b] else { continue };
                 let others = targets
                     .iter()
@@ -102,8 +98,8 @@ impl Hierarchy {
                     v.goal[0] - v.pos[0],
                     v.goal[1] - v.pos[1],
                     if v.large { 1.0 } else { 0.0 },
-                    if blocked { 1.0 } else { 0.0 },
-                    to_goal,
+                    if self.blocked(view, b) { 1.0 } else { 0.0 },
+                    self.route(view, b).length,
                     others / n,
                     if targets.get(i).copied().flatten() == Some(b) {
                         1.0
