@@ -62,6 +62,8 @@ pub struct HighStats {
     pub forced_frac: f32,
     /// The imitation weight this update used (`hierarchy.teacher_coef`, decayed).
     pub teacher_coef: f32,
+    /// The step size this update used: the low level's, annealed on the same schedule.
+    pub learning_rate: f64,
     /// Mean cross-entropy of the policy to the scripted assigner's choices (0 without a
     /// teacher).
     pub teacher_ce: f32,
@@ -124,14 +126,16 @@ impl HighLearner {
         values(&self.critic, &self.spec, obs)
     }
 
-    /// One PPO update on the decisions in `batch` (chunks already checked). Non-finite
-    /// values leave the weights as they were and report nothing.
+    /// One PPO update on the decisions in `batch` (chunks already checked), at step size
+    /// `lr` (the low level's rate for the same update, so that both levels anneal together).
+    /// Non-finite values leave the weights as they were and report nothing.
     pub fn update(
         &mut self,
         batch: &[Trajectory],
         cfg: &TrainConfig,
         seed: u64,
         teacher_coef: f32,
+        lr: f64,
     ) -> Result<HighStats> {
         let n = self.spec.agents;
         let hd = self.spec.obs_dim;
@@ -293,6 +297,8 @@ impl HighLearner {
         };
         let weights_before = boxpush_policy::model::snapshot(&self.vars)?;
         let opt_before = self.opt.state()?;
+        self.opt.set_lr(lr);
+        stats.learning_rate = lr;
         let order: Vec<u32> = (0..rows as u32).collect();
         let vars: Vec<Var> = self.vars.iter().map(|(_, v)| v.clone()).collect();
         let epochs = Epochs {

@@ -275,13 +275,16 @@ impl Learner {
                 // The statistics move after the update, so the update itself saw observations
                 // normalised exactly as the behaviour policy did.
                 self.merge_obs_stats(&data.moments)?;
-                if let Some(h) = self.high.as_mut() {
+                if self.high.is_some() {
                     let seed = crate::nets::derive_seed(self.cfg.seed ^ 0x4819, self.updates);
-                    let teacher = self
-                        .cfg
-                        .hierarchy
-                        .teacher_coef_at(self.env_steps, self.cfg.run.total_timesteps);
-                    s.high = Some(h.update(batch, &self.cfg, seed, teacher)?);
+                    let teacher = self.cfg.hierarchy.teacher_coef_at(self.progress());
+                    // Both levels step at the same annealed rate: a high level still learning
+                    // at the full rate while the low level it drives has frozen drifts
+                    // (docs/results.md, "The learned high level at three budgets").
+                    let lr = s.learning_rate;
+                    if let Some(h) = self.high.as_mut() {
+                        s.high = Some(h.update(batch, &self.cfg, seed, teacher, lr)?);
+                    }
                 }
                 if self.reference.is_some()
                     && self
@@ -388,13 +391,22 @@ impl Learner {
     /// the same on every machine.
     pub fn learning_rate(&self) -> f64 {
         let cfg = &self.cfg;
-        let total_updates = (cfg.run.total_timesteps / cfg.batch_env_steps().max(1) as u64).max(1);
         if cfg.ppo.anneal_lr {
-            let done = (self.updates as f64 / total_updates as f64).max(self.wall_frac);
-            cfg.ppo.learning_rate * (1.0 - done).max(0.0)
+            cfg.ppo.learning_rate * (1.0 - self.progress())
         } else {
             cfg.ppo.learning_rate
         }
+    }
+
+    /// How far the run is through its budget, from 0 to 1: the share of its planned updates
+    /// done, or of its wall-time budget when that is further ([`Learner::wall_frac`]). The
+    /// annealed learning rate and the fading teacher of a learned high level both follow it.
+    pub fn progress(&self) -> f64 {
+        let cfg = &self.cfg;
+        let total_updates = (cfg.run.total_timesteps / cfg.batch_env_steps().max(1) as u64).max(1);
+        (self.updates as f64 / total_updates as f64)
+            .max(self.wall_frac)
+            .clamp(0.0, 1.0)
     }
 
     /// Epochs × minibatches of the combined loss ([`run_epochs`] over the low level's

@@ -304,7 +304,10 @@ fn a_teacher_is_carried_and_imitated() {
     let mut ce = Vec::new();
     for _ in 0..5 {
         let (s, _) = learner.update(std::slice::from_ref(&quiet)).unwrap();
+        let lr = s.learning_rate;
         let hs = s.high.unwrap();
+        // Both levels step at the one annealed rate.
+        assert_eq!(hs.learning_rate, lr, "{hs:?}");
         assert!(hs.teacher_coef > 0.0 && hs.teacher_coef <= 1.0, "{hs:?}");
         assert!((0.0..=1.0).contains(&hs.teacher_agree), "{hs:?}");
         ce.push(hs.teacher_ce);

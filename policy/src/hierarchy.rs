@@ -152,7 +152,8 @@ pub struct HierarchyConfig {
     /// ([`HierarchyConfig::teacher_weight`]).
     #[serde(default)]
     pub teacher_coef: Option<f32>,
-    /// Learned: the fraction of the run's step budget over which `teacher_coef` falls
+    /// Learned: the fraction of the run's budget (its steps, or its wall time when that ends it
+    /// first) over which `teacher_coef` falls
     /// linearly to 0 (1: over the whole run; above 1, part of the weight is left at the end,
     /// half of it at 2).
     #[serde(default = "one")]
@@ -202,15 +203,15 @@ pub const SCRIPTED_DECIDE_EVERY: u32 = 25;
 pub const LEARNED_DECIDE_EVERY: u32 = 100;
 
 impl HierarchyConfig {
-    /// The imitation weight after `step` of a run's `total` env steps: `teacher_coef`,
-    /// falling linearly to 0 at `teacher_frac · total`.
-    pub fn teacher_coef_at(&self, step: u64, total: u64) -> f32 {
-        let end = f64::from(self.teacher_frac) * total as f64;
+    /// The imitation weight once `progress` (0 to 1) of the run's budget is spent:
+    /// `teacher_coef`, falling linearly to 0 at `teacher_frac` of it.
+    pub fn teacher_coef_at(&self, progress: f64) -> f32 {
+        let end = f64::from(self.teacher_frac);
         let coef = self.teacher_weight();
         if coef <= 0.0 || end <= 0.0 {
             return 0.0;
         }
-        (f64::from(coef) * (1.0 - step as f64 / end).max(0.0)) as f32
+        (f64::from(coef) * (1.0 - progress / end).max(0.0)) as f32
     }
 
     /// The imitation weight at the start of a run (`teacher_coef`; unset: 0).

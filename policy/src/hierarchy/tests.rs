@@ -167,14 +167,14 @@ fn the_teacher_weight_falls_linearly_to_zero() {
         teacher_frac: 0.5,
         ..HierarchyConfig::default()
     };
-    // Zero at half of 1000 steps; by hand: 2 · (1 − 100/500) = 1.6.
-    assert_eq!(c.teacher_coef_at(0, 1000), 2.0);
-    assert!((c.teacher_coef_at(100, 1000) - 1.6).abs() < 1e-6);
-    assert_eq!(c.teacher_coef_at(500, 1000), 0.0);
-    assert_eq!(c.teacher_coef_at(900, 1000), 0.0);
+    // Zero at half of the run; by hand, a tenth in: 2 · (1 − 0.1/0.5) = 1.6.
+    assert_eq!(c.teacher_coef_at(0.0), 2.0);
+    assert!((c.teacher_coef_at(0.1) - 1.6).abs() < 1e-6);
+    assert_eq!(c.teacher_coef_at(0.5), 0.0);
+    assert_eq!(c.teacher_coef_at(0.9), 0.0);
     c.teacher_coef = Some(0.0);
-    assert_eq!(c.teacher_coef_at(0, 1000), 0.0);
-    assert_eq!(HierarchyConfig::default().teacher_coef_at(0, 1000), 0.0);
+    assert_eq!(c.teacher_coef_at(0.0), 0.0);
+    assert_eq!(HierarchyConfig::default().teacher_coef_at(0.0), 0.0);
 }
 
 #[test]
