@@ -114,6 +114,12 @@ pub struct HierarchyConfig {
     pub decide_every: Option<u32>,
     /// Scripted: metres of cost saved by keeping a robot on its current box (hysteresis).
     pub keep_bonus: f32,
+    /// Scripted, training only: the keep bonus of the rollout workers that collect training
+    /// data (unset: `keep_bonus`). The policy itself (`eval`, `Policy.Act`, export) always
+    /// uses `keep_bonus`: held longer on one box, the low level learns its pushes from longer
+    /// stretches, and served, the team re-solves its assignment afresh.
+    #[serde(default)]
+    pub train_keep_bonus: Option<f32>,
     /// Scripted: weight of a box's distance to its goal in the cost of working on it, so that
     /// boxes close to delivery are preferred.
     pub goal_weight: f32,
@@ -224,6 +230,15 @@ impl HierarchyConfig {
         self.kind == HierarchyKind::Learned && self.joint == Some(true)
     }
 
+    /// The settings rollout workers collecting training data run: `train_keep_bonus`, where
+    /// set, in place of `keep_bonus`.
+    pub fn for_training(&self) -> Self {
+        Self {
+            keep_bonus: self.train_keep_bonus.unwrap_or(self.keep_bonus),
+            ..self.clone()
+        }
+    }
+
     /// Steps between periodic decisions: `decide_every` where set, else the kind's period.
     pub fn decide_every(&self) -> u32 {
         self.decide_every.unwrap_or(match self.kind {
@@ -239,6 +254,7 @@ impl Default for HierarchyConfig {
             kind: HierarchyKind::None,
             decide_every: None,
             keep_bonus: 0.5,
+            train_keep_bonus: None,
             goal_weight: 0.5,
             blocked_penalty: 2.0,
             large_penalty: 0.0,

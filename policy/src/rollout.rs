@@ -293,7 +293,8 @@ impl Worker {
         index: u64,
         id: &str,
     ) -> Result<Self> {
-        let (varmap, agent) = build_agent(&cfg.arch, scenario.spec(), &cfg.hierarchy)?;
+        let hierarchy = cfg.hierarchy.for_training();
+        let (varmap, agent) = build_agent(&cfg.arch, scenario.spec(), &hierarchy)?;
         let seed = cfg
             .seed
             .wrapping_mul(1_000_003)

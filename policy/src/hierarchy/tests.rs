@@ -361,3 +361,23 @@ fn around_shelves_the_target_block_holds_the_sub_goal() {
     }
     assert!(detours > 0, "some box starts behind a shelf");
 }
+
+#[test]
+fn training_runs_its_own_keep_bonus_and_the_policy_keeps_its_own() {
+    let served = HierarchyConfig {
+        kind: HierarchyKind::Scripted,
+        keep_bonus: 0.0,
+        train_keep_bonus: Some(0.5),
+        ..HierarchyConfig::default()
+    };
+    let training = served.for_training();
+    assert_eq!(training.keep_bonus, 0.5);
+    assert_eq!(training.goal_weight, served.goal_weight);
+    assert_eq!(served.keep_bonus, 0.0);
+    // Unset, training runs the policy's own.
+    let plain = HierarchyConfig {
+        keep_bonus: 0.3,
+        ..HierarchyConfig::default()
+    };
+    assert_eq!(plain.for_training(), plain);
+}
