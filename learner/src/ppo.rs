@@ -275,16 +275,13 @@ impl Learner {
                 // The statistics move after the update, so the update itself saw observations
                 // normalised exactly as the behaviour policy did.
                 self.merge_obs_stats(&data.moments)?;
-                if self.high.is_some() {
+                // Both levels step at the same annealed rate: a high level still learning at
+                // the full rate while the low level it drives has frozen drifts
+                // (docs/results.md, "The learned high level at three budgets").
+                let teacher = self.cfg.hierarchy.teacher_coef_at(self.progress());
+                if let Some(h) = self.high.as_mut() {
                     let seed = crate::nets::derive_seed(self.cfg.seed ^ 0x4819, self.updates);
-                    let teacher = self.cfg.hierarchy.teacher_coef_at(self.progress());
-                    // Both levels step at the same annealed rate: a high level still learning
-                    // at the full rate while the low level it drives has frozen drifts
-                    // (docs/results.md, "The learned high level at three budgets").
-                    let lr = s.learning_rate;
-                    if let Some(h) = self.high.as_mut() {
-                        s.high = Some(h.update(batch, &self.cfg, seed, teacher, lr)?);
-                    }
+                    s.high = Some(h.update(batch, &self.cfg, seed, teacher, s.learning_rate)?);
                 }
                 if self.reference.is_some()
                     && self

@@ -159,9 +159,8 @@ pub struct HierarchyConfig {
     #[serde(default)]
     pub teacher_coef: Option<f32>,
     /// Learned: the fraction of the run's budget (its steps, or its wall time when that ends it
-    /// first) over which `teacher_coef` falls
-    /// linearly to 0 (1: over the whole run; above 1, part of the weight is left at the end,
-    /// half of it at 2).
+    /// first) over which `teacher_coef` falls linearly to 0 (1: over the whole run; above 1,
+    /// part of the weight is left at the end, half of it at 2).
     #[serde(default = "one")]
     pub teacher_frac: f32,
     /// Learned, training only: the entropy bonus of the high level's choices.
