@@ -184,6 +184,9 @@ impl TryFrom<pb::TrajectoryChunk> for Trajectory {
                         // Not on the wire: only local evals read them.
                         last_delivery: 0,
                         delivery_steps: Default::default(),
+                        boxes_left: 0,
+                        left_on_wall: 0,
+                        left_in_corner: 0,
                     }
                 })
                 .collect(),

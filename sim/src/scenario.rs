@@ -177,6 +177,10 @@ pub struct Info {
     pub coop_contacts: usize,
     /// Sum over boxes of the box-to-goal distance.
     pub total_distance: f32,
+    /// Undelivered boxes pinned against at least one arena wall ([`World::walls_pinning`]).
+    pub left_on_wall: usize,
+    /// Undelivered boxes pinned against two walls (in a corner).
+    pub left_in_corner: usize,
 }
 
 /// A box-pushing task: the world's start state, what robots see, and how they are rewarded.

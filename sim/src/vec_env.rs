@@ -76,6 +76,15 @@ pub struct EpisodeStats {
     /// first [`TRACKED_DELIVERIES`].
     #[serde(default)]
     pub delivery_steps: [u32; TRACKED_DELIVERIES],
+    /// Boxes left undelivered at the end.
+    #[serde(default)]
+    pub boxes_left: u32,
+    /// Of them, those pinned against an arena wall ([`World::walls_pinning`]).
+    #[serde(default)]
+    pub left_on_wall: u32,
+    /// Of them, those pinned in a corner (by two walls).
+    #[serde(default)]
+    pub left_in_corner: u32,
 }
 
 /// How many deliveries per episode [`EpisodeStats::delivery_steps`] times.
@@ -604,6 +613,9 @@ fn finish_one(
         components: s.comps,
         last_delivery: s.last_delivery,
         delivery_steps: s.delivery_steps,
+        boxes_left: (info.boxes - info.delivered) as u32,
+        left_on_wall: info.left_on_wall as u32,
+        left_in_corner: info.left_in_corner as u32,
     })
 }
 
@@ -691,6 +703,13 @@ pub struct Unfinished {
     pub last_delivery_step: f32,
     /// Fraction of them whose last delivery came in the final quarter of the episode.
     pub delivering_at_the_end: f32,
+    /// Of the boxes they left, the fraction that ended pinned against an arena wall (no robot
+    /// fits between box and wall to push it off; [`World::walls_pinning`]).
+    pub left_on_wall_frac: f32,
+    /// Of the boxes they left, the fraction that ended pinned in a corner (immovable).
+    pub left_in_corner_frac: f32,
+    /// The fraction of them that left at least one box pinned against a wall.
+    pub with_a_pinned_box: f32,
 }
 
 /// Summarises finished episodes.
@@ -719,6 +738,8 @@ pub fn summarize(eps: &[EpisodeStats]) -> Summary {
 fn unfinished(eps: &[EpisodeStats]) -> Unfinished {
     let un: Vec<&EpisodeStats> = eps.iter().filter(|e| !e.success).collect();
     let k = un.len().max(1) as f32;
+    let left = un.iter().map(|e| e.boxes_left).sum::<u32>().max(1) as f32;
+    let share = |f: fn(&EpisodeStats) -> u32| un.iter().map(|e| f(e)).sum::<u32>() as f32 / left;
     Unfinished {
         episodes: un.len(),
         boxes_left_frac: un.iter().map(|e| 1.0 - e.delivered_frac).sum::<f32>() / k,
@@ -728,5 +749,8 @@ fn unfinished(eps: &[EpisodeStats]) -> Unfinished {
             .filter(|e| e.last_delivery > 0 && 4 * e.last_delivery >= 3 * e.length)
             .count() as f32
             / k,
+        left_on_wall_frac: share(|e| e.left_on_wall),
+        left_in_corner_frac: share(|e| e.left_in_corner),
+        with_a_pinned_box: un.iter().filter(|e| e.left_on_wall > 0).count() as f32 / k,
     }
 }

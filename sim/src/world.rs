@@ -780,6 +780,28 @@ impl World {
         self.touching[b].count_ones()
     }
 
+    /// How many arena walls pin box `b`: walls closer to the box's outline (its bounding box at
+    /// its current heading) than the narrowest robot's diameter, so that no robot fits between
+    /// them to push the box away from the wall. Robots cannot pull, so a pinned box moves only
+    /// along the wall, and one pinned by two (a corner) not at all.
+    pub fn walls_pinning(&self, b: usize) -> usize {
+        self.wall_gaps(b).iter().filter(|&&g| g < 1.0).count()
+    }
+
+    /// The gaps between box `b`'s outline and the nearest wall along x and along y, in units
+    /// of the narrowest robot's diameter (below 1: no robot fits).
+    fn wall_gaps(&self, b: usize) -> [f32; 2] {
+        let gap = 2.0
+            * self
+                .robots
+                .iter()
+                .map(|r| r.params.radius)
+                .fold(f32::INFINITY, f32::min);
+        let s = &self.box_states[b];
+        let h = self.boxes[b].size / 2.0 * (s.angle.cos().abs() + s.angle.sin().abs());
+        [0, 1].map(|k| ((self.half[k] - s.pos[k].abs() - h) / gap).max(0.0))
+    }
+
     /// Bit-exact fingerprint of the dynamic state (positions, velocities, angles), for determinism
     /// checks. [`fnv`] over the raw float bits.
     pub fn hash_into(&self, h: &mut u64) {

@@ -330,6 +330,17 @@ fn unfinished_episodes_say_how_far_they_got_and_whether_they_were_still_deliveri
     assert!((u.boxes_left_frac - (0.5 + 0.75 + 1.0) / 3.0).abs() < 1e-6);
     assert!((u.last_delivery_step - 400.0 / 3.0).abs() < 1e-4);
     assert!((u.delivering_at_the_end - 1.0 / 3.0).abs() < 1e-6);
+    // Pinned boxes are pooled over every box left: 1 of 2 and 2 of 3 on walls, one in a corner.
+    let pinned = |left, wall, corner| EpisodeStats {
+        boxes_left: left,
+        left_on_wall: wall,
+        left_in_corner: corner,
+        ..ep(false, 0.5, 400, 100)
+    };
+    let u = summarize(&[pinned(2, 1, 0), pinned(3, 2, 1), ep(true, 1.0, 100, 100)]).unfinished;
+    assert!((u.left_on_wall_frac - 3.0 / 5.0).abs() < 1e-6);
+    assert!((u.left_in_corner_frac - 1.0 / 5.0).abs() < 1e-6);
+    assert_eq!(u.with_a_pinned_box, 1.0);
     // A real rollout records its deliveries' steps: every delivered episode has one.
     let r = run("warehouse", "heuristic", 20, 3, &[]);
     assert!(r.unfinished.episodes <= 20);

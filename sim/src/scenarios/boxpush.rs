@@ -652,6 +652,11 @@ impl Scenario for BoxPush {
     }
 
     fn info(&self, w: &World) -> Info {
+        let pinned = |walls: usize| {
+            (0..w.boxes.len())
+                .filter(|&b| !w.boxes[b].delivered && w.walls_pinning(b) >= walls)
+                .count()
+        };
         Info {
             delivered: w.boxes.iter().filter(|b| b.delivered).count(),
             boxes: w.boxes.len(),
@@ -666,6 +671,8 @@ impl Scenario for BoxPush {
                 .zip(&w.box_states)
                 .map(|(b, s)| norm(sub(s.pos, b.goal)))
                 .sum(),
+            left_on_wall: pinned(1),
+            left_in_corner: pinned(2),
         }
     }
 }
@@ -715,5 +722,35 @@ mod tests {
         w.robot_states[0].pos = [-x0, 0.0];
         approach_gaps(&w, &routes, ApproachTo::PushPointAround, &mut out);
         assert!((out[0].0 - (x0 - back)).abs() < 1e-4, "{out:?}");
+    }
+
+    /// By hand, on the warehouse's 6 m floor (walls at ±3 m), small boxes (side 0.4 m) and
+    /// robots of radius 0.15 m (no robot fits a gap under 0.3 m): a box in the middle, one
+    /// 0.1 m off a wall, one 0.05 m off two walls, and one 0.35 m off a wall, square (free)
+    /// and turned 45° (its outline then reaches 0.2·√2 = 0.283 m from its centre: 0.267 m off).
+    #[test]
+    fn a_box_is_pinned_by_the_walls_no_robot_fits_behind() {
+        let mut cfg = crate::scenarios::preset("warehouse").unwrap();
+        cfg.agents = 1;
+        cfg.small_boxes = 5;
+        cfg.large_boxes = 0;
+        let layout = Layout {
+            robots: vec![([-1.0, -1.0], 0.0)],
+            boxes: vec![
+                ([0.0, 0.0], 0.0),
+                ([2.7, 0.0], 0.0),
+                ([-2.75, 2.75], 0.0),
+                ([0.0, -2.45], 0.0),
+                ([1.0, -2.45], std::f32::consts::FRAC_PI_4),
+            ],
+            goals: vec![[1.0, 1.0], [1.5, 1.5], [-1.0, 1.0], [-1.5, 1.5], [0.5, 0.5]],
+            shelves: vec![],
+        };
+        let (_, w) = Shard::single(&cfg, &layout);
+        assert_eq!(w.half, [3.0, 3.0]);
+        let pins: Vec<usize> = (0..5).map(|b| w.walls_pinning(b)).collect();
+        assert_eq!(pins, [0, 1, 2, 0, 1]);
+        let info = BoxPush::new("warehouse", cfg).unwrap().info(&w);
+        assert_eq!((info.left_on_wall, info.left_in_corner), (3, 1));
     }
 }
