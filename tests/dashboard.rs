@@ -259,7 +259,7 @@ fn the_dashboard_lists_runs_draws_curves_and_updates_live_in_headless_chromium()
     cdp.wait_for(20, "alpha's curve", &points("alpha"), &json!("16"));
     cdp.wait_for(20, "beta's curve", &points("beta"), &json!("16"));
     let comps = cdp.eval("document.querySelectorAll('#rewards polyline').length");
-    assert_eq!(comps, json!(14), "seven reward components for two runs");
+    assert_eq!(comps, json!(12), "six reward components for two runs");
     cdp.wait_for(
         20,
         "the stacked phases",

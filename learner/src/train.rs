@@ -171,7 +171,6 @@ pub fn metrics_row(
     row["high/teacher_ce"] = json!(high.teacher_ce);
     row["high/teacher_agree"] = json!(high.teacher_agree);
     row["high/learning_rate"] = json!(high.learning_rate);
-    row["reward/wall"] = json!(comps[6]);
     row
 }
 

@@ -122,13 +122,6 @@ pub struct RewardConfig {
     pub approach_to: ApproachTo,
     /// Cost per step (the objective is total delivery time); subtracted each step.
     pub time: f32,
-    /// Weight of R_wall: potential-based shaping on how deep each undelivered box is in the
-    /// walls' pinning zones (`World::pin_depth`: 1 per wall when no robot fits between box and
-    /// wall any more), paid as the depth falls. Robots cannot pull, so a box pushed against a
-    /// wall away from its goal is lost; a delivery takes the box's depth away, so a box
-    /// delivered beside a wall pays nothing in the end. 0: off.
-    #[serde(default)]
-    pub wall: f32,
     /// Which reward each robot's learning signal is (see [`Credit`]).
     pub credit: Credit,
 }
@@ -143,7 +136,6 @@ impl Default for RewardConfig {
             approach: 1.0,
             approach_to: ApproachTo::PushPoint,
             time: 0.01,
-            wall: 0.0,
             credit: Credit::Own,
         }
     }

@@ -10,17 +10,15 @@ use crate::config::{Drive, ScenarioConfig};
 use crate::world::{Layout, World};
 
 /// Names of the reward components, in the order of [`RewardBreakdown::components`].
-pub const REWARD_COMPONENTS: [&str; NUM_COMPONENTS] = [
-    "dist", "coop", "goal", "explore", "approach", "time", "wall",
-];
+pub const REWARD_COMPONENTS: [&str; NUM_COMPONENTS] =
+    ["dist", "coop", "goal", "explore", "approach", "time"];
 
 /// Number of reward components.
-pub const NUM_COMPONENTS: usize = 7;
+pub const NUM_COMPONENTS: usize = 6;
 
-/// Which components are shaping for the pushing skill (explore, approach, wall) rather than
-/// the task (box progress, cooperation, deliveries, time).
-pub const SHAPING_COMPONENTS: [bool; NUM_COMPONENTS] =
-    [false, false, false, true, true, false, true];
+/// Which components are shaping for the pushing skill (explore, approach) rather than the
+/// task (box progress, cooperation, deliveries, time).
+pub const SHAPING_COMPONENTS: [bool; NUM_COMPONENTS] = [false, false, false, true, true, false];
 
 /// The task reward of one step: its components without the shaping terms. What a learned
 /// high level is trained on, since the approach shaping re-bases when a robot's box changes
@@ -39,13 +37,12 @@ mod tests {
     use super::*;
 
     #[test]
-    fn the_task_reward_leaves_out_explore_approach_and_wall() {
-        // dist 1, coop 0.5, goal 5, explore 0.25, approach 2, time −0.01, wall −3.
-        let c = [1.0, 0.5, 5.0, 0.25, 2.0, -0.01, -3.0];
+    fn the_task_reward_leaves_out_explore_and_approach() {
+        // dist 1, coop 0.5, goal 5, explore 0.25, approach 2, time −0.01.
+        let c = [1.0, 0.5, 5.0, 0.25, 2.0, -0.01];
         assert!((task_reward(&c) - 6.49).abs() < 1e-6);
         assert_eq!(REWARD_COMPONENTS[3], "explore");
         assert_eq!(REWARD_COMPONENTS[4], "approach");
-        assert_eq!(REWARD_COMPONENTS[6], "wall");
     }
 }
 

@@ -196,7 +196,6 @@ fn transport() -> ScenarioConfig {
             approach: 0.0,
             approach_to: crate::config::ApproachTo::PushPoint,
             time: 0.0,
-            wall: 0.0,
             credit: crate::config::Credit::Own,
         },
         ..ScenarioConfig::default()

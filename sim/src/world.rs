@@ -788,13 +788,6 @@ impl World {
         self.wall_gaps(b).iter().filter(|&&g| g < 1.0).count()
     }
 
-    /// How deep box `b` is in the walls' pinning zones: per wall, 0 while a robot fits behind
-    /// the box and rising linearly to 1 as the gap closes, summed over the two nearest walls
-    /// (0 to 2). The potential of `env.reward.wall`.
-    pub fn pin_depth(&self, b: usize) -> f32 {
-        self.wall_gaps(b).iter().map(|g| (1.0 - g).max(0.0)).sum()
-    }
-
     /// The gaps between box `b`'s outline and the nearest wall along x and along y, in units
     /// of the narrowest robot's diameter (below 1: no robot fits).
     fn wall_gaps(&self, b: usize) -> [f32; 2] {

@@ -32,7 +32,7 @@
 //! nearest point is within the sensing radius.
 //!
 //! # Reward (team, the box-pushing study's)
-//! `R = w_dist·R_dist + β·R_coop + γ·R_goal + α·R_explore + w_approach·R_approach + w_wall·R_wall − time`, where R_dist is the decrease
+//! `R = w_dist·R_dist + β·R_coop + γ·R_goal + α·R_explore + w_approach·R_approach − time`, where R_dist is the decrease
 //! of Σ_b‖y_b − g_b‖ (on a floor with shelves, of each box's route length around them), R_coop counts large boxes touched by ≥ 2 robots, R_goal counts boxes
 //! delivered this step (paid once), and R_explore is an **occlusion-based contact heuristic**
 //! (after Chen et al. 2015): each robot touching an undelivered box scores
@@ -43,10 +43,6 @@
 //! target box (or, without a box assignment, its nearest undelivered box): it only adds
 //! Φ(s′) − Φ(s)-style progress, so it cannot change which policy is optimal (Ng et al. 1999),
 //! but it gives a robot that has not yet touched a box a signal other than the time cost.
-//! R_wall (not in the study, `reward.wall`, off by default) is potential-based shaping on how
-//! deep the undelivered boxes are in the walls' pinning zones (`World::pin_depth`): robots
-//! cannot pull, so a box pushed flush against a wall away from its goal is lost, and the term
-//! says so the step it happens; a delivery takes the depth away again.
 //! With a box assignment (hierarchy), R_explore counts only the robot's target box.
 //!
 //! # Per-robot reward (what each robot learns from; see [`crate::config::Credit`])
@@ -539,22 +535,13 @@ impl Scenario for BoxPush {
     }
 
     fn memory_len(&self) -> usize {
-        // Per box: last distance to goal; per robot: last focus gap and which box it was; per
-        // box: last pin depth.
-        2 * self.spec.boxes + 2 * self.spec.agents
+        // Per box: last distance to goal; per robot: last focus gap and which box it was.
+        self.spec.boxes + 2 * self.spec.agents
     }
 
     fn init_memory(&self, w: &World, memory: &mut [f32]) {
         let (boxes, robots) = memory.split_at_mut(self.spec.boxes);
-        let (gaps, rest) = robots.split_at_mut(self.spec.agents);
-        let (which, pins) = rest.split_at_mut(self.spec.agents);
-        for (b, p) in pins.iter_mut().enumerate() {
-            *p = if self.cfg.reward.wall == 0.0 {
-                0.0
-            } else {
-                w.pin_depth(b)
-            };
-        }
+        let (gaps, which) = robots.split_at_mut(self.spec.agents);
         let mut routes = [NO_ROUTE; MAX_ROUTED];
         self.routes(w, &mut routes);
         for (b, d) in boxes.iter_mut().enumerate() {
@@ -572,11 +559,10 @@ impl Scenario for BoxPush {
         let rw = &self.cfg.reward;
         let m = self.spec.boxes;
         let (prev_dist, robots) = memory.split_at_mut(m);
-        let (prev_gap, rest) = robots.split_at_mut(self.spec.agents);
-        let (prev_focus, prev_pin) = rest.split_at_mut(self.spec.agents);
+        let (prev_gap, prev_focus) = robots.split_at_mut(self.spec.agents);
         // Per box: weighted dist progress, coop and goal terms of this step.
         let mut box_terms = [0.0f32; 64];
-        let (mut dist, mut coop, mut goal, mut wall) = (0.0, 0.0, 0.0, 0.0);
+        let (mut dist, mut coop, mut goal) = (0.0, 0.0, 0.0);
         let mut delivered_now = Vec::new();
         let mut routes = [NO_ROUTE; MAX_ROUTED];
         self.routes(w, &mut routes);
@@ -598,25 +584,16 @@ impl Scenario for BoxPush {
             } else {
                 0.0
             };
-            // Potential-based: the fall of the box's pin depth; a delivered box has none.
-            let pin = if w.boxes[b].delivered || rw.wall == 0.0 {
-                0.0
-            } else {
-                w.pin_depth(b)
-            };
-            let unpinned = prev_pin[b] - pin;
-            prev_pin[b] = pin;
             dist += progress;
             coop += c;
             goal += g;
-            wall += unpinned;
             if b < box_terms.len() {
-                box_terms[b] = rw.dist * progress + rw.coop * c + rw.goal * g + rw.wall * unpinned;
+                box_terms[b] = rw.dist * progress + rw.coop * c + rw.goal * g;
             }
         }
         let mut explore_total = 0.0;
         let mut approach_total = 0.0;
-        let shared = rw.dist * dist + rw.coop * coop + rw.goal * goal + rw.wall * wall - rw.time;
+        let shared = rw.dist * dist + rw.coop * coop + rw.goal * goal - rw.time;
         let mut ap = [(0.0f32, None); 32];
         approach_gaps(w, &routes, rw.approach_to, &mut ap);
         for (i, slot) in per_agent.iter_mut().enumerate() {
@@ -657,7 +634,6 @@ impl Scenario for BoxPush {
             rw.explore * explore_total,
             rw.approach * approach_total,
             -rw.time,
-            rw.wall * wall,
         ];
         let team = components.iter().sum();
         if rw.credit == Credit::Team {
@@ -776,41 +752,5 @@ mod tests {
         assert_eq!(pins, [0, 1, 2, 0, 1]);
         let info = BoxPush::new("warehouse", cfg).unwrap().info(&w);
         assert_eq!((info.left_on_wall, info.left_in_corner), (3, 1));
-    }
-
-    /// R_wall by hand: a small box (side 0.4 m) 0.1 m off the wall at x = 3 m, a third of a
-    /// robot's diameter (0.3 m), is 2/3 deep; pushed to 0.05 m off it is 5/6 deep (weight 2:
-    /// −2·(5/6 − 2/3) = −1/3), and pushed back to the middle of the floor it is 0 deep
-    /// (+2·5/6 = 5/3). With the weight at 0 the component stays 0.
-    #[test]
-    fn the_wall_term_pays_the_fall_of_the_pin_depth() {
-        let mut cfg = crate::scenarios::preset("warehouse").unwrap();
-        cfg.agents = 1;
-        cfg.small_boxes = 1;
-        cfg.large_boxes = 0;
-        let layout = Layout {
-            robots: vec![([-2.0, -2.0], 0.0)],
-            boxes: vec![([2.7, 0.0], 0.0)],
-            goals: vec![[-1.0, 1.0]],
-            shelves: vec![],
-        };
-        for (weight, expected) in [(2.0f32, [-1.0f32 / 3.0, 5.0 / 3.0]), (0.0, [0.0, 0.0])] {
-            cfg.reward.wall = weight;
-            let sc = BoxPush::new("warehouse", cfg.clone()).unwrap();
-            let (_, mut w) = Shard::single(&cfg, &layout);
-            assert!((w.pin_depth(0) - 2.0 / 3.0).abs() < 1e-4);
-            let mut memory = vec![0.0; sc.memory_len()];
-            sc.init_memory(&w, &mut memory);
-            let mut per_agent = [0.0f32; 1];
-            for (x, e) in [2.75f32, 0.0].into_iter().zip(expected) {
-                w.box_states[0].pos = [x, 0.0];
-                let r = sc.reward(&mut w, &mut memory, &mut per_agent);
-                assert!(
-                    (r.components[6] - e).abs() < 1e-4,
-                    "{x}: {:?}",
-                    r.components
-                );
-            }
-        }
     }
 }
