@@ -503,6 +503,10 @@ fn warehouse_scripted_hierarchy_mlp_and_entity_encoder() {
     assert_eq!(hl["kind"], "scripted");
     assert_eq!(hl["decide_every"], 25);
     assert_eq!(hl["hysteresis"]["keep_bonus"], 0.0);
+    assert_eq!(
+        hl["idle"], "large",
+        "the policy's own idle help, not training's"
+    );
     assert!(
         hl["assignment"]["cost"]
             .as_str()

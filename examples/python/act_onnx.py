@@ -184,11 +184,17 @@ def assign_slots(view, n, cost, idle, idle_for_all):
     return [-1] * n if best is None else best[1]
 
 
-def fill_idle(view, assign, allowed):
-    """Idle robots help the nearest large box being pushed, else the nearest box."""
+def fill_idle(view, assign, allowed, idle):
+    """Idle robots help the nearest large box being pushed, else the nearest box ("any") or
+    the nearest large box ("large")."""
     visible = [b for b, v in enumerate(view.boxes) if v is not None]
     worked = [b for b in assign if b >= 0 and view.boxes[b] is not None and view.boxes[b].large]
-    pool = worked if worked else visible
+    if worked:
+        pool = worked
+    elif idle == "large":
+        pool = [b for b in visible if view.boxes[b].large]
+    else:
+        pool = visible
     for i, slot in enumerate(assign):
         if slot >= 0:
             continue
@@ -246,7 +252,7 @@ def scripted_assign(spec, view, current):
         return F(c + box_cost[b])
 
     a = assign_slots(view, n, cost, lambda i: IDLE_COST, False)
-    fill_idle(view, a, lambda i, b: True)
+    fill_idle(view, a, lambda i, b: True, spec["high_level"]["idle"])
     return a
 
 
@@ -343,7 +349,8 @@ class Policy:
                     view, scores = views[e], lp[k]
                     if self.high_level["joint"]:
                         a = joint_assign(view, scores, boxes)
-                        fill_idle(view, a, lambda i, b: scores[i, b] > MASKED_SCORE)
+                        fill_idle(view, a, lambda i, b: scores[i, b] > MASKED_SCORE,
+                                  self.high_level["idle"])
                     else:
                         a = [int(c) if c < boxes else -1 for c in np.argmax(scores, axis=1)]
                         if self.high_level["pair_large"]:

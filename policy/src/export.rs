@@ -415,6 +415,7 @@ fn high_level_json(h: &Hierarchy, info: &ExportInfo) -> Value {
         "decide_every": c.decide_every(),
         "schedule": schedule,
         "plan": "per env: assignment (box per robot, -1 none), age (steps since the decision), delivered (bit b: box b was delivered at the decision)",
+        "idle": c.idle,
     });
     match c.kind {
         HierarchyKind::Scripted => {
@@ -427,7 +428,7 @@ fn high_level_json(h: &Hierarchy, info: &ExportInfo) -> Value {
                 "idle_cost": 100.0,
                 "weights": "w = -trunc(cost * 1000) as int64 (cost * 1000 in float32); the solver maximises the summed w",
                 "plan_total": "total = float32(-sum w) / 1000 + 100 * (number of subset boxes with fewer than two robots), float32; the first subset with the smallest total wins",
-                "idle_robots": "a robot left idle (-1) joins the nearest large box some robot is on (the first in robot order when tied), or the nearest present box when none is",
+                "idle_robots": "a robot left idle (-1) joins the nearest large box some robot is on (the first in robot order when tied); when none is, with idle = any the nearest present box, with idle = large the nearest present large box, and with none present it stays idle",
                 "goal_weight": c.goal_weight,
                 "keep_bonus": c.keep_bonus,
                 "blocked_penalty": c.blocked_penalty,
@@ -447,7 +448,7 @@ fn high_level_json(h: &Hierarchy, info: &ExportInfo) -> Value {
                     "cost": "slot on box b: -score(i, b) if score(i, b) > masked_score, else forbidden_cost; idle slot: -score(i, none); weights -trunc(cost * 1000) as int64 (float32 product)",
                     "masked_score": MASKED_SCORE,
                     "forbidden_cost": 1.0e5,
-                    "after": "a robot put on a box whose score is <= masked_score gets none; then robots on none join the nearest large box some robot is on, or the nearest present box, among the boxes whose score for them is > masked_score",
+                    "after": "a robot put on a box whose score is <= masked_score gets none; then robots on none join the nearest large box some robot is on, or when none is the nearest present box (idle = any) or present large box (idle = large), among the boxes whose score for them is > masked_score",
                 })
             } else {
                 json!({

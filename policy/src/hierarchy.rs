@@ -172,6 +172,30 @@ pub struct HierarchyConfig {
     /// measure the route's length. `false`, or no shelves: the goal and straight lines.
     #[serde(default = "yes")]
     pub sub_goals: bool,
+    /// Which box a robot that a decision left without one joins ([`Hierarchy::fill_idle`]),
+    /// in the policy (`eval`, `Policy.Act`, export). Unset: `any` (what checkpoints from
+    /// before this key meant).
+    #[serde(default)]
+    pub idle: IdleHelp,
+    /// The same for the rollout workers that collect training data. Apart from `idle`: a
+    /// robot left without a box in training learns from the team's reward and no box of its
+    /// own, while served, the same robot does best keeping out of a small box's way
+    /// (docs/results.md, "What limits full success").
+    #[serde(default)]
+    pub train_idle: IdleHelp,
+}
+
+/// Where robots that a decision left without a box go.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum IdleHelp {
+    /// The nearest large box being pushed, or with none the nearest box of any kind: more
+    /// force never hurts a large box.
+    #[default]
+    Any,
+    /// The nearest large box being pushed, or with none the nearest large box; with no large
+    /// box left, none: a small box needs one robot, and more crowd it.
+    Large,
 }
 
 /// What the learned high level's options are rewarded with.
@@ -230,10 +254,11 @@ impl HierarchyConfig {
     }
 
     /// The settings rollout workers collecting training data run: `train_keep_bonus`, where
-    /// set, in place of `keep_bonus`.
+    /// set, in place of `keep_bonus`, and `train_idle` in place of `idle`.
     pub fn for_training(&self) -> Self {
         Self {
             keep_bonus: self.train_keep_bonus.unwrap_or(self.keep_bonus),
+            idle: self.train_idle,
             ..self.clone()
         }
     }
@@ -264,6 +289,8 @@ impl Default for HierarchyConfig {
             teacher_frac: 1.0,
             ent_coef: 0.01,
             sub_goals: true,
+            idle: IdleHelp::Any,
+            train_idle: IdleHelp::Any,
         }
     }
 }

@@ -2,6 +2,7 @@
 #![allow(clippy::unwrap_used)]
 
 use super::*;
+use boxpush_policy::hierarchy::IdleHelp;
 
 /// The presets give, for every scenario and algorithm, the values the flat presets gave
 /// (read off `boxpush config show` of the build before the config was nested).
@@ -18,6 +19,10 @@ fn presets_keep_the_documented_defaults() {
         (60_000_000, 840.0)
     );
     assert_eq!(wh.hierarchy.keep_bonus, 0.0);
+    assert_eq!(
+        (wh.hierarchy.idle, wh.hierarchy.train_idle),
+        (IdleHelp::Large, IdleHelp::Any)
+    );
     let het = TrainConfig::preset("warehouse-het", Algo::Mappo).unwrap();
     assert_eq!(
         (het.model.dist, het.hierarchy.kind, het.run.total_timesteps),

@@ -186,8 +186,8 @@ impl Hierarchy {
         assign
     }
 
-    /// Robots left idle (−1) help push the nearest large box that is being worked on (or,
-    /// with none, the nearest box at all): more force never hurts. `allowed(i, b)` says
+    /// Robots left idle (−1) help push the nearest large box that is being worked on, or with
+    /// none the nearest box of the kinds `idle` allows ([`IdleHelp`]). `allowed(i, b)` says
     /// whether robot `i` may be put on box `b`.
     pub fn fill_idle(
         &self,
@@ -198,6 +198,11 @@ impl Hierarchy {
         let visible: Vec<usize> = (0..self.boxes)
             .filter(|&b| view.boxes[b].is_some())
             .collect();
+        let visible_large: Vec<usize> = visible
+            .iter()
+            .copied()
+            .filter(|&b| view.boxes[b].is_some_and(|v| v.large))
+            .collect();
         let worked: Vec<usize> = assign
             .iter()
             .filter_map(|&b| usize::try_from(b).ok())
@@ -207,7 +212,11 @@ impl Hierarchy {
             if *slot >= 0 {
                 continue;
             }
-            let pool: &[usize] = if worked.is_empty() { &visible } else { &worked };
+            let pool: &[usize] = match (worked.is_empty(), self.cfg.idle) {
+                (false, _) => &worked,
+                (true, IdleHelp::Any) => &visible,
+                (true, IdleHelp::Large) => &visible_large,
+            };
             if let Some(&b) = pool.iter().filter(|&&b| allowed(i, b)).min_by(|&&a, &&b| {
                 let da = view.boxes[a].map_or(f32::INFINITY, |v| dist(view.robots[i], v.pos));
                 let db = view.boxes[b].map_or(f32::INFINITY, |v| dist(view.robots[i], v.pos));

@@ -240,6 +240,38 @@ fn the_joint_decision_maximises_the_scores_under_the_pairing_rules() {
     assert_eq!(a, vec![-1; 4], "nor is it given to help");
 }
 
+/// Idle robots by hand (box 0 small at (0.5, 0.5), boxes 1 and 2 large at (3, 1) and (0, 3)):
+/// with no large box being pushed, `any` sends robot 0 (at the origin) to the nearest box,
+/// small box 0, and `large` to the nearest large box, box 2; with only the small box left,
+/// `large` leaves it without one.
+#[test]
+fn idle_robots_join_the_kinds_of_box_their_setting_allows() {
+    let (h4, mut view) = four_robots_three_boxes();
+    let large = Hierarchy {
+        cfg: HierarchyConfig {
+            idle: IdleHelp::Large,
+            ..h4.cfg.clone()
+        },
+        ..h4.clone()
+    };
+    for (h, expected) in [(&h4, 0), (&large, 2)] {
+        let mut a = vec![-1, 0, 0, 0];
+        h.fill_idle(&view, &mut a, |_, _| true);
+        assert_eq!(a, vec![expected, 0, 0, 0]);
+    }
+    // A large box being pushed takes idle robots under either setting.
+    let mut a = vec![-1, 1, 0, 1];
+    large.fill_idle(&view, &mut a, |_, _| true);
+    assert_eq!(a, vec![1, 1, 0, 1]);
+    view.boxes[1] = None;
+    view.boxes[2] = None;
+    let mut a = vec![-1, 0, -1, -1];
+    large.fill_idle(&view, &mut a, |_, _| true);
+    assert_eq!(a, vec![-1, 0, -1, -1]);
+    h4.fill_idle(&view, &mut a, |_, _| true);
+    assert_eq!(a, vec![0; 4]);
+}
+
 #[test]
 fn the_low_level_view_holds_target_obstacles_and_mates() {
     let (h, env) = layer("warehouse");
@@ -363,20 +395,25 @@ fn around_shelves_the_target_block_holds_the_sub_goal() {
 }
 
 #[test]
-fn training_runs_its_own_keep_bonus_and_the_policy_keeps_its_own() {
+fn training_runs_its_own_keep_bonus_and_idle_help_and_the_policy_keeps_its_own() {
     let served = HierarchyConfig {
         kind: HierarchyKind::Scripted,
         keep_bonus: 0.0,
         train_keep_bonus: Some(0.5),
+        idle: IdleHelp::Large,
+        train_idle: IdleHelp::Any,
         ..HierarchyConfig::default()
     };
     let training = served.for_training();
     assert_eq!(training.keep_bonus, 0.5);
+    assert_eq!(training.idle, IdleHelp::Any);
     assert_eq!(training.goal_weight, served.goal_weight);
-    assert_eq!(served.keep_bonus, 0.0);
-    // Unset, training runs the policy's own.
+    assert_eq!((served.keep_bonus, served.idle), (0.0, IdleHelp::Large));
+    // Unset, training runs the policy's own keep bonus.
     let plain = HierarchyConfig {
         keep_bonus: 0.3,
+        idle: IdleHelp::Large,
+        train_idle: IdleHelp::Large,
         ..HierarchyConfig::default()
     };
     assert_eq!(plain.for_training(), plain);
