@@ -899,7 +899,8 @@ fn a_joint_decision_obeys_the_pairing_rules_and_records_each_robots_own_choice()
     );
     let (scenario, _) = scenario_for(&c).unwrap();
     let spec = scenario.spec().clone();
-    let (vm, agent) = build_agent(&c.arch(), &spec, &c.hierarchy).unwrap();
+    // The rollout workers' settings (spare robots on any box, `train_idle`).
+    let (vm, agent) = build_agent(&c.arch(), &spec, &c.hierarchy.for_training()).unwrap();
     let h = agent.hierarchy().unwrap().clone();
     let vb =
         candle_nn::VarBuilder::from_varmap(&vm, candle_core::DType::F32, &candle_core::Device::Cpu);
