@@ -195,28 +195,28 @@ impl Hierarchy {
         assign: &mut [i32],
         allowed: impl Fn(usize, usize) -> bool,
     ) {
-        let visible: Vec<usize> = (0..self.boxes)
-            .filter(|&b| view.boxes[b].is_some())
-            .collect();
-        let visible_large: Vec<usize> = visible
-            .iter()
-            .copied()
-            .filter(|&b| view.boxes[b].is_some_and(|v| v.large))
-            .collect();
+        let is_large = |b: usize| view.boxes[b].is_some_and(|v| v.large);
         let worked: Vec<usize> = assign
             .iter()
             .filter_map(|&b| usize::try_from(b).ok())
-            .filter(|&b| view.boxes[b].is_some_and(|v| v.large))
+            .filter(|&b| is_large(b))
             .collect();
+        // The same pool for every idle robot: the large boxes being pushed, else the boxes in
+        // view that `idle` allows.
+        let pool: Vec<usize> = if worked.is_empty() {
+            (0..self.boxes)
+                .filter(|&b| match self.cfg.idle {
+                    IdleHelp::Any => view.boxes[b].is_some(),
+                    IdleHelp::Large => is_large(b),
+                })
+                .collect()
+        } else {
+            worked
+        };
         for (i, slot) in assign.iter_mut().enumerate() {
             if *slot >= 0 {
                 continue;
             }
-            let pool: &[usize] = match (worked.is_empty(), self.cfg.idle) {
-                (false, _) => &worked,
-                (true, IdleHelp::Any) => &visible,
-                (true, IdleHelp::Large) => &visible_large,
-            };
             if let Some(&b) = pool.iter().filter(|&&b| allowed(i, b)).min_by(|&&a, &&b| {
                 let da = view.boxes[a].map_or(f32::INFINITY, |v| dist(view.robots[i], v.pos));
                 let db = view.boxes[b].map_or(f32::INFINITY, |v| dist(view.robots[i], v.pos));
