@@ -178,7 +178,10 @@ def assign_slots(view, n, cost, idle, idle_for_all):
 
         got = [box_of(c) for c in cols]
         broken = sum(1 for k in taken if got.count(large[k]) < 2)
-        total = F(F(total) / F(1000.0)) + F(F(broken) * IDLE_COST)
+        # A joint decision's idle score is a log-probability, which can be below the scripted
+        # idle cost: there a broken pair costs as much as a forbidden slot.
+        broken_cost = FORBIDDEN_COST if idle_for_all else IDLE_COST
+        total = F(F(total) / F(1000.0)) + F(F(broken) * broken_cost)
         if best is None or total < best[0]:
             best = (total, got)
     return [-1] * n if best is None else best[1]

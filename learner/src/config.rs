@@ -349,22 +349,23 @@ impl TrainConfig {
             return Self::from_tree(v);
         };
         let mut full = Self::preset_tree(scenario, algo.parse()?)?;
-        overlay(&mut full, v);
-        // `hierarchy.joint` and a default teacher came after the per-robot draws without one:
-        // a learned level's config that does not record them was trained without them (a
-        // resumed run would otherwise resolve them to the current defaults).
-        if let Some(h) = full.get_mut("hierarchy").and_then(|h| h.as_object_mut())
+        // `hierarchy.joint`, a default teacher and the scripted prior came after the per-robot
+        // draws without them: a learned level's config that does not record them was trained
+        // without them (a resumed run would otherwise resolve them to the current defaults).
+        if let Some(h) = v.get_mut("hierarchy").and_then(|h| h.as_object_mut())
             && h.get("kind").and_then(Value::as_str) == Some("learned")
         {
             for (key, off) in [
                 ("joint", serde_json::json!(false)),
                 ("teacher_coef", 0.0.into()),
+                ("prior", 0.0.into()),
             ] {
                 if h.get(key).is_none_or(Value::is_null) {
                     h.insert(key.into(), off);
                 }
             }
         }
+        overlay(&mut full, v);
         Self::from_tree(full)
     }
 
@@ -462,6 +463,12 @@ impl TrainConfig {
             return bad(
                 "hierarchy.teacher_coef",
                 format!("must be a number ≥ 0, got {}", h.teacher_weight()),
+            );
+        }
+        if !(h.prior.is_finite() && h.prior >= 0.0) {
+            return bad(
+                "hierarchy.prior",
+                format!("must be a number ≥ 0, got {}", h.prior),
             );
         }
         if !(h.teacher_frac.is_finite() && h.teacher_frac > 0.0) {

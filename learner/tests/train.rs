@@ -729,8 +729,26 @@ fn warehouse_defaults_are_the_documented_ones() {
     // Each kind of high level re-decides at its own period unless told otherwise, and the
     // resolved config records the number (docs/results.md, "decision period").
     assert_eq!(c.hierarchy.decide_every, Some(25));
+    // A learned level starting from the scripted prior decides on the scripted period; the
+    // network alone, every 100 steps.
     let l = cfg("warehouse", "ippo", &["hierarchy.kind=learned"]);
+    assert_eq!(
+        (l.hierarchy.prior, l.hierarchy.decide_every),
+        (2.0, Some(25))
+    );
+    let l = cfg(
+        "warehouse",
+        "ippo",
+        &["hierarchy.kind=learned", "hierarchy.prior=0"],
+    );
     assert_eq!(l.hierarchy.decide_every, Some(100));
+    let neg = TrainConfig::resolve(
+        Some("warehouse"),
+        None,
+        None,
+        &["hierarchy.kind=learned".into(), "hierarchy.prior=-1".into()],
+    );
+    assert!(neg.unwrap_err().to_string().contains("hierarchy.prior"));
     let k = cfg(
         "warehouse",
         "ippo",

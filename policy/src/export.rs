@@ -224,6 +224,37 @@ fn high_graph(high: &HighLevelActor, h: &Hierarchy, env: &EnvSpec) -> Result<Gra
     let pos = b.slice(&hl, 2, 0, 2);
     let logits = net::trunk(&mut b, &high.trunk, &hl, None, &pos, &pos, h.agents())?;
     let offsets: Vec<i64> = (0..h.boxes()).map(|k| h.hl_mask_offset(k) as i64).collect();
+    let logits = match high.prior {
+        Some(p) => {
+            // −weight × the scripted cost of each choice, as `HighLevelActor::prior_logits`.
+            use crate::hierarchy::hl_field::*;
+            let mut col = |f: usize| {
+                let idx: Vec<i64> = offsets.iter().map(|&o| o + f as i64).collect();
+                b.gather_const(&hl, &idx, &[idx.len()], 2)
+            };
+            let (rx, ry, large) = (col(REL_X), col(REL_Y), col(LARGE));
+            let (to_goal, mine, blocked) = (col(TO_GOAL), col(MINE), col(BLOCKED));
+            let dist = b.hypot(&rx, &ry);
+            let share = b.mul_scalar(&large, -0.5);
+            let share = b.add_scalar(&share, 1.0);
+            let g = b.mul(&to_goal, &share);
+            let g = b.mul_scalar(&g, p.goal_weight);
+            let k = b.mul_scalar(&mine, -p.keep_bonus);
+            let bl = b.mul_scalar(&blocked, p.blocked_penalty);
+            let l = b.mul_scalar(&large, p.large_penalty);
+            let cost = b.add(&dist, &g);
+            let cost = b.add(&cost, &k);
+            let cost = b.add(&cost, &bl);
+            let cost = b.add(&cost, &l);
+            let none = b.slice(&cost, 2, 0, 1);
+            let none = b.mul_scalar(&none, 0.0);
+            let none = b.add_scalar(&none, crate::hierarchy::Prior::NONE_COST);
+            let cost = b.concat(&[&cost, &none], 2);
+            let prior = b.mul_scalar(&cost, -p.weight);
+            b.add(&logits, &prior)
+        }
+        None => logits,
+    };
     let m = b.gather_const(&hl, &offsets, &[offsets.len()], 2); // [B, N, K]
     let half = b.scalar(0.5);
     let m = b.cmp("GreaterOrEqual", &m, &half);
@@ -440,12 +471,19 @@ fn high_level_json(h: &Hierarchy, info: &ExportInfo) -> Value {
             v["joint"] = json!(c.joint());
             v["pair_large"] = json!(c.pair_large);
             v["choices"] = json!(h.hl_choices());
+            v["prior"] = json!({"weight": c.prior,
+                "what": "inside the model: each logit is the network's output minus weight * the scripted cost of that robot on that box (goal_weight, keep_bonus, blocked_penalty and large_penalty below; none at the idle cost, 100), read from the high level's observation",
+                "goal_weight": c.goal_weight,
+                "keep_bonus": c.keep_bonus,
+                "blocked_penalty": c.blocked_penalty,
+                "large_penalty": c.large_penalty});
             v["inputs"] = json!({OBS: "raw observations", ASSIGNMENT: "the plan's assignment before this decision (all -1 at an episode start or for a new plan)"});
             v["outputs"] = json!({LOG_PROBS: "[batch, agents, boxes + 1]: log-probability of each box, then of none", HL_OBS: "the high level's observation"});
             v["decision"] = if c.joint() {
                 json!({
                     "rule": "scores = log_probs; the assignment of robots to slots (two per large box of the subset, one per present small box, and one idle slot per robot) that minimises the summed cost, every subset of the first 10 present large boxes tried as for the scripted level",
                     "cost": "slot on box b: -score(i, b) if score(i, b) > masked_score, else forbidden_cost; idle slot: -score(i, none); weights -trunc(cost * 1000) as int64 (float32 product)",
+                    "plan_total": "as for the scripted level, with forbidden_cost in place of 100 per subset box with fewer than two robots",
                     "masked_score": MASKED_SCORE,
                     "forbidden_cost": 1.0e5,
                     "after": "a robot put on a box whose score is <= masked_score gets none; then robots on none join the nearest large box some robot is on, or when none is the nearest present box (idle = any) or present large box (idle = large), among the boxes whose score for them is > masked_score",

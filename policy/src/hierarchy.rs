@@ -166,6 +166,15 @@ pub struct HierarchyConfig {
     /// Learned, training only: the entropy bonus of the high level's choices.
     #[serde(default = "hundredth")]
     pub ent_coef: f32,
+    /// Learned: logits per metre of the scripted level's cost. Each choice's logit is the
+    /// network's output minus `prior` × the scripted cost of that robot working on that box
+    /// ([`Hierarchy::prior_cost`]: the same distance, route length, keep bonus and penalties
+    /// the scripted assignment sums), so an untrained level decides as the scripted one does
+    /// and learning goes into the difference; it also decides on the scripted level's period.
+    /// 0: the network alone, every 100 steps. Unset: 0 (what checkpoints from before this key
+    /// meant).
+    #[serde(default)]
+    pub prior: f32,
     /// On a floor with shelves, each box's goal in the low level's target block is its
     /// sub-goal (the next corner of its route around the shelves the team sees,
     /// `boxpush_sim::plan::route`), and the scripted cost and the learned level's distance
@@ -183,6 +192,51 @@ pub struct HierarchyConfig {
     /// (docs/results.md, "What limits full success").
     #[serde(default)]
     pub train_idle: IdleHelp,
+}
+
+/// The scripted level's cost as the learned level's logits ([`HierarchyConfig::prior`]): what
+/// [`Hierarchy::scripted_assign`] charges a robot for a box, read from that box's floats of the
+/// learned level's observation ([`hl_field`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Prior {
+    /// Logits per metre of cost.
+    pub weight: f32,
+    /// The scripted level's settings of the same names.
+    pub goal_weight: f32,
+    /// See [`HierarchyConfig::keep_bonus`].
+    pub keep_bonus: f32,
+    /// See [`HierarchyConfig::blocked_penalty`].
+    pub blocked_penalty: f32,
+    /// See [`HierarchyConfig::large_penalty`].
+    pub large_penalty: f32,
+}
+
+impl Prior {
+    /// The cost of choosing "none": the scripted level's cost of an idle robot.
+    pub const NONE_COST: f32 = IDLE_COST;
+
+    /// The prior of a learned level under `cfg`; `None` for another kind or a weight of 0.
+    pub fn of(cfg: &HierarchyConfig) -> Option<Self> {
+        (cfg.kind == HierarchyKind::Learned && cfg.prior > 0.0).then_some(Self {
+            weight: cfg.prior,
+            goal_weight: cfg.goal_weight,
+            keep_bonus: cfg.keep_bonus,
+            blocked_penalty: cfg.blocked_penalty,
+            large_penalty: cfg.large_penalty,
+        })
+    }
+
+    /// The scripted cost (m) of the box whose [`HL_PER_BOX`] floats are `f`: the robot's
+    /// distance to it, `goal_weight` × its distance to its goal × the robot's share of it
+    /// (half of a large box), less the keep bonus when the robot is on it, plus the blocked
+    /// and large penalties.
+    pub fn cost(&self, f: &[f32]) -> f32 {
+        use hl_field::*;
+        let share = 1.0 - 0.5 * f[LARGE];
+        f[REL_X].hypot(f[REL_Y]) + self.goal_weight * f[TO_GOAL] * share - self.keep_bonus * f[MINE]
+            + self.blocked_penalty * f[BLOCKED]
+            + self.large_penalty * f[LARGE]
+    }
 }
 
 /// Where robots that a decision left without a box go.
@@ -254,10 +308,17 @@ impl HierarchyConfig {
     }
 
     /// The settings rollout workers collecting training data run: `train_keep_bonus`, where
-    /// set, in place of `keep_bonus`, and `train_idle` in place of `idle`.
+    /// set, in place of `keep_bonus` (a scripted level's only), and `train_idle` in place of
+    /// `idle`.
     pub fn for_training(&self) -> Self {
+        // A learned level's prior reads `keep_bonus` both when its actors sample and when the
+        // learner scores what they chose: the two must agree.
+        let keep_bonus = match self.kind {
+            HierarchyKind::Learned => self.keep_bonus,
+            _ => self.train_keep_bonus.unwrap_or(self.keep_bonus),
+        };
         Self {
-            keep_bonus: self.train_keep_bonus.unwrap_or(self.keep_bonus),
+            keep_bonus,
             idle: self.train_idle,
             ..self.clone()
         }
@@ -266,7 +327,7 @@ impl HierarchyConfig {
     /// Steps between periodic decisions: `decide_every` where set, else the kind's period.
     pub fn decide_every(&self) -> u32 {
         self.decide_every.unwrap_or(match self.kind {
-            HierarchyKind::Learned => LEARNED_DECIDE_EVERY,
+            HierarchyKind::Learned if self.prior <= 0.0 => LEARNED_DECIDE_EVERY,
             _ => SCRIPTED_DECIDE_EVERY,
         })
     }
@@ -288,6 +349,7 @@ impl Default for HierarchyConfig {
             teacher_coef: None,
             teacher_frac: 1.0,
             ent_coef: 0.01,
+            prior: 2.0,
             sub_goals: true,
             idle: IdleHelp::Any,
             train_idle: IdleHelp::Any,
@@ -304,9 +366,26 @@ pub const TARGET_FLAGS: [usize; 6] = [10, 11, 12, 13, 16, 17];
 const SHELF_WIDTH: usize = 7;
 /// Floats per box in the learned high level's observation.
 pub const HL_PER_BOX: usize = 10;
+/// Where, within a box's [`HL_PER_BOX`] floats of the learned high level's observation, the
+/// parts of the scripted cost sit ([`Hierarchy::hl_obs`]): the box relative to the robot (x,
+/// y), large, path blocked, distance to its goal, and whether the robot is on it now.
+pub mod hl_field {
+    /// The box's position relative to the robot, x.
+    pub const REL_X: usize = 1;
+    /// The same, y.
+    pub const REL_Y: usize = 2;
+    /// 1 for a large box.
+    pub const LARGE: usize = 5;
+    /// 1 when its straight path to its goal runs into another box.
+    pub const BLOCKED: usize = 6;
+    /// Its distance to its goal (around the shelves, its route's length).
+    pub const TO_GOAL: usize = 7;
+    /// 1 when the robot is on it now.
+    pub const MINE: usize = 9;
+}
 
 /// The scripted assigner's cost (m) of leaving a robot idle, and of each broken pair.
-const IDLE_COST: f32 = 100.0;
+pub(crate) const IDLE_COST: f32 = 100.0;
 /// A joint decision's score at or below which a choice is masked (the categorical gives a
 /// masked choice a log-probability near −1e9).
 pub const MASKED_SCORE: f32 = -1.0e4;

@@ -626,6 +626,8 @@ pub struct HighLevelActor {
     pub(crate) trunk: Trunk,
     pub(crate) spec: NetSpec,
     mask_offsets: Vec<usize>,
+    /// The scripted level's cost added to the logits (`hierarchy.prior`).
+    pub(crate) prior: Option<crate::hierarchy::Prior>,
 }
 
 impl HighLevelActor {
@@ -637,7 +639,34 @@ impl HighLevelActor {
             trunk,
             spec,
             mask_offsets: (0..h.boxes()).map(|b| h.hl_mask_offset(b)).collect(),
+            prior: crate::hierarchy::Prior::of(h.config()),
         })
+    }
+
+    /// `−prior.weight` × the scripted cost of every choice for flat observations `[rows,
+    /// hl_dim]` → `[rows, boxes + 1]` ([`crate::hierarchy::Prior::cost`], "none" last).
+    fn prior_logits(&self, flat: &Tensor) -> Result<Option<Tensor>> {
+        use crate::hierarchy::hl_field::*;
+        let Some(p) = self.prior else {
+            return Ok(None);
+        };
+        let col = |f: usize| -> Result<Tensor> {
+            let idx: Vec<u32> = self.mask_offsets.iter().map(|&o| (o + f) as u32).collect();
+            let idx = Tensor::from_vec(idx, self.mask_offsets.len(), flat.device())?;
+            Ok(flat.index_select(&idx, 1)?)
+        };
+        let (rx, ry, large) = (col(REL_X)?, col(REL_Y)?, col(LARGE)?);
+        let dist = (rx.sqr()? + ry.sqr()?)?.sqrt()?;
+        let share = large.affine(-0.5, 1.0)?;
+        let cost = (dist
+            + (col(TO_GOAL)? * share)?.affine(f64::from(p.goal_weight), 0.0)?
+            + col(MINE)?.affine(-f64::from(p.keep_bonus), 0.0)?
+            + col(BLOCKED)?.affine(f64::from(p.blocked_penalty), 0.0)?
+            + large.affine(f64::from(p.large_penalty), 0.0)?)?;
+        let rows = flat.dim(0)?;
+        let none = Tensor::full(crate::hierarchy::Prior::NONE_COST, (rows, 1), flat.device())?;
+        let cost = Tensor::cat(&[&cost, &none], 1)?;
+        Ok(Some(cost.affine(-f64::from(p.weight), 0.0)?))
     }
 
     /// The choice distribution for flat observations `[B·N·hl_dim]` → `[B·N]` rows.
@@ -650,6 +679,10 @@ impl HighLevelActor {
         let rows = b * n;
         let logits = logits.reshape((rows, self.mask_offsets.len() + 1))?;
         let flat = x.reshape((rows, self.spec.obs_dim))?;
+        let logits = match self.prior_logits(&flat)? {
+            Some(p) => (logits + p)?,
+            None => logits,
+        };
         let mut cols: Vec<Tensor> = self
             .mask_offsets
             .iter()

@@ -121,3 +121,40 @@ fn a_saved_config_round_trips_and_an_old_flat_one_migrates() {
         "keys it predates come from the preset"
     );
 }
+
+/// A learned level's config saved before the joint decision, the default teacher and the
+/// scripted prior resumes without them, on the period it recorded.
+#[test]
+fn an_old_learned_config_resumes_without_the_keys_it_predates() {
+    let c = TrainConfig::resolve(
+        Some("warehouse"),
+        None,
+        None,
+        &["hierarchy.kind=learned".into()],
+    )
+    .unwrap();
+    assert_eq!(
+        (
+            c.hierarchy.joint,
+            c.hierarchy.teacher_coef,
+            c.hierarchy.prior
+        ),
+        (Some(true), Some(1.0), 2.0)
+    );
+    let mut saved = serde_json::to_value(&c).unwrap();
+    let h = saved["hierarchy"].as_object_mut().unwrap();
+    for key in ["joint", "teacher_coef", "prior"] {
+        h.remove(key);
+    }
+    h.insert("decide_every".into(), 100.into());
+    let old = TrainConfig::from_saved(serde_json::json!({ "config": saved })).unwrap();
+    assert_eq!(
+        (
+            old.hierarchy.joint,
+            old.hierarchy.teacher_coef,
+            old.hierarchy.prior,
+            old.hierarchy.decide_every
+        ),
+        (Some(false), Some(0.0), 0.0, Some(100))
+    );
+}

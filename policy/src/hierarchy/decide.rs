@@ -356,7 +356,16 @@ impl Hierarchy {
             let broken = (0..nl)
                 .filter(|&k| subset & (1 << k) != 0 && per_box[large[k]] < 2)
                 .count() as f32;
-            let total = total as f32 / 1000.0 + broken * IDLE_COST;
+            // The scripted level's idle robot costs IDLE_COST, so a broken pair at that cost
+            // never beats it; a joint decision's idle score is a log-probability, which can be
+            // lower (−prior × IDLE_COST under `hierarchy.prior`), so there a broken pair costs
+            // as much as a forbidden slot. The plan with no pairs never breaks one.
+            let broken_cost = if idle_for_all {
+                FORBIDDEN_COST
+            } else {
+                IDLE_COST
+            };
+            let total = total as f32 / 1000.0 + broken * broken_cost;
             if best.as_ref().is_none_or(|(t, _)| total < *t) {
                 best = Some((total, cols.iter().map(|&c| box_of(c)).collect()));
             }

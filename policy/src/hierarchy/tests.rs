@@ -418,3 +418,88 @@ fn training_runs_its_own_keep_bonus_and_idle_help_and_the_policy_keeps_its_own()
     };
     assert_eq!(plain.for_training(), plain);
 }
+
+/// With `hierarchy.prior`, an untrained learned level (a network whose every weight is 0)
+/// decides as the scripted level: each choice's logit is −prior × the scripted cost, which for
+/// robot 1 (at (3, 0), on large box 1 at (3, 1) now, its goal 1 m away) is by hand
+/// 1 + 0.5 · 1 · 0.5 − keep 0.5 + large 0.3 = 1.05 m, and the log-probabilities as the joint
+/// decision's scores give the scripted assignment.
+#[test]
+fn the_prior_makes_an_untrained_learned_level_decide_as_the_scripted_one() {
+    use crate::model::{Arch, Encoder, HighLevelActor};
+    use candle_core::{DType, Device};
+    let (h4, view) = four_robots_three_boxes();
+    let cfg = HierarchyConfig {
+        kind: HierarchyKind::Learned,
+        prior: 2.0,
+        keep_bonus: 0.5,
+        large_penalty: 0.3,
+        ..h4.cfg.clone()
+    };
+    assert_eq!(cfg.decide_every(), SCRIPTED_DECIDE_EVERY);
+    let h = Hierarchy { cfg, ..h4 };
+    let arch = Arch {
+        graph: false,
+        per_robot: false,
+        encoder: Encoder::Mlp,
+        embed_dim: 8,
+        obs_norm: false,
+        hidden: vec![16],
+        agent_id: false,
+        gnn_dim: 8,
+        comm_radius: None,
+        dist: crate::dist::DistKind::Normal,
+        init_log_std: 0.0,
+        max_log_std: 20.0,
+        seed: 0,
+    };
+    let vb = candle_nn::VarBuilder::zeros(DType::F32, &Device::Cpu);
+    let high = HighLevelActor::new(vb, &arch, &h).unwrap();
+    let plan = Plan {
+        assignment: vec![0, 1, -1, 1],
+        age: 3,
+        delivered: 0,
+    };
+    let raw = vec![0.0; h.agents() * h.obs_dim()];
+    let mut obs = vec![0.0; h.agents() * h.hl_dim()];
+    h.hl_obs(&raw, &view, &plan, &mut obs);
+    let prior = Prior::of(h.config()).unwrap();
+    let hd = h.hl_dim();
+    let box1 = &obs[hd + h.hl_mask_offset(1)..][..HL_PER_BOX];
+    assert!(
+        (prior.cost(box1) - 1.05).abs() < 1e-5,
+        "{}",
+        prior.cost(box1)
+    );
+    let lp = high.log_probs(&obs).unwrap();
+    let c = h.hl_choices();
+    for i in 0..h.agents() {
+        // Log-probabilities differ from −prior × cost by one constant per robot.
+        let row = &lp[i * c..(i + 1) * c];
+        let cost = |b: usize| prior.cost(&obs[i * hd + h.hl_mask_offset(b)..][..HL_PER_BOX]);
+        for b in 1..h.boxes() {
+            let want = -2.0 * (cost(b) - cost(0));
+            assert!((row[b] - row[0] - want).abs() < 1e-4, "robot {i} box {b}");
+        }
+        let none = -2.0 * (Prior::NONE_COST - cost(0));
+        assert!(
+            (row[h.boxes()] - row[0] - none).abs() < 1e-2,
+            "robot {i} none"
+        );
+    }
+    let mut joint = h.joint_assign(&view, &lp);
+    h.fill_idle(&view, &mut joint, |_, _| true);
+    assert_eq!(joint, h.scripted_assign(&view, &plan.assignment));
+    // Without the prior the same network scores every choice alike.
+    let plain = Hierarchy {
+        cfg: HierarchyConfig {
+            prior: 0.0,
+            ..h.cfg.clone()
+        },
+        ..h
+    };
+    let vb = candle_nn::VarBuilder::zeros(DType::F32, &Device::Cpu);
+    let flat = HighLevelActor::new(vb, &arch, &plain).unwrap();
+    let lp = flat.log_probs(&obs).unwrap();
+    assert!(lp[..c].iter().all(|&l| (l - lp[0]).abs() < 1e-6));
+}
