@@ -465,10 +465,12 @@ impl TrainConfig {
                 format!("must be a number ≥ 0, got {}", h.teacher_weight()),
             );
         }
-        if !(h.prior.is_finite() && h.prior >= 0.0) {
+        // Above 50, "none" (−prior × the idle cost of 100 m) would fall to the joint
+        // decision's masked score (−1e4) and never be chosen, even when nothing else fits.
+        if !(h.prior.is_finite() && (0.0..=50.0).contains(&h.prior)) {
             return bad(
                 "hierarchy.prior",
-                format!("must be a number ≥ 0, got {}", h.prior),
+                format!("must be a number in [0, 50], got {}", h.prior),
             );
         }
         if !(h.teacher_frac.is_finite() && h.teacher_frac > 0.0) {

@@ -734,7 +734,7 @@ fn warehouse_defaults_are_the_documented_ones() {
     let l = cfg("warehouse", "ippo", &["hierarchy.kind=learned"]);
     assert_eq!(
         (l.hierarchy.prior, l.hierarchy.decide_every),
-        (2.0, Some(25))
+        (10.0, Some(25))
     );
     let l = cfg(
         "warehouse",
@@ -742,13 +742,23 @@ fn warehouse_defaults_are_the_documented_ones() {
         &["hierarchy.kind=learned", "hierarchy.prior=0"],
     );
     assert_eq!(l.hierarchy.decide_every, Some(100));
-    let neg = TrainConfig::resolve(
-        Some("warehouse"),
-        None,
-        None,
-        &["hierarchy.kind=learned".into(), "hierarchy.prior=-1".into()],
-    );
-    assert!(neg.unwrap_err().to_string().contains("hierarchy.prior"));
+    for bad in ["-1", "60"] {
+        let e = TrainConfig::resolve(
+            Some("warehouse"),
+            None,
+            None,
+            &[
+                "hierarchy.kind=learned".into(),
+                format!("hierarchy.prior={bad}"),
+            ],
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("hierarchy.prior") && e.contains("[0, 50]"),
+            "{e}"
+        );
+    }
     let k = cfg(
         "warehouse",
         "ippo",

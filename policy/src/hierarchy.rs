@@ -349,7 +349,7 @@ impl Default for HierarchyConfig {
             teacher_coef: None,
             teacher_frac: 1.0,
             ent_coef: 0.01,
-            prior: 2.0,
+            prior: 10.0,
             sub_goals: true,
             idle: IdleHelp::Any,
             train_idle: IdleHelp::Any,

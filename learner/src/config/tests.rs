@@ -139,7 +139,7 @@ fn an_old_learned_config_resumes_without_the_keys_it_predates() {
             c.hierarchy.teacher_coef,
             c.hierarchy.prior
         ),
-        (Some(true), Some(1.0), 2.0)
+        (Some(true), Some(1.0), 10.0)
     );
     let mut saved = serde_json::to_value(&c).unwrap();
     let h = saved["hierarchy"].as_object_mut().unwrap();
