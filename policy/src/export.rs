@@ -246,9 +246,15 @@ fn high_graph(high: &HighLevelActor, h: &Hierarchy, env: &EnvSpec) -> Result<Gra
             let cost = b.add(&cost, &k);
             let cost = b.add(&cost, &bl);
             let cost = b.add(&cost, &l);
-            let none = b.slice(&cost, 2, 0, 1);
-            let none = b.mul_scalar(&none, 0.0);
-            let none = b.add_scalar(&none, crate::hierarchy::Prior::NONE_COST);
+            // `Prior::none_cost`: the margin above the costliest box, or above 0.
+            let per_box: Vec<String> = (0..offsets.len())
+                .map(|k| b.slice(&cost, 2, k, k + 1))
+                .collect();
+            let zero = b.scalar(0.0);
+            let mut args: Vec<&str> = per_box.iter().map(String::as_str).collect();
+            args.push(&zero);
+            let none = b.op("Max", &args, vec![]);
+            let none = b.add_scalar(&none, crate::hierarchy::Prior::NONE_MARGIN);
             let cost = b.concat(&[&cost, &none], 2);
             let prior = b.mul_scalar(&cost, -p.weight);
             b.add(&logits, &prior)
@@ -472,7 +478,8 @@ fn high_level_json(h: &Hierarchy, info: &ExportInfo) -> Value {
             v["pair_large"] = json!(c.pair_large);
             v["choices"] = json!(h.hl_choices());
             v["prior"] = json!({"weight": c.prior,
-                "what": "inside the model: each logit is the network's output minus weight * the scripted cost of that robot on that box (goal_weight, keep_bonus, blocked_penalty and large_penalty below; none at the idle cost, 100), read from the high level's observation",
+                "what": "inside the model: each logit is the network's output minus weight * the scripted cost of that robot on that box (goal_weight, keep_bonus, blocked_penalty and large_penalty below), read from the high level's observation; none costs none_margin more than the robot's costliest box (a box it cannot choose costs 0)",
+                "none_margin": crate::hierarchy::Prior::NONE_MARGIN,
                 "goal_weight": c.goal_weight,
                 "keep_bonus": c.keep_bonus,
                 "blocked_penalty": c.blocked_penalty,

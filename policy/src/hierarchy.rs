@@ -212,8 +212,9 @@ pub struct Prior {
 }
 
 impl Prior {
-    /// The cost of choosing "none": the scripted level's cost of an idle robot.
-    pub const NONE_COST: f32 = IDLE_COST;
+    /// Metres by which "none" costs more than a robot's costliest box
+    /// ([`Prior::none_cost`]).
+    pub const NONE_MARGIN: f32 = 1.0;
 
     /// The prior of a learned level under `cfg`; `None` for another kind or a weight of 0.
     pub fn of(cfg: &HierarchyConfig) -> Option<Self> {
@@ -236,6 +237,17 @@ impl Prior {
         f[REL_X].hypot(f[REL_Y]) + self.goal_weight * f[TO_GOAL] * share - self.keep_bonus * f[MINE]
             + self.blocked_penalty * f[BLOCKED]
             + self.large_penalty * f[LARGE]
+    }
+
+    /// The cost of "none" for a robot whose boxes cost `costs` (every box, in box order; one
+    /// that cannot be chosen has all-zero floats, so costs 0): [`Prior::NONE_MARGIN`] above
+    /// the largest, or above 0 when every one is below. Every box then beats "none" for every
+    /// robot, so the joint decision leaves
+    /// a robot without a box only when no slot is left, as the scripted level does with its
+    /// idle cost of 100 m; a fixed 100 m would put a forced "none" at a log-probability near
+    /// −100 × `weight`, below what a peer's chunk may carry.
+    pub fn none_cost(costs: &[f32]) -> f32 {
+        costs.iter().copied().fold(0.0_f32, f32::max) + Self::NONE_MARGIN
     }
 }
 
@@ -385,7 +397,7 @@ pub mod hl_field {
 }
 
 /// The scripted assigner's cost (m) of leaving a robot idle, and of each broken pair.
-pub(crate) const IDLE_COST: f32 = 100.0;
+const IDLE_COST: f32 = 100.0;
 /// A joint decision's score at or below which a choice is masked (the categorical gives a
 /// masked choice a log-probability near −1e9).
 pub const MASKED_SCORE: f32 = -1.0e4;

@@ -663,8 +663,11 @@ impl HighLevelActor {
             + col(MINE)?.affine(-f64::from(p.keep_bonus), 0.0)?
             + col(BLOCKED)?.affine(f64::from(p.blocked_penalty), 0.0)?
             + large.affine(f64::from(p.large_penalty), 0.0)?)?;
-        let rows = flat.dim(0)?;
-        let none = Tensor::full(crate::hierarchy::Prior::NONE_COST, (rows, 1), flat.device())?;
+        // `Prior::none_cost`: the margin above the costliest box, or above 0.
+        let none = cost
+            .max_keepdim(1)?
+            .relu()?
+            .affine(1.0, f64::from(crate::hierarchy::Prior::NONE_MARGIN))?;
         let cost = Tensor::cat(&[&cost, &none], 1)?;
         Ok(Some(cost.affine(-f64::from(p.weight), 0.0)?))
     }

@@ -358,8 +358,8 @@ impl Hierarchy {
                 .count() as f32;
             // The scripted level's idle robot costs IDLE_COST, so a broken pair at that cost
             // never beats it; a joint decision's idle score is a log-probability, which can be
-            // lower (−prior × IDLE_COST under `hierarchy.prior`), so there a broken pair costs
-            // as much as a forbidden slot. The plan with no pairs never breaks one.
+            // lower, so there a broken pair costs as much as a forbidden slot. The plan with no
+            // pairs never breaks one.
             let broken_cost = if idle_for_all {
                 FORBIDDEN_COST
             } else {

@@ -481,11 +481,15 @@ fn the_prior_makes_an_untrained_learned_level_decide_as_the_scripted_one() {
             let want = -2.0 * (cost(b) - cost(0));
             assert!((row[b] - row[0] - want).abs() < 1e-4, "robot {i} box {b}");
         }
-        let none = -2.0 * (Prior::NONE_COST - cost(0));
+        let costs: Vec<f32> = (0..h.boxes()).map(cost).collect();
+        let none = -2.0 * (Prior::none_cost(&costs) - cost(0));
         assert!(
-            (row[h.boxes()] - row[0] - none).abs() < 1e-2,
+            (row[h.boxes()] - row[0] - none).abs() < 1e-4,
             "robot {i} none"
         );
+        // By hand: "none" costs 1 m more than the costliest box.
+        let top = costs.iter().copied().fold(f32::MIN, f32::max);
+        assert!((Prior::none_cost(&costs) - top - 1.0).abs() < 1e-6);
     }
     let mut joint = h.joint_assign(&view, &lp);
     h.fill_idle(&view, &mut joint, |_, _| true);
