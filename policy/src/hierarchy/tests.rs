@@ -494,6 +494,27 @@ fn the_prior_makes_an_untrained_learned_level_decide_as_the_scripted_one() {
     let mut joint = h.joint_assign(&view, &lp);
     h.fill_idle(&view, &mut joint, |_, _| true);
     assert_eq!(joint, h.scripted_assign(&view, &plan.assignment));
+    // At the largest weight a config allows (50), a forced "none" keeps a log-probability
+    // that a chunk may carry (the learner refuses one below −1000).
+    let strong = Hierarchy {
+        cfg: HierarchyConfig {
+            prior: 50.0,
+            ..h.cfg.clone()
+        },
+        ..h.clone()
+    };
+    let vb = candle_nn::VarBuilder::zeros(DType::F32, &Device::Cpu);
+    let lp50 = HighLevelActor::new(vb, &arch, &strong)
+        .unwrap()
+        .log_probs(&obs)
+        .unwrap();
+    for i in 0..h.agents() {
+        assert!(
+            lp50[i * c + h.boxes()] > -1000.0,
+            "robot {i}: {}",
+            lp50[i * c + h.boxes()]
+        );
+    }
     // Without the prior the same network scores every choice alike.
     let plain = Hierarchy {
         cfg: HierarchyConfig {
