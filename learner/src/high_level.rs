@@ -118,7 +118,7 @@ impl HighLearner {
             opt,
             value_rms: RunningMeanStd::new(1),
             spec,
-            none: h.boxes(),
+            none: h.hl_choices() - 1,
         }))
     }
 

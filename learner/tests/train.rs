@@ -913,87 +913,108 @@ fn sharded_minibatches_give_the_single_pass_update() {
 /// The joint decision (`hierarchy.joint`), sampled as in training: no small box gets two
 /// robots, a large box none or exactly two, nothing is forced, and each robot's recorded
 /// log-probability is its own categorical's at the choice the solver gave it (what PPO's ratio
-/// is computed from).
+/// is computed from). On warehouse-clutter a choice is a box and one of its routes: the robots
+/// on one box record the same route, the one the plan pushes the box along.
 #[test]
 fn a_joint_decision_obeys_the_pairing_rules_and_records_each_robots_own_choice() {
     use boxpush_policy::agent::build_agent;
     use boxpush_policy::hierarchy::Plan;
     use boxpush_policy::model::{HL_ACTOR, HighLevelActor};
     use rand::SeedableRng;
-    let c = cfg(
-        "warehouse",
-        "ippo",
-        &["hierarchy.kind=learned", "hierarchy.joint=true"],
-    );
-    let (scenario, _) = scenario_for(&c).unwrap();
-    let spec = scenario.spec().clone();
-    // The rollout workers' settings (spare robots on any box, `train_idle`).
-    let (vm, agent) = build_agent(&c.arch(), &spec, &c.hierarchy.for_training()).unwrap();
-    let h = agent.hierarchy().unwrap().clone();
-    let vb =
-        candle_nn::VarBuilder::from_varmap(&vm, candle_core::DType::F32, &candle_core::Device::Cpu);
-    let high = HighLevelActor::new(vb.pp(HL_ACTOR), &c.arch(), &h).unwrap();
-    let envs = 8;
-    let mut env = boxpush_sim::VecEnv::new(
-        scenario,
-        boxpush_sim::VecEnvConfig {
-            num_envs: envs,
-            seed: 3,
-            ..Default::default()
-        },
-    )
-    .unwrap();
-    let mut plans = vec![Plan::default(); envs];
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
-    let (n, per_env, choices) = (spec.agents, spec.agents * spec.obs_dim, h.hl_choices());
-    let (mut decisions, mut paired, mut none) = (0, 0, 0);
-    for _ in 0..120 {
-        let (step, _) = agent.act(&env.obs, &mut plans, &mut rng, false).unwrap();
-        for d in &step.decisions {
-            decisions += 1;
-            let view = h.view(&env.obs[d.env * per_env..(d.env + 1) * per_env]);
-            assert_eq!(d.forced, vec![false; n]);
-            for b in 0..h.boxes() {
-                let on = d.actions.iter().filter(|&&a| a as usize == b).count();
-                match view.boxes[b] {
-                    None => assert_eq!(on, 0, "box {b} cannot be chosen"),
-                    Some(v) if v.large => {
-                        assert!(on == 0 || on == 2, "large box {b} has {on} robots");
-                        paired += usize::from(on == 2);
+    for scenario_name in ["warehouse", "warehouse-clutter"] {
+        let c = cfg(
+            scenario_name,
+            "ippo",
+            &["hierarchy.kind=learned", "hierarchy.joint=true"],
+        );
+        let (scenario, _) = scenario_for(&c).unwrap();
+        let spec = scenario.spec().clone();
+        // The rollout workers' settings (spare robots on any box, `train_idle`).
+        let (vm, agent) = build_agent(&c.arch(), &spec, &c.hierarchy.for_training()).unwrap();
+        let h = agent.hierarchy().unwrap().clone();
+        assert_eq!(h.routes(), if scenario_name == "warehouse" { 1 } else { 2 });
+        let vb = candle_nn::VarBuilder::from_varmap(
+            &vm,
+            candle_core::DType::F32,
+            &candle_core::Device::Cpu,
+        );
+        let high = HighLevelActor::new(vb.pp(HL_ACTOR), &c.arch(), &h).unwrap();
+        let envs = 8;
+        let mut env = boxpush_sim::VecEnv::new(
+            scenario,
+            boxpush_sim::VecEnvConfig {
+                num_envs: envs,
+                seed: 3,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        let mut plans = vec![Plan::default(); envs];
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let (n, per_env, choices) = (spec.agents, spec.agents * spec.obs_dim, h.hl_choices());
+        let (mut decisions, mut paired, mut none, mut second) = (0, 0, 0, 0);
+        for _ in 0..120 {
+            let (step, _) = agent.act(&env.obs, &mut plans, &mut rng, false).unwrap();
+            for d in &step.decisions {
+                decisions += 1;
+                let view = h.view(&env.obs[d.env * per_env..(d.env + 1) * per_env]);
+                assert_eq!(d.forced, vec![false; n]);
+                let box_of = |a: f32| h.choice_box(a as usize);
+                for b in 0..h.boxes() {
+                    let on: Vec<usize> = (0..n)
+                        .filter(|&i| box_of(d.actions[i]) == Some(b))
+                        .collect();
+                    match view.boxes[b] {
+                        None => assert!(on.is_empty(), "box {b} cannot be chosen"),
+                        Some(v) if v.large => {
+                            assert!(on.is_empty() || on.len() == 2, "large box {b}: {on:?}");
+                            paired += usize::from(on.len() == 2);
+                        }
+                        Some(_) => assert!(on.len() <= 1, "small box {b}: {on:?}"),
                     }
-                    Some(_) => assert!(on <= 1, "small box {b} has {on} robots"),
+                    // One route per box, and the plan pushes the box along it.
+                    for &i in &on {
+                        let k = h.choice_route(d.actions[i] as usize);
+                        assert_eq!(k, h.choice_route(d.actions[on[0]] as usize));
+                        let via = plans[d.env].via.get(b).copied().unwrap_or(0);
+                        assert_eq!(usize::from(via), k, "box {b}");
+                        second += usize::from(k == 1);
+                    }
+                }
+                none += d
+                    .actions
+                    .iter()
+                    .filter(|&&a| a as usize == choices - 1)
+                    .count();
+                let lp = high.log_probs(&d.obs).unwrap();
+                for i in 0..n {
+                    let want = lp[i * choices + d.actions[i] as usize];
+                    assert!((d.logp[i] - want).abs() < 1e-5, "{} vs {want}", d.logp[i]);
+                }
+                // A robot that chose none helps push (the scripted level's rule): with a box
+                // in view, every robot is on one.
+                let plan = &plans[d.env].assignment;
+                assert_eq!(plan.len(), n);
+                if view.boxes.iter().any(Option::is_some) {
+                    assert!(plan.iter().all(|&b| b >= 0), "{plan:?}");
+                }
+                for (&got, &chose) in plan.iter().zip(&d.actions) {
+                    if let Some(b) = box_of(chose) {
+                        assert_eq!(got, b as i32);
+                    }
                 }
             }
-            none += d
-                .actions
-                .iter()
-                .filter(|&&a| a as usize == h.boxes())
-                .count();
-            let lp = high.log_probs(&d.obs).unwrap();
-            for i in 0..n {
-                let want = lp[i * choices + d.actions[i] as usize];
-                assert!((d.logp[i] - want).abs() < 1e-5, "{} vs {want}", d.logp[i]);
-            }
-            // A robot that chose none helps push (the scripted level's rule): with a box in
-            // view, every robot is on one.
-            let plan = &plans[d.env].assignment;
-            assert_eq!(plan.len(), n);
-            if view.boxes.iter().any(Option::is_some) {
-                assert!(plan.iter().all(|&b| b >= 0), "{plan:?}");
-            }
-            for (&got, &chose) in plan.iter().zip(&d.actions) {
-                if (chose as usize) < h.boxes() {
-                    assert_eq!(got, chose as i32);
-                }
-            }
+            env.step(&step.actions).unwrap();
         }
-        env.step(&step.actions).unwrap();
+        assert!(
+            decisions >= envs,
+            "every env decides at its start: {decisions}"
+        );
+        eprintln!(
+            "{scenario_name}: {decisions} decisions, {paired} pairs on large boxes, {none} robots \
+             on none, {second} robots on a box's second route"
+        );
     }
-    assert!(
-        decisions >= envs,
-        "every env decides at its start: {decisions}"
-    );
-    eprintln!("{decisions} decisions, {paired} pairs on large boxes, {none} robots on none");
 }
 
 /// The annealed rate, by hand: 1e-3 over 4 planned updates falls to 7.5e-4 after one; when

@@ -240,8 +240,8 @@ impl Agent {
                     let joint = h.config().joint();
                     let (choices, logp, assigned) = if joint {
                         let views: Vec<&TeamView> = due.iter().map(|&e| &views[e]).collect();
-                        let (c, l, a) = decide_jointly(h, high, &obs, &views, rng, deterministic)?;
-                        (c, l, Some(a))
+                        let d = decide_jointly(h, high, &obs, &views, rng, deterministic)?;
+                        (d.choices, d.logp, Some((d.assigned, d.via)))
                     } else {
                         let (c, l) = high.act(&obs, rng, deterministic)?;
                         (c, l, None)
@@ -249,8 +249,8 @@ impl Agent {
                     // Only sampled acting feeds training: eval and the mode skip the teacher.
                     let with_teacher = h.config().teacher_weight() > 0.0 && !deterministic;
                     for (k, &e) in due.iter().enumerate() {
-                        let (a, forced) = match &assigned {
-                            Some(a) => (a[k * n..(k + 1) * n].to_vec(), vec![false; n]),
+                        let (a, forced, via) = match &assigned {
+                            Some((a, via)) => (a[k].clone(), vec![false; n], via[k].clone()),
                             None => resolve(h, &views[e], &choices[k * n..(k + 1) * n]),
                         };
                         // What the scripted level would decide here, from the same plan. (For
@@ -259,12 +259,13 @@ impl Agent {
                         let teacher = if with_teacher {
                             h.scripted_assign(&views[e], &plans[e].assignment)
                                 .iter()
-                                .map(|&b| if b < 0 { h.boxes() as f32 } else { b as f32 })
+                                .map(|&b| h.choice_of(usize::try_from(b).ok(), 0) as f32)
                                 .collect()
                         } else {
                             Vec::new()
                         };
                         h.commit(&views[e], &mut plans[e], a);
+                        plans[e].via = via;
                         decisions.push(Decision {
                             env: e,
                             obs: obs[k * hd..(k + 1) * hd].to_vec(),
@@ -297,22 +298,25 @@ impl Agent {
         let view = h.view(raw_env);
         let mut p = plan.clone();
         if h.needs_decision(&view, &p) {
-            let a = match &self.high {
-                None => h.scripted_assign(&view, &p.assignment),
+            let (a, via) = match &self.high {
+                None => (h.scripted_assign(&view, &p.assignment), Vec::new()),
                 Some(high) => {
                     let mut obs = vec![0.0; h.hl_dim() * self.agents];
                     h.hl_obs(raw_env, &view, &p, &mut obs);
                     // The mode: the RNG is not drawn from.
                     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
                     if h.config().joint() {
-                        decide_jointly(h, high, &obs, &[&view], &mut rng, true)?.2
+                        let mut d = decide_jointly(h, high, &obs, &[&view], &mut rng, true)?;
+                        (d.assigned.remove(0), d.via.remove(0))
                     } else {
                         let (c, _) = high.act(&obs, &mut rng, true)?;
-                        resolve(h, &view, &c).0
+                        let (a, _, via) = resolve(h, &view, &c);
+                        (a, via)
                     }
                 }
             };
             h.commit(&view, &mut p, a);
+            p.via = via;
         }
         let mut out = vec![0.0; h.ll_dim() * self.agents];
         h.low_level(raw_env, &view, &p, &mut out);
@@ -341,12 +345,22 @@ impl Agent {
     }
 }
 
+/// A learned decision for some envs: per robot, its choice (as f32) and that choice's
+/// log-probability, `[E·N]`; per env, the assignment and each box's route.
+struct Decided {
+    choices: Vec<f32>,
+    logp: Vec<f32>,
+    assigned: Vec<Vec<i32>>,
+    via: Vec<Vec<u8>>,
+}
+
 /// The learned high level's joint decision (`hierarchy.joint`) for the envs of `views`, whose
 /// high-level observations `obs` are `[E, N, hl_dim]`: every choice's log-probability, plus
-/// standard Gumbel noise when sampling, scores [`Hierarchy::joint_assign`]. Returns the choices
-/// `[E·N]` (box index, or the number of boxes for none, as f32), each one's log-probability
-/// under the robot's own categorical (what PPO trains on), and the assignment, where a robot
-/// that chose none helps push ([`Hierarchy::fill_idle`]).
+/// standard Gumbel noise when sampling, is folded to each box's best route
+/// ([`Hierarchy::fold_routes`]) and scores [`Hierarchy::joint_assign`]. Returns the choices
+/// (a box along the route the lowest-numbered robot on it chose, or "none"), each one's
+/// log-probability under the robot's own categorical (what PPO trains on), and the assignment,
+/// where a robot that chose none helps push ([`Hierarchy::fill_idle`]).
 fn decide_jointly(
     h: &Hierarchy,
     high: &HighLevelActor,
@@ -354,8 +368,8 @@ fn decide_jointly(
     views: &[&TeamView],
     rng: &mut impl Rng,
     deterministic: bool,
-) -> Result<(Vec<f32>, Vec<f32>, Vec<i32>)> {
-    let (n, c) = (h.agents(), h.hl_choices());
+) -> Result<Decided> {
+    let (n, c, nb) = (h.agents(), h.hl_choices(), h.boxes());
     let table = high.log_probs(obs)?;
     if table.len() != views.len() * n * c {
         return Err(PolicyError::shape(
@@ -364,9 +378,12 @@ fn decide_jointly(
             format!("{} floats", table.len()),
         ));
     }
-    let mut choices = Vec::with_capacity(views.len() * n);
-    let mut logp = Vec::with_capacity(views.len() * n);
-    let mut assigned = Vec::with_capacity(views.len() * n);
+    let mut out = Decided {
+        choices: Vec::with_capacity(views.len() * n),
+        logp: Vec::with_capacity(views.len() * n),
+        assigned: Vec::with_capacity(views.len()),
+        via: Vec::with_capacity(views.len()),
+    };
     for (k, view) in views.iter().enumerate() {
         let lp = &table[k * n * c..(k + 1) * n * c];
         let scores: Vec<f32> = if deterministic {
@@ -379,34 +396,38 @@ fn decide_jointly(
                 })
                 .collect()
         };
-        let mut a = h.joint_assign(view, &scores);
+        let (folded, best) = h.fold_routes(&scores);
+        let mut a = h.joint_assign(view, &folded);
+        let via = h.routes_of(&a, |i, b| best[i * nb + b]);
         for (i, &b) in a.iter().enumerate() {
-            let choice = usize::try_from(b).unwrap_or(h.boxes());
-            choices.push(choice as f32);
-            logp.push(lp[i * c + choice]);
+            let bx = usize::try_from(b).ok();
+            let route = bx.map_or(0, |b| via.get(b).copied().map_or(0, usize::from));
+            let choice = h.choice_of(bx, route);
+            out.choices.push(choice as f32);
+            out.logp.push(lp[i * c + choice]);
         }
-        // A robot that chose none helps, as in the scripted level.
-        h.fill_idle(view, &mut a, |i, b| lp[i * c + b] > MASKED_SCORE);
-        assigned.extend(a);
+        // A robot that chose none helps, as in the scripted level, on a box it may choose.
+        let (open, _) = h.fold_routes(lp);
+        h.fill_idle(view, &mut a, |i, b| open[i * (nb + 1) + b] > MASKED_SCORE);
+        out.assigned.push(a);
+        out.via.push(via);
     }
-    Ok((choices, logp, assigned))
+    Ok(out)
 }
 
-/// The assignment a learned decision makes: each robot's choice (box index, or the number of
-/// boxes for none), with large boxes' pairs completed when `pair_large` is on. Returns it and
-/// which choices were overridden.
-fn resolve(h: &Hierarchy, view: &TeamView, choices: &[f32]) -> (Vec<i32>, Vec<bool>) {
+/// The assignment a learned decision makes: each robot's choice (a box along a route, or
+/// "none"), with large boxes' pairs completed when `pair_large` is on. Returns it, which
+/// choices were overridden, and each box's route (the lowest-numbered robot's choice).
+fn resolve(h: &Hierarchy, view: &TeamView, choices: &[f32]) -> (Vec<i32>, Vec<bool>, Vec<u8>) {
     let mut a: Vec<i32> = choices
         .iter()
-        .map(|&c| {
-            let c = c as usize;
-            if c < h.boxes() { c as i32 } else { -1 }
-        })
+        .map(|&c| h.choice_box(c as usize).map_or(-1, |b| b as i32))
         .collect();
+    let via = h.routes_of(&a, |i, _| h.choice_route(choices[i] as usize));
     let forced = if h.config().pair_large {
         h.pair_up(view, &mut a)
     } else {
         vec![false; a.len()]
     };
-    (a, forced)
+    (a, forced, via)
 }

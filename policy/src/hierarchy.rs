@@ -41,6 +41,9 @@
 //!   log-probabilities (Gumbel-perturbed when sampling) are the scores of the same slot
 //!   assignment the scripted level solves ([`Hierarchy::joint_assign`]), so the team decides
 //!   at once.
+//!   On a floor with shelves a choice is a box and one of its [`ROUTES`] candidate routes
+//!   (`choose_waypoints`, [`Hierarchy::route_via`]): around the shelves, or around the shelves
+//!   and the other boxes; the plan carries each box's route (`Plan::via`).
 
 mod assign;
 mod decide;
@@ -181,6 +184,13 @@ pub struct HierarchyConfig {
     /// measure the route's length. `false`, or no shelves: the goal and straight lines.
     #[serde(default = "yes")]
     pub sub_goals: bool,
+    /// Learned, on a floor with shelves (with `sub_goals`): each choice is a box *and* the
+    /// route it is pushed along, one of [`ROUTES`] candidate waypoints: the next corner of its
+    /// route around the shelves (the scripted level's sub-goal), or the next corner of its
+    /// route around the shelves and the other boxes. The chosen waypoint is the box's sub-goal
+    /// until the next decision. `false`, or no shelves: a box, and the first route.
+    #[serde(default = "yes")]
+    pub choose_waypoints: bool,
     /// Which box a robot that a decision left without one joins ([`Hierarchy::fill_idle`]),
     /// in the policy (`eval`, `Policy.Act`, export). Unset: `any` (what checkpoints from
     /// before this key meant).
@@ -232,10 +242,17 @@ impl Prior {
     /// (half of a large box), less the keep bonus when the robot is on it, plus the blocked
     /// and large penalties.
     pub fn cost(&self, f: &[f32]) -> f32 {
+        self.cost_via(f, 0)
+    }
+
+    /// The same along candidate route `k` of the box ([`Hierarchy::route_via`]): its length
+    /// and its blocked flag are that route's ([`hl_field::route_fields`]).
+    pub fn cost_via(&self, f: &[f32], k: usize) -> f32 {
         use hl_field::*;
+        let (to_goal, blocked) = route_fields(k);
         let share = 1.0 - 0.5 * f[LARGE];
-        f[REL_X].hypot(f[REL_Y]) + self.goal_weight * f[TO_GOAL] * share - self.keep_bonus * f[MINE]
-            + self.blocked_penalty * f[BLOCKED]
+        f[REL_X].hypot(f[REL_Y]) + self.goal_weight * f[to_goal] * share - self.keep_bonus * f[MINE]
+            + self.blocked_penalty * f[blocked]
             + self.large_penalty * f[LARGE]
     }
 
@@ -363,6 +380,7 @@ impl Default for HierarchyConfig {
             ent_coef: 0.01,
             prior: 10.0,
             sub_goals: true,
+            choose_waypoints: true,
             idle: IdleHelp::Any,
             train_idle: IdleHelp::Any,
         }
@@ -394,6 +412,76 @@ pub mod hl_field {
     pub const TO_GOAL: usize = 7;
     /// 1 when the robot is on it now.
     pub const MINE: usize = 9;
+    /// With a choice of waypoints ([`super::Hierarchy::routes`] = 2), seven more floats per
+    /// box: the first route's waypoint relative to the box (x, y), the second route's (x, y),
+    /// the second route's length and blocked flag, and whether the second route differs from
+    /// the first (its choice's mask).
+    pub const SUB_X: usize = 10;
+    /// See [`SUB_X`].
+    pub const SUB_Y: usize = 11;
+    /// The second route's waypoint relative to the box, x.
+    pub const ALT_X: usize = 12;
+    /// The same, y.
+    pub const ALT_Y: usize = 13;
+    /// The second route's length to the goal.
+    pub const ALT_TO_GOAL: usize = 14;
+    /// 1 when the straight line to the second route's waypoint runs into another box.
+    pub const ALT_BLOCKED: usize = 15;
+    /// 1 when the second route is choosable (the box is, and its waypoint is not the first's).
+    pub const ALT_OPEN: usize = 16;
+    /// Floats per box with a choice of waypoints.
+    pub const WITH_ROUTES: usize = 17;
+
+    /// Where candidate route `k`'s length and blocked flag sit.
+    pub fn route_fields(k: usize) -> (usize, usize) {
+        if k == 0 {
+            (TO_GOAL, BLOCKED)
+        } else {
+            (ALT_TO_GOAL, ALT_BLOCKED)
+        }
+    }
+
+    /// Where candidate route `k`'s choice mask sits.
+    pub fn route_mask(k: usize) -> usize {
+        if k == 0 { 0 } else { ALT_OPEN }
+    }
+}
+
+/// Where, in the learned level's observation, one choice's scores come from
+/// ([`Hierarchy::hl_choice_offsets`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ChoiceOffsets {
+    /// The first of its box's floats ([`hl_field`] counts from here).
+    pub base: usize,
+    /// Its mask: 1 when it may be chosen.
+    pub mask: usize,
+    /// Its route's length to the goal.
+    pub to_goal: usize,
+    /// Its route's blocked flag.
+    pub blocked: usize,
+}
+
+/// Candidate waypoints per box when the learned level chooses them
+/// ([`HierarchyConfig::choose_waypoints`]).
+pub const ROUTES: usize = 2;
+
+/// Candidate routes per box among a learned level's choices under `cfg`, on a floor with
+/// shelves (`shelves`) or without ([`Hierarchy::routes`]); what admission checks chunks by.
+pub fn hl_routes(cfg: &HierarchyConfig, shelves: bool) -> usize {
+    if cfg.kind == HierarchyKind::Learned && cfg.choose_waypoints && cfg.sub_goals && shelves {
+        ROUTES
+    } else {
+        1
+    }
+}
+
+/// Floats per box of a learned level's observation with `routes` candidate routes.
+pub fn hl_per_box(routes: usize) -> usize {
+    if routes > 1 {
+        hl_field::WITH_ROUTES
+    } else {
+        HL_PER_BOX
+    }
 }
 
 /// The scripted assigner's cost (m) of leaving a robot idle, and of each broken pair.
@@ -422,6 +510,10 @@ pub struct Plan {
     pub age: u32,
     /// Boxes delivered at the last decision (bit b = box b).
     pub delivered: u64,
+    /// The route each box is pushed along (index into the learned level's candidate
+    /// waypoints, [`Hierarchy::route_via`]); empty, or a box beyond it: the first route.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub via: Vec<u8>,
 }
 
 impl Plan {
@@ -481,6 +573,8 @@ pub struct Hierarchy {
     pub(crate) sizes: Vec<f32>,
     /// Offset and count of the shelf tokens in the raw observation, if the scenario has any.
     pub(crate) shelf_block: Option<(usize, usize)>,
+    /// Candidate routes per box of the learned level's choices (1: the box alone).
+    routes: usize,
 }
 
 fn dist(a: [f32; 2], b: [f32; 2]) -> f32 {
@@ -518,6 +612,12 @@ impl Hierarchy {
                 .map(|s| s.offset)
                 .ok_or_else(|| PolicyError::MissingBlock { name: name.into() })
         };
+        let shelf_block = env
+            .obs_structure
+            .block("shelf")
+            .filter(|b| b.width == SHELF_WIDTH && b.count > 0)
+            .map(|b| (b.offset, b.count));
+        let routes = hl_routes(cfg, shelf_block.is_some());
         Ok(Some(Self {
             cfg: cfg.clone(),
             agents: env.agents,
@@ -531,11 +631,8 @@ impl Hierarchy {
             time_offset: find("self.time")?,
             half: env.arena_half,
             sizes: env.box_sizes.clone(),
-            shelf_block: env
-                .obs_structure
-                .block("shelf")
-                .filter(|b| b.width == SHELF_WIDTH && b.count > 0)
-                .map(|b| (b.offset, b.count)),
+            shelf_block,
+            routes,
         }))
     }
 
@@ -604,6 +701,35 @@ impl Hierarchy {
     /// Whether the scenario's observation carries shelves (sub-goals apply).
     pub fn has_shelves(&self) -> bool {
         self.shelf_block.is_some()
+    }
+
+    /// Candidate routes per box among the learned level's choices: [`ROUTES`] when it chooses
+    /// waypoints ([`HierarchyConfig::choose_waypoints`] on a floor with shelves), else 1.
+    pub fn routes(&self) -> usize {
+        self.routes
+    }
+
+    /// The box of learned choice `c` (`None` for "none"): choices are box-major, one per
+    /// candidate route of each box, then "none".
+    pub fn choice_box(&self, c: usize) -> Option<usize> {
+        (c < self.boxes * self.routes).then(|| c / self.routes)
+    }
+
+    /// The candidate route of learned choice `c` (0 for "none").
+    pub fn choice_route(&self, c: usize) -> usize {
+        if c < self.boxes * self.routes {
+            c % self.routes
+        } else {
+            0
+        }
+    }
+
+    /// The learned choice of box `b` (`None`: "none") along route `k`.
+    pub fn choice_of(&self, b: Option<usize>, k: usize) -> usize {
+        match b {
+            Some(b) => b * self.routes + k.min(self.routes - 1),
+            None => self.boxes * self.routes,
+        }
     }
 
     /// Robots per env.
@@ -707,6 +833,43 @@ impl Hierarchy {
         )
     }
 
+    /// Box `b`'s candidate route `k`: 0 is [`Hierarchy::route`]; 1 also goes around the other
+    /// boxes in view (as squares that hold any rotation, as the `heuristic-waypoints`
+    /// controller plans), so that a box can be steered past a jam instead of into it.
+    pub fn route_via(&self, view: &TeamView, b: usize, k: usize) -> Route {
+        let base = self.route(view, b);
+        let Some(v) = view.boxes.get(b).copied().flatten() else {
+            return base;
+        };
+        if k == 0 || !self.cfg.sub_goals || view.shelves.is_empty() {
+            return base;
+        }
+        let size = |k: usize| self.sizes.get(k).copied().unwrap_or(0.5);
+        let mut obstacles = view.shelves.clone();
+        obstacles.extend(
+            view.boxes
+                .iter()
+                .enumerate()
+                .filter(|&(o, _)| o != b)
+                .filter_map(|(o, ov)| {
+                    ov.map(|ov| {
+                        let h = size(o) * std::f32::consts::FRAC_1_SQRT_2;
+                        Shelf {
+                            centre: ov.pos,
+                            half: [h, h],
+                        }
+                    })
+                }),
+        );
+        boxpush_sim::plan::route(
+            &obstacles,
+            self.half,
+            v.pos,
+            v.goal,
+            boxpush_sim::scenarios::boxpush::box_clearance(size(b)),
+        )
+    }
+
     /// Whether `plan` must be re-decided for `view`.
     pub fn needs_decision(&self, view: &TeamView, plan: &Plan) -> bool {
         plan.assignment.len() != self.agents
@@ -722,6 +885,7 @@ impl Hierarchy {
     /// Records a new decision in `plan`.
     pub fn commit(&self, view: &TeamView, plan: &mut Plan, assignment: Vec<i32>) {
         plan.assignment = assignment;
+        plan.via.clear();
         plan.age = 0;
         plan.delivered = view.delivered;
     }
@@ -748,7 +912,8 @@ impl Hierarchy {
                 let goal = match sub_goals.iter().find(|(k, _)| *k == b) {
                     Some(&(_, g)) => g,
                     None => {
-                        let g = self.route(view, b).next;
+                        let k = plan.via.get(b).copied().unwrap_or(0);
+                        let g = self.route_via(view, b, usize::from(k)).next;
                         sub_goals.push((b, g));
                         g
                     }

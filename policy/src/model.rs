@@ -625,7 +625,8 @@ pub fn high_level_arch(base: &Arch) -> Arch {
 pub struct HighLevelActor {
     pub(crate) trunk: Trunk,
     pub(crate) spec: NetSpec,
-    mask_offsets: Vec<usize>,
+    /// Where each choice but "none" is read from ([`crate::hierarchy::Hierarchy::hl_choice_offsets`]).
+    choices: Vec<crate::hierarchy::ChoiceOffsets>,
     /// The scripted level's cost added to the logits (`hierarchy.prior`).
     pub(crate) prior: Option<crate::hierarchy::Prior>,
 }
@@ -638,32 +639,43 @@ impl HighLevelActor {
         Ok(Self {
             trunk,
             spec,
-            mask_offsets: (0..h.boxes()).map(|b| h.hl_mask_offset(b)).collect(),
+            choices: (0..h.hl_choices() - 1)
+                .map(|c| h.hl_choice_offsets(c))
+                .collect(),
             prior: crate::hierarchy::Prior::of(h.config()),
         })
     }
 
+    /// The columns `at(choice)` of flat observations `[rows, hl_dim]` → `[rows, choices − 1]`.
+    fn columns(
+        &self,
+        flat: &Tensor,
+        at: impl Fn(&crate::hierarchy::ChoiceOffsets) -> usize,
+    ) -> Result<Tensor> {
+        let idx: Vec<u32> = self.choices.iter().map(|c| at(c) as u32).collect();
+        let idx = Tensor::from_vec(idx, self.choices.len(), flat.device())?;
+        Ok(flat.index_select(&idx, 1)?)
+    }
+
     /// `−prior.weight` × the scripted cost of every choice for flat observations `[rows,
-    /// hl_dim]` → `[rows, boxes + 1]` ([`crate::hierarchy::Prior::cost`], "none" last).
+    /// hl_dim]` → `[rows, choices]` ([`crate::hierarchy::Prior::cost_via`], "none" last).
     fn prior_logits(&self, flat: &Tensor) -> Result<Option<Tensor>> {
         use crate::hierarchy::hl_field::*;
         let Some(p) = self.prior else {
             return Ok(None);
         };
-        let col = |f: usize| -> Result<Tensor> {
-            let idx: Vec<u32> = self.mask_offsets.iter().map(|&o| (o + f) as u32).collect();
-            let idx = Tensor::from_vec(idx, self.mask_offsets.len(), flat.device())?;
-            Ok(flat.index_select(&idx, 1)?)
-        };
+        let col = |f: usize| self.columns(flat, |c| c.base + f);
         let (rx, ry, large) = (col(REL_X)?, col(REL_Y)?, col(LARGE)?);
+        let to_goal = self.columns(flat, |c| c.to_goal)?;
+        let blocked = self.columns(flat, |c| c.blocked)?;
         let dist = (rx.sqr()? + ry.sqr()?)?.sqrt()?;
         let share = large.affine(-0.5, 1.0)?;
         let cost = (dist
-            + (col(TO_GOAL)? * share)?.affine(f64::from(p.goal_weight), 0.0)?
+            + (to_goal * share)?.affine(f64::from(p.goal_weight), 0.0)?
             + col(MINE)?.affine(-f64::from(p.keep_bonus), 0.0)?
-            + col(BLOCKED)?.affine(f64::from(p.blocked_penalty), 0.0)?
+            + blocked.affine(f64::from(p.blocked_penalty), 0.0)?
             + large.affine(f64::from(p.large_penalty), 0.0)?)?;
-        // `Prior::none_cost`: the margin above the costliest box, or above 0.
+        // `Prior::none_cost`: the margin above the costliest choice, or above 0.
         let none = cost
             .max_keepdim(1)?
             .relu()?
@@ -680,19 +692,21 @@ impl HighLevelActor {
         let pos = x.narrow(2, 0, 2)?;
         let logits = self.trunk.forward(&x, None, &pos, &pos)?;
         let rows = b * n;
-        let logits = logits.reshape((rows, self.mask_offsets.len() + 1))?;
+        let logits = logits.reshape((rows, self.choices.len() + 1))?;
         let flat = x.reshape((rows, self.spec.obs_dim))?;
         let logits = match self.prior_logits(&flat)? {
             Some(p) => (logits + p)?,
             None => logits,
         };
-        let mut cols: Vec<Tensor> = self
-            .mask_offsets
-            .iter()
-            .map(|&o| flat.narrow(1, o, 1))
-            .collect::<candle_core::Result<_>>()?;
-        cols.push(Tensor::ones((rows, 1), DTYPE, obs.device())?);
-        let mask = Tensor::cat(&cols, 1)?.ge(0.5)?.to_dtype(DTYPE)?;
+        let mask = Tensor::cat(
+            &[
+                &self.columns(&flat, |c| c.mask)?,
+                &Tensor::ones((rows, 1), DTYPE, obs.device())?,
+            ],
+            1,
+        )?
+        .ge(0.5)?
+        .to_dtype(DTYPE)?;
         Ok(ActionDist::Categorical(crate::dist::Categorical::new(
             &logits,
             Some(&mask),

@@ -360,6 +360,7 @@ pub fn check(full_name: &str, bytes: &[u8]) -> Result<(), BoundError> {
                 nested("plans.assignment"),
                 MAX_AGENTS,
             )?;
+            too_many(full_name, "plans.via", nested("plans.via"), MAX_AGENTS)?;
         }
         _ => {}
     }

@@ -376,6 +376,7 @@ mod tests {
             assignment: vec![2, -1, 0],
             age: 3,
             delivered: 5,
+            via: vec![1, 0, 0, 1],
         }];
         let req = pb::ActRequest {
             obs: (0..75).map(|i| i as f32 * 0.3 - 7.0).collect(),

@@ -20,7 +20,7 @@ use std::sync::Mutex;
 
 use boxpush_learner::config::TrainConfig;
 use boxpush_policy::dist::DistKind;
-use boxpush_policy::hierarchy::{HL_PER_BOX, HierarchyKind, HighReward};
+use boxpush_policy::hierarchy::{HierarchyKind, HighReward, hl_field, hl_per_box, hl_routes};
 use boxpush_policy::model::NetSpec;
 use boxpush_proto::pb;
 use boxpush_sim::Trajectory;
@@ -349,6 +349,8 @@ pub struct ChunkRules {
     group_size: usize,
     dist: DistKind,
     boxes: usize,
+    /// Candidate routes per box among a learned level's choices.
+    routes: usize,
     bounds: ChunkBounds,
 }
 
@@ -365,6 +367,7 @@ impl ChunkRules {
             group_size: cfg.rollout.group_size,
             dist: cfg.model.dist,
             boxes: cfg.env.small_boxes + cfg.env.large_boxes,
+            routes: hl_routes(&cfg.hierarchy, cfg.env.shelves.count > 0),
             bounds,
         }
     }
@@ -504,23 +507,25 @@ impl ChunkRules {
         over("high.obs", &h.obs, b.max_abs_obs)?;
         over("high.last_obs", &h.last_obs, b.max_abs_obs)?;
         over("high.rewards", &h.rewards, b.max_abs_reward)?;
-        let choices = (self.boxes + 1) as f32;
-        let own = h.dim.saturating_sub(self.boxes * HL_PER_BOX);
+        let (routes, per_box) = (self.routes, hl_per_box(self.routes));
+        let choices = (self.boxes * routes + 1) as f32;
+        let own = h.dim.saturating_sub(self.boxes * per_box);
         for (name, v) in [("high.actions", &h.actions), ("high.teacher", &h.teacher)] {
             for (i, &x) in v.iter().enumerate() {
                 if x < 0.0 || x >= choices || x.fract() != 0.0 {
                     return Err(format!(
-                        "{name}[{i}] = {x} is not one of the {choices} choices (a box index, or the number of boxes for none)",
+                        "{name}[{i}] = {x} is not one of the {choices} choices (a box along one of its {routes} routes, box-major, or the last for none)",
                     ));
                 }
-                // A box must be choosable (its flag in the decision's observation): the
-                // policy masks the others out, and their log-probability is not a number to
-                // train on.
-                let bx = x as usize;
-                let flag = own + bx * HL_PER_BOX;
+                // A box (and route) must be choosable (its flag in the decision's
+                // observation): the policy masks the others out, and their log-probability is
+                // not a number to train on.
+                let c = x as usize;
+                let (bx, k) = (c / routes, c % routes);
+                let flag = own + bx * per_box + hl_field::route_mask(k);
                 if bx < self.boxes && h.obs.get(i * h.dim + flag).is_some_and(|&f| f < 0.5) {
                     return Err(format!(
-                        "{name}[{i}] = {x} picks a box its decision's observation marks as not choosable"
+                        "{name}[{i}] = {x} picks a box or route its decision's observation marks as not choosable"
                     ));
                 }
             }

@@ -23,7 +23,7 @@ use tokio::sync::{Notify, oneshot, watch};
 use tonic::{Request, Response, Status};
 
 use boxpush_policy::agent::{Agent, build_agent, low_level_spec};
-use boxpush_policy::hierarchy::{HierarchyKind, Plan};
+use boxpush_policy::hierarchy::{Hierarchy, HierarchyKind, Plan};
 
 use boxpush_learner::config::TrainConfig;
 use boxpush_policy::model::{Arch, NetSpec, import};
@@ -71,6 +71,8 @@ pub struct PolicyState {
     leading: AtomicBool,
     turn: Notify,
     limits: ActLimits,
+    /// Candidate routes per box of the served high level (what a plan's `via` may hold).
+    routes: usize,
 }
 
 /// The lead of the batched forward, given back when dropped, however the leading call ends
@@ -111,6 +113,7 @@ impl PolicyState {
         limits: ActLimits,
     ) -> boxpush_policy::Result<Arc<Self>> {
         let spec = low_level_spec(&env, &cfg.hierarchy)?;
+        let routes = Hierarchy::new(&cfg.hierarchy, &env)?.map_or(1, |h| h.routes());
         Ok(Arc::new(Self {
             env,
             arch: cfg.arch(),
@@ -126,6 +129,7 @@ impl PolicyState {
                 max_batch: limits.max_batch.max(1),
                 ..limits
             },
+            routes,
         }))
     }
 
@@ -351,6 +355,16 @@ impl PolicySvc {
                 boxes
             )));
         }
+        let routes = s.routes as u32;
+        if let Some(p) = r.plans.iter().find(|p| {
+            !(p.via.is_empty() || p.via.len() == s.env.boxes) || p.via.iter().any(|&k| k >= routes)
+        }) {
+            return Err(Status::invalid_argument(format!(
+                "a plan's via {:?} is not one route index below {routes} per box ({} boxes)",
+                &p.via[..p.via.len().min(8)],
+                s.env.boxes
+            )));
+        }
         let envs = r.num_envs as usize;
         let plans: Vec<Plan> = if r.plans.is_empty() {
             vec![Plan::default(); envs]
@@ -456,6 +470,7 @@ fn plan_from_pb(p: pb::Plan) -> Plan {
         assignment: p.assignment,
         age: p.age,
         delivered: p.delivered,
+        via: p.via.into_iter().map(|k| k as u8).collect(),
     }
 }
 
@@ -464,6 +479,7 @@ fn plan_to_pb(p: Plan) -> pb::Plan {
         assignment: p.assignment,
         age: p.age,
         delivered: p.delivered,
+        via: p.via.into_iter().map(u32::from).collect(),
     }
 }
 
@@ -485,8 +501,18 @@ mod tests {
 
     /// [`served`] with config overrides (`key=value`).
     fn served_with(max_batch: usize, envs: usize, sets: &[&str]) -> (PolicySvc, Vec<Vec<f32>>) {
+        served_on("warehouse", max_batch, envs, sets)
+    }
+
+    /// [`served_with`] on another scenario.
+    fn served_on(
+        scenario: &str,
+        max_batch: usize,
+        envs: usize,
+        sets: &[&str],
+    ) -> (PolicySvc, Vec<Vec<f32>>) {
         let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
-        let cfg = TrainConfig::resolve(Some("warehouse"), None, None, &sets).unwrap();
+        let cfg = TrainConfig::resolve(Some(scenario), None, None, &sets).unwrap();
         let (sc, spec) = scenario_for(&cfg).unwrap();
         let learner = Learner::new(cfg.clone(), spec).unwrap();
         let (_tx, rx) = watch::channel(Arc::new(Published {
@@ -598,5 +624,48 @@ mod tests {
             );
             assert_eq!((info.scenario.as_str(), info.agents), ("warehouse", 4));
         }
+    }
+
+    /// A learned level that chooses waypoints hands each box's route back in the plan, takes
+    /// it again on the next call, and refuses a route it does not have; choosing boxes only,
+    /// its plans carry no routes.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn plans_carry_each_boxs_route_and_a_bad_route_is_refused() {
+        let act = |svc: PolicySvc, obs: Vec<f32>, plans: Vec<pb::Plan>| async move {
+            svc.act(Request::new(pb::ActRequest {
+                obs,
+                num_envs: 1,
+                deterministic: true,
+                seed: 0,
+                plans,
+            }))
+            .await
+        };
+        let (svc, obs) = served_on("warehouse-clutter", 1, 1, &["hierarchy.kind=learned"]);
+        let r = act(svc.clone(), obs[0].clone(), vec![]).await.unwrap();
+        let plan = r.into_inner().plans.remove(0);
+        assert_eq!(plan.via.len(), 6, "one route per box: {plan:?}");
+        assert!(plan.via.iter().all(|&k| k < 2), "{plan:?}");
+        let again = act(svc.clone(), obs[0].clone(), vec![plan.clone()]).await;
+        assert_eq!(again.unwrap().into_inner().plans[0].via.len(), 6);
+        for via in [vec![2; 6], vec![0; 5]] {
+            let bad = pb::Plan {
+                via,
+                ..plan.clone()
+            };
+            let e = act(svc.clone(), obs[0].clone(), vec![bad])
+                .await
+                .unwrap_err();
+            assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e}");
+            assert!(e.message().contains("via"), "{e}");
+        }
+        let (boxes_only, obs) = served_on(
+            "warehouse-clutter",
+            1,
+            1,
+            &["hierarchy.kind=learned", "hierarchy.choose_waypoints=false"],
+        );
+        let r = act(boxes_only, obs[0].clone(), vec![]).await.unwrap();
+        assert!(r.into_inner().plans[0].via.is_empty());
     }
 }

@@ -289,3 +289,43 @@ fn every_reason_has_its_own_label_and_wire_value() {
     assert_eq!(wire.len(), RejectReason::ALL.len());
     assert!(!wire.contains(&0), "0 means accepted");
 }
+
+/// A learned level that chooses waypoints (warehouse-clutter) sends box-major choices, two
+/// routes per box: a worker's chunk passes; a choice past the last is no choice; a second
+/// route that the decision's observation marks as not open (it is the first route) is
+/// refused.
+#[test]
+fn a_route_choice_must_be_one_the_decision_could_make() {
+    use boxpush_policy::hierarchy::{ROUTES, hl_field};
+    let c = cfg(
+        "warehouse-clutter",
+        &[
+            "rollout.num_envs=2",
+            "rollout.num_steps=16",
+            "hierarchy.kind=learned",
+            "hierarchy.decide_every=4",
+        ],
+    );
+    let (rules, good, _) = rules_and_chunk(&c);
+    rules.check(&good, None).unwrap();
+    let boxes = c.env.small_boxes + c.env.large_boxes;
+    let h = &good.high;
+    let own = h.dim - boxes * hl_field::WITH_ROUTES;
+    assert!(h.actions.iter().all(|&a| (a as usize) <= boxes * ROUTES));
+    let mut past = good.clone();
+    past.high.actions[0] = (boxes * ROUTES + 1) as f32;
+    let (why, msg) = refused(&rules, &past, None);
+    assert_eq!(why, RejectReason::Bounds);
+    assert!(msg.contains("high.actions[0]"), "{msg}");
+    let mut closed = good.clone();
+    closed.high.obs[own + hl_field::ALT_OPEN] = 0.0;
+    closed.high.actions[0] = 1.0;
+    let (_, msg) = refused(&rules, &closed, None);
+    assert!(msg.contains("not choosable"), "{msg}");
+    // Its first route stays choosable.
+    closed.high.obs[own] = 1.0;
+    closed.high.actions[0] = 0.0;
+    let lp = closed.high.logp[0];
+    assert!(lp <= 0.0);
+    rules.check(&closed, None).unwrap();
+}

@@ -56,41 +56,91 @@ impl Hierarchy {
 
     /// Length of the learned high level's observation per robot: its own block, then per box
     /// (in box order) [`HL_PER_BOX`] floats: choosable, rel pos (2), goal rel. to box (2),
-    /// large, path blocked, distance to goal, other robots on it now / N, mine now.
+    /// large, path blocked, distance to goal, other robots on it now / N, mine now; with a
+    /// choice of waypoints ([`Hierarchy::routes`] > 1) seven more ([`hl_field::SUB_X`]).
     pub fn hl_dim(&self) -> usize {
-        self.own + self.boxes * HL_PER_BOX
+        self.own + self.boxes * hl_per_box(self.routes())
     }
 
-    /// Choices of the learned high level: every box, then "none" (index `boxes`).
+    /// Choices of the learned high level: every box along each candidate route (box-major,
+    /// [`Hierarchy::choice_box`]), then "none" (the last).
     pub fn hl_choices(&self) -> usize {
-        self.boxes + 1
+        self.boxes * self.routes() + 1
     }
 
-    /// Offset, within the high-level observation, of box `b`'s "choosable" flag (the action
-    /// mask of choice `b`).
+    /// Offset, within the high-level observation, of box `b`'s floats (its first, the
+    /// "choosable" flag, is the mask of the box's first route).
     pub fn hl_mask_offset(&self, b: usize) -> usize {
-        self.own + b * HL_PER_BOX
+        self.own + b * hl_per_box(self.routes())
+    }
+
+    /// Offsets, within the high-level observation, of what choice `c` (a box and a route, not
+    /// "none") is scored by: its box's floats, its mask, its route's length and its route's
+    /// blocked flag.
+    pub fn hl_choice_offsets(&self, c: usize) -> ChoiceOffsets {
+        let b = c / self.routes();
+        let k = c % self.routes();
+        let base = self.hl_mask_offset(b);
+        let (to_goal, blocked) = hl_field::route_fields(k);
+        ChoiceOffsets {
+            base,
+            mask: base + hl_field::route_mask(k),
+            to_goal: base + to_goal,
+            blocked: base + blocked,
+        }
     }
 
     /// The learned high level's observation of every robot of one env, `[N, hl_dim]`, given the
     /// current plan (which boxes robots are on before this decision).
     pub fn hl_obs(&self, raw: &[f32], view: &TeamView, plan: &Plan, out: &mut [f32]) {
         let (od, hd) = (self.obs_dim, self.hl_dim());
+        let per_box = hl_per_box(self.routes());
         let targets = plan.targets();
         let n = self.agents as f32;
+        // Per box, what every robot sees alike: blocked, its routes.
+        struct Shared {
+            view: BoxView,
+            blocked: bool,
+            first: Route,
+            second: Option<(Route, bool)>,
+        }
+        let shared: Vec<Option<Shared>> = (0..self.boxes)
+            .map(|b| {
+                let view_b = view.boxes[b]?;
+                let second = (self.routes() > 1).then(|| {
+                    let r = self.route_via(view, b, 1);
+                    (r, self.blocked_toward(view, b, r.next))
+                });
+                Some(Shared {
+                    view: view_b,
+                    blocked: self.blocked(view, b),
+                    first: self.route(view, b),
+                    second,
+                })
+            })
+            .collect();
         for i in 0..self.agents {
             let dst = &mut out[i * hd..(i + 1) * hd];
             dst.fill(0.0);
             dst[..self.own].copy_from_slice(&raw[i * od..i * od + self.own]);
             let me = view.robots[i];
-            for b in 0..self.boxes {
-                let Some(v) = view.boxes[b] else { continue };
+            for (b, sh) in shared.iter().enumerate() {
+                let Some(Shared {
+                    view: v,
+                    blocked,
+                    first,
+                    second,
+                }) = sh
+                else {
+                    continue;
+                };
+                let (v, blocked, first) = (*v, *blocked, *first);
                 let others = targets
                     .iter()
                     .enumerate()
                     .filter(|&(j, t)| j != i && *t == Some(b))
                     .count() as f32;
-                let o = self.own + b * HL_PER_BOX;
+                let o = self.own + b * per_box;
                 dst[o..o + HL_PER_BOX].copy_from_slice(&[
                     1.0,
                     v.pos[0] - me[0],
@@ -98,8 +148,8 @@ impl Hierarchy {
                     v.goal[0] - v.pos[0],
                     v.goal[1] - v.pos[1],
                     if v.large { 1.0 } else { 0.0 },
-                    if self.blocked(view, b) { 1.0 } else { 0.0 },
-                    self.route(view, b).length,
+                    if blocked { 1.0 } else { 0.0 },
+                    first.length,
                     others / n,
                     if targets.get(i).copied().flatten() == Some(b) {
                         1.0
@@ -107,15 +157,78 @@ impl Hierarchy {
                         0.0
                     },
                 ]);
+                if let Some((alt, alt_blocked)) = *second {
+                    let open = dist(alt.next, first.next) > 1e-3;
+                    dst[o + HL_PER_BOX..o + per_box].copy_from_slice(&[
+                        first.next[0] - v.pos[0],
+                        first.next[1] - v.pos[1],
+                        alt.next[0] - v.pos[0],
+                        alt.next[1] - v.pos[1],
+                        alt.length,
+                        if alt_blocked { 1.0 } else { 0.0 },
+                        if open { 1.0 } else { 0.0 },
+                    ]);
+                }
             }
         }
+    }
+
+    /// Per robot, the best score of each box over its routes, and "none": `scores` `[N,
+    /// hl_choices]` → `[N, boxes + 1]` (what [`Hierarchy::joint_assign`] takes), with the
+    /// route that scored it `[N, boxes]`. With one route per box, the scores as they are.
+    pub fn fold_routes(&self, scores: &[f32]) -> (Vec<f32>, Vec<usize>) {
+        let (c, r) = (self.hl_choices(), self.routes());
+        let mut folded = Vec::with_capacity(self.agents * (self.boxes + 1));
+        let mut best = Vec::with_capacity(self.agents * self.boxes);
+        for row in scores.chunks(c).take(self.agents) {
+            for b in 0..self.boxes {
+                let (k, s) = row[b * r..(b + 1) * r].iter().copied().enumerate().fold(
+                    (0, f32::NEG_INFINITY),
+                    |m, (k, s)| if s > m.1 { (k, s) } else { m },
+                );
+                folded.push(s);
+                best.push(k);
+            }
+            folded.push(row[c - 1]);
+        }
+        (folded, best)
+    }
+
+    /// The route of each box under `assignment` (box per robot, −1 for none): the one chosen
+    /// by the lowest-numbered robot on it, `route_of(i, b)` (0 for a box nobody is on).
+    pub fn routes_of(
+        &self,
+        assignment: &[i32],
+        route_of: impl Fn(usize, usize) -> usize,
+    ) -> Vec<u8> {
+        if self.routes() == 1 {
+            return Vec::new();
+        }
+        let mut via = vec![u8::MAX; self.boxes];
+        for (i, &a) in assignment.iter().enumerate() {
+            if let Ok(b) = usize::try_from(a)
+                && b < self.boxes
+                && via[b] == u8::MAX
+            {
+                via[b] = route_of(i, b).min(self.routes() - 1) as u8;
+            }
+        }
+        via.iter_mut()
+            .for_each(|v| *v = if *v == u8::MAX { 0 } else { *v });
+        via
     }
 
     /// Whether box `b`'s straight path to its goal passes through another visible box (their
     /// footprints, inflated by a robot's width, overlap along the way).
     pub fn blocked(&self, view: &TeamView, b: usize) -> bool {
         let Some(v) = view.boxes[b] else { return false };
-        let (p, g) = (v.pos, v.goal);
+        self.blocked_toward(view, b, v.goal)
+    }
+
+    /// Whether box `b`'s straight path to the point `g` passes through another visible box.
+    pub fn blocked_toward(&self, view: &TeamView, b: usize, g: [f32; 2]) -> bool {
+        let Some(v) = view.boxes[b] else { return false };
+        let p = v.pos;
         let d = [g[0] - p[0], g[1] - p[1]];
         let len2 = d[0] * d[0] + d[1] * d[1];
         if len2 < 1e-6 {
@@ -230,13 +343,14 @@ impl Hierarchy {
     /// The learned high level's joint decision (`hierarchy.joint`): the assignment of robots
     /// to box slots that maximises the summed scores, under the scripted level's rules (one
     /// robot per small box, exactly two per large box taken on, any robot may take "none").
-    /// `scores` is `[N, boxes + 1]`, robot-major: a robot's log-probability of each choice,
+    /// `scores` is `[N, boxes + 1]`, robot-major: a robot's log-probability of each box (its
+    /// best route's, [`Hierarchy::fold_routes`]) and of none,
     /// plus Gumbel noise when sampling (perturb-and-MAP), so that with no rules at all this is
     /// each robot's own draw. A choice scored at or below [`MASKED_SCORE`] is never made.
     /// Returns the box per robot, −1 for none. As in the scripted level, a robot on none then
     /// helps ([`Hierarchy::fill_idle`]): the choice "none" means "help where help is needed".
     pub fn joint_assign(&self, view: &TeamView, scores: &[f32]) -> Vec<i32> {
-        let c = self.hl_choices();
+        let c = self.boxes + 1;
         debug_assert_eq!(scores.len(), self.agents * c);
         let score = |i: usize, b: usize| scores[i * c + b];
         let cost = |i: usize, b: usize, _share: f32| {

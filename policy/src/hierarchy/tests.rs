@@ -459,6 +459,7 @@ fn the_prior_makes_an_untrained_learned_level_decide_as_the_scripted_one() {
         assignment: vec![0, 1, -1, 1],
         age: 3,
         delivered: 0,
+        via: vec![],
     };
     let raw = vec![0.0; h.agents() * h.obs_dim()];
     let mut obs = vec![0.0; h.agents() * h.hl_dim()];
@@ -527,4 +528,150 @@ fn the_prior_makes_an_untrained_learned_level_decide_as_the_scripted_one() {
     let flat = HighLevelActor::new(vb, &arch, &plain).unwrap();
     let lp = flat.log_probs(&obs).unwrap();
     assert!(lp[..c].iter().all(|&l| (l - lp[0]).abs() < 1e-6));
+}
+
+/// On a floor with shelves a learned level chooses each box's route too: around the shelves
+/// (the scripted sub-goal) or around the shelves and the other boxes. Box 0's straight line to
+/// its goal runs through box 1, and the shelf is out of the way, so its first route heads
+/// straight for the goal (blocked) and its second goes round box 1 (open); box 1's two routes
+/// coincide, so its second is masked. Under the prior an untrained level scores each route by
+/// its own length and blocked flag, and the route it picks is the box's sub-goal in the low
+/// level's target block.
+#[test]
+fn a_learned_level_chooses_each_boxs_route_around_the_other_boxes() {
+    use crate::model::{Arch, Encoder, HighLevelActor};
+    use candle_core::{DType, Device};
+    let (scripted, _) = layer("warehouse-clutter");
+    assert_eq!(
+        scripted.routes(),
+        1,
+        "the scripted level has no choice to make"
+    );
+    let cfg = HierarchyConfig {
+        kind: HierarchyKind::Learned,
+        prior: 2.0,
+        joint: Some(true),
+        ..scripted.cfg.clone()
+    };
+    let s = scenarios::make::<&str>("warehouse-clutter", &[]).unwrap();
+    let h = Hierarchy::new(&cfg, s.spec()).unwrap().unwrap();
+    let nb = h.boxes();
+    assert_eq!(h.routes(), ROUTES);
+    assert_eq!(h.hl_choices(), nb * ROUTES + 1);
+    assert_eq!(h.hl_dim(), h.own + nb * hl_field::WITH_ROUTES);
+    assert_eq!((h.choice_box(3), h.choice_route(3)), (Some(1), 1));
+    assert_eq!(h.choice_box(nb * ROUTES), None);
+    assert_eq!(h.choice_of(Some(2), 1), 5);
+    let off = Hierarchy::new(
+        &HierarchyConfig {
+            choose_waypoints: false,
+            ..cfg.clone()
+        },
+        s.spec(),
+    )
+    .unwrap()
+    .unwrap();
+    assert_eq!((off.routes(), off.hl_choices()), (1, nb + 1));
+    let bx = |pos: [f32; 2], goal: [f32; 2]| {
+        Some(BoxView {
+            pos,
+            vel: [0.0; 2],
+            goal,
+            orient: [1.0, 0.0],
+            large: false,
+        })
+    };
+    let mut boxes = vec![None; nb];
+    boxes[0] = bx([-1.5, 0.0], [1.5, 0.0]);
+    boxes[1] = bx([0.0, 0.0], [0.0, -2.0]);
+    let view = TeamView {
+        robots: (0..h.agents()).map(|i| [-2.5, -2.0 + i as f32]).collect(),
+        boxes,
+        delivered: 0,
+        episode_start: false,
+        shelves: vec![Shelf {
+            centre: [0.0, 2.8],
+            half: [1.0, 0.15],
+        }],
+    };
+    let (first, second) = (h.route(&view, 0), h.route_via(&view, 0, 1));
+    assert!(dist(first.next, [1.5, 0.0]) < 1e-5, "{first:?}");
+    assert!(dist(second.next, [1.5, 0.0]) > 0.1, "{second:?}");
+    assert!(second.length > first.length + 0.05);
+    assert!(h.blocked(&view, 0));
+    let plan = Plan::default();
+    let hd = h.hl_dim();
+    let mut obs = vec![0.0; h.agents() * hd];
+    h.hl_obs(&vec![0.0; h.agents() * h.obs_dim()], &view, &plan, &mut obs);
+    let f0 = &obs[h.hl_mask_offset(0)..][..hl_field::WITH_ROUTES];
+    let f1 = &obs[h.hl_mask_offset(1)..][..hl_field::WITH_ROUTES];
+    use hl_field::*;
+    assert_eq!(
+        (f0[0], f0[BLOCKED], f0[ALT_OPEN], f0[ALT_BLOCKED]),
+        (1.0, 1.0, 1.0, 0.0)
+    );
+    assert!((f0[TO_GOAL] - 3.0).abs() < 1e-5);
+    assert!((f0[ALT_TO_GOAL] - second.length).abs() < 1e-5);
+    assert!((f0[ALT_X] - (second.next[0] + 1.5)).abs() < 1e-5);
+    assert!((f0[SUB_X] - 3.0).abs() < 1e-5);
+    assert_eq!((f1[0], f1[ALT_OPEN]), (1.0, 0.0));
+    // An untrained level under the prior: each route's logit is −prior × its own cost.
+    let arch = Arch {
+        graph: false,
+        per_robot: false,
+        encoder: Encoder::Mlp,
+        embed_dim: 8,
+        obs_norm: false,
+        hidden: vec![16],
+        agent_id: false,
+        gnn_dim: 8,
+        comm_radius: None,
+        dist: crate::dist::DistKind::Normal,
+        init_log_std: 0.0,
+        max_log_std: 20.0,
+        seed: 0,
+    };
+    let vb = candle_nn::VarBuilder::zeros(DType::F32, &Device::Cpu);
+    let high = HighLevelActor::new(vb, &arch, &h).unwrap();
+    let lp = high.log_probs(&obs).unwrap();
+    let prior = Prior::of(h.config()).unwrap();
+    let c = h.hl_choices();
+    // By hand: the detour adds half its extra length (goal weight 0.5, a small box) and
+    // drops the 2 m blocked penalty.
+    let extra = 0.5 * (second.length - 3.0) - 2.0;
+    assert!((prior.cost_via(f0, 1) - prior.cost_via(f0, 0) - extra).abs() < 1e-4);
+    assert!(
+        (lp[1] - lp[0] + 2.0 * extra).abs() < 1e-3,
+        "{} {}",
+        lp[0],
+        lp[1]
+    );
+    assert!(
+        lp[3] < MASKED_SCORE,
+        "box 1's second route is its first: masked"
+    );
+    assert!(lp[2 * ROUTES] < MASKED_SCORE, "box 2 is not in view");
+    let (folded, best) = h.fold_routes(&lp);
+    assert_eq!(folded.len(), h.agents() * (nb + 1));
+    assert_eq!((best[0], best[1]), (usize::from(extra < 0.0), 0));
+    assert!((folded[0] - lp[0].max(lp[1])).abs() < 1e-6);
+    assert_eq!(folded[nb], lp[c - 1]);
+    // The route the lowest-numbered robot on a box chose is the box's sub-goal.
+    let mut plan = Plan::default();
+    h.commit(&view, &mut plan, vec![0, 0, 1, -1]);
+    plan.via = h.routes_of(&plan.assignment, |i, _| if i == 0 { 1 } else { 0 });
+    assert_eq!(&plan.via[..2], &[1, 0]);
+    let ld = h.ll_dim();
+    let raw = vec![0.0; h.agents() * h.obs_dim()];
+    let mut out = vec![0.0; h.agents() * ld];
+    h.low_level(&raw, &view, &plan, &mut out);
+    for i in [0, 1] {
+        let tb = &out[i * ld + h.own..][..TARGET_DIM];
+        assert!((tb[4] - (second.next[0] + 1.5)).abs() < 1e-5, "robot {i}");
+        assert!((tb[5] - second.next[1]).abs() < 1e-5, "robot {i}");
+    }
+    // Without a choice, the first route's waypoint.
+    plan.via.clear();
+    h.low_level(&raw, &view, &plan, &mut out);
+    assert!((out[h.own + 4] - 3.0).abs() < 1e-5);
 }
