@@ -195,6 +195,7 @@ fn run_episodes(
         for (i, t) in targets.iter().enumerate() {
             if !t.is_empty() {
                 env.set_targets(i, t);
+                env.set_routes(i, &plans[i].via);
             }
         }
         env.step(&st.actions)?;

@@ -188,6 +188,7 @@ impl Collector {
             for (i, tg) in targets.iter().enumerate() {
                 if !tg.is_empty() {
                     self.env.set_targets(i, tg);
+                    self.env.set_routes(i, &self.plans[i].via);
                 }
             }
             for d in st.decisions {

@@ -338,6 +338,9 @@ pub struct World {
     pub t: u32,
     /// Box each robot is assigned to by a high-level layer (hierarchy), if any; shapes rewards.
     pub targets: Vec<Option<usize>>,
+    /// Route each box is pushed along (a learned high level's choice of waypoint): 0 around
+    /// the shelves, 1 around the shelves and the other boxes. R_dist follows it.
+    pub routes: Vec<u8>,
     /// Static shelves, as placed by the current layout.
     pub shelves: Vec<Shelf>,
     /// Their fixed bodies.
@@ -576,6 +579,7 @@ impl Shard {
             half: [hw, hh],
             t: 0,
             targets: vec![None; layout.robots.len()],
+            routes: vec![0; layout.boxes.len()],
             shelves: layout.shelves.clone(),
             shelf_bodies,
             origin,
@@ -635,6 +639,7 @@ impl Shard {
         w.touching.fill(0);
         w.t = 0;
         w.targets.fill(None);
+        w.routes.fill(0);
         w.pending_removal.clear();
         self.refresh_states(w);
     }

@@ -170,3 +170,64 @@ fn robots_observe_the_shelves_they_can_see() {
         }
     }
 }
+
+/// A box on route 1 (`World::routes`, a learned high level's choice) is routed around the
+/// other boxes too: box 0's straight way to its goal runs through box 1, so its route 1 is
+/// longer than its route 0 (the straight line: the shelves are out of the way). Re-basing on
+/// the change means the change itself pays nothing, and R_dist then measures route 1.
+#[test]
+fn a_box_on_its_second_route_is_paid_along_it() {
+    use boxpush_sim::scenario::Scenario;
+    let mut cfg = scenarios::preset("warehouse-clutter").unwrap();
+    cfg.small_boxes = 2;
+    cfg.large_boxes = 0;
+    cfg.agents = 1;
+    cfg.shelves.min_blocked = 0;
+    let layout = Layout {
+        robots: vec![([-3.0, -3.0], 0.0)],
+        boxes: vec![([-1.5, 0.0], 0.0), ([0.0, 0.0], 0.0)],
+        goals: vec![[1.5, 0.0], [0.0, -2.0]],
+        shelves: vec![
+            Shelf {
+                centre: [0.0, 2.8],
+                half: [1.0, 0.15],
+            },
+            Shelf {
+                centre: [-2.8, 2.0],
+                half: [0.15, 0.8],
+            },
+            Shelf {
+                centre: [2.8, 2.0],
+                half: [0.15, 0.8],
+            },
+        ],
+    };
+    let sc = scenarios::build("warehouse-clutter", cfg.clone()).unwrap();
+    let (mut s, mut w) = Shard::single(&cfg, &layout);
+    let mut mem = vec![0.0; sc.memory_len()];
+    sc.init_memory(&w, &mut mem);
+    assert!(
+        (mem[0] - 3.0).abs() < 1e-3,
+        "route 0 is the straight line: {}",
+        mem[0]
+    );
+    w.routes[0] = 1;
+    sc.rebase_routes(&w, &mut mem);
+    let detour = mem[0];
+    assert!(detour > 3.05, "route 1 goes round box 1: {detour}");
+    assert!(
+        (mem[1] - 2.0).abs() < 1e-3,
+        "box 1 keeps its route: {}",
+        mem[1]
+    );
+    // Nothing moves: nothing is paid for the change.
+    s.step_one(&mut w, &[0.0, 0.0]);
+    let mut per_agent = vec![0.0; 1];
+    let r = sc.reward(&mut w, &mut mem, &mut per_agent);
+    assert!(r.components[0].abs() < 1e-3, "{:?}", r.components);
+    assert!((mem[0] - detour).abs() < 1e-3);
+    // Back on route 0 the distance is the straight line again.
+    w.routes[0] = 0;
+    sc.rebase_routes(&w, &mut mem);
+    assert!((mem[0] - 3.0).abs() < 1e-3, "{}", mem[0]);
+}

@@ -366,19 +366,35 @@ const NO_ROUTE: Route = Route {
 impl BoxPush {
     /// Every box's route to its goal: around the shelves ([`crate::plan::route`], the box's
     /// centre kept half its side plus 0.1 m from shelves and walls) when the floor has them and
-    /// `shelves.route` is on, else the straight line. R_dist is the decrease of its length,
-    /// and the push point and occlusion credit face its sub-goal.
+    /// `shelves.route` is on, else the straight line; a box on route 1 (`World::routes`) goes
+    /// around the other boxes too (as squares that hold any rotation). R_dist is the decrease
+    /// of its length, and the push point and occlusion credit face its sub-goal.
     fn routes(&self, w: &World, out: &mut [Route]) {
+        let mut around: Vec<crate::world::Shelf> = Vec::new();
         for (b, o) in out.iter_mut().enumerate().take(w.boxes.len()) {
             let (pos, goal) = (w.box_states[b].pos, w.boxes[b].goal);
             *o = if self.cfg.shelves.route && !w.shelves.is_empty() && !w.boxes[b].delivered {
-                crate::plan::route(
-                    &w.shelves,
-                    w.half,
-                    pos,
-                    goal,
-                    box_clearance(w.boxes[b].size),
-                )
+                let obstacles = if w.routes.get(b).is_some_and(|&r| r == 1) {
+                    around.clone_from(&w.shelves);
+                    around.extend(
+                        w.boxes
+                            .iter()
+                            .zip(&w.box_states)
+                            .enumerate()
+                            .filter(|(o, (ob, _))| *o != b && !ob.removed && !ob.delivered)
+                            .map(|(_, (ob, st))| {
+                                let h = ob.size * std::f32::consts::FRAC_1_SQRT_2;
+                                crate::world::Shelf {
+                                    centre: st.pos,
+                                    half: [h, h],
+                                }
+                            }),
+                    );
+                    &around[..]
+                } else {
+                    &w.shelves[..]
+                };
+                crate::plan::route(obstacles, w.half, pos, goal, box_clearance(w.boxes[b].size))
             } else {
                 Route {
                     next: goal,
@@ -537,6 +553,14 @@ impl Scenario for BoxPush {
     fn memory_len(&self) -> usize {
         // Per box: last distance to goal; per robot: last focus gap and which box it was.
         self.spec.boxes + 2 * self.spec.agents
+    }
+
+    fn rebase_routes(&self, w: &World, memory: &mut [f32]) {
+        let mut routes = [NO_ROUTE; MAX_ROUTED];
+        self.routes(w, &mut routes);
+        for (d, r) in memory.iter_mut().zip(&routes).take(self.spec.boxes) {
+            *d = r.length;
+        }
     }
 
     fn init_memory(&self, w: &World, memory: &mut [f32]) {
