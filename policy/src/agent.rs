@@ -257,9 +257,16 @@ impl Agent {
                         // a joint decision, its slots with none for the robots it sends to
                         // help were measured as the teacher and imitated worse: 0.89×.)
                         let teacher = if with_teacher {
+                            let rd = h.hl_dim();
                             h.scripted_assign(&views[e], &plans[e].assignment)
                                 .iter()
-                                .map(|&b| h.choice_of(usize::try_from(b).ok(), 0) as f32)
+                                .enumerate()
+                                .map(|(i, &b)| {
+                                    let b = usize::try_from(b).ok();
+                                    let o = &obs[k * hd + i * rd..k * hd + (i + 1) * rd];
+                                    let route = b.map_or(0, |b| h.teacher_route(o, b));
+                                    h.choice_of(b, route) as f32
+                                })
                                 .collect()
                         } else {
                             Vec::new()

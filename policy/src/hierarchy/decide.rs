@@ -173,6 +173,28 @@ impl Hierarchy {
         }
     }
 
+    /// The route the teacher takes box `b` along, for a robot whose high-level observation is
+    /// `robot_obs` (`hl_dim` floats): the open route of least scripted cost
+    /// ([`Prior::cost_via`]: its length and blocked flag), so that the teacher and the prior of
+    /// an untrained level agree; 0 with one route.
+    pub fn teacher_route(&self, robot_obs: &[f32], b: usize) -> usize {
+        if self.routes() == 1 {
+            return 0;
+        }
+        let prior = Prior {
+            weight: 1.0,
+            goal_weight: self.cfg.goal_weight,
+            keep_bonus: self.cfg.keep_bonus,
+            blocked_penalty: self.cfg.blocked_penalty,
+            large_penalty: self.cfg.large_penalty,
+        };
+        let f = &robot_obs[self.hl_mask_offset(b)..][..hl_per_box(self.routes())];
+        (0..self.routes())
+            .filter(|&k| f[hl_field::route_mask(k)] > 0.5)
+            .min_by(|&a, &c| prior.cost_via(f, a).total_cmp(&prior.cost_via(f, c)))
+            .unwrap_or(0)
+    }
+
     /// Per robot, the best score of each box over its routes, and "none": `scores` `[N,
     /// hl_choices]` → `[N, boxes + 1]` (what [`Hierarchy::joint_assign`] takes), with the
     /// route that scored it `[N, boxes]`. With one route per box, the scores as they are.

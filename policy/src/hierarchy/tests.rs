@@ -656,6 +656,14 @@ fn a_learned_level_chooses_each_boxs_route_around_the_other_boxes() {
     assert_eq!((best[0], best[1]), (usize::from(extra < 0.0), 0));
     assert!((folded[0] - lp[0].max(lp[1])).abs() < 1e-6);
     assert_eq!(folded[nb], lp[c - 1]);
+    // The teacher takes each box along its cheaper open route, as the prior does.
+    assert_eq!(h.teacher_route(&obs[..hd], 0), usize::from(extra < 0.0));
+    assert_eq!(
+        h.teacher_route(&obs[..hd], 1),
+        0,
+        "box 1's second route is closed"
+    );
+    assert_eq!(off.teacher_route(&obs[..off.hl_dim()], 0), 0);
     // The route the lowest-numbered robot on a box chose is the box's sub-goal.
     let mut plan = Plan::default();
     h.commit(&view, &mut plan, vec![0, 0, 1, -1]);
