@@ -245,8 +245,8 @@ impl Prior {
         self.cost_via(f, 0)
     }
 
-    /// The same along candidate route `k` of the box ([`Hierarchy::route_via`]): its length
-    /// and its blocked flag are that route's ([`hl_field::route_fields`]).
+    /// The same along candidate route `k` of the box ([`Hierarchy::route_via`]): the length is
+    /// that route's ([`hl_field::route_fields`]).
     pub fn cost_via(&self, f: &[f32], k: usize) -> f32 {
         use hl_field::*;
         let (to_goal, blocked) = route_fields(k);
@@ -432,12 +432,17 @@ pub mod hl_field {
     /// Floats per box with a choice of waypoints.
     pub const WITH_ROUTES: usize = 17;
 
-    /// Where candidate route `k`'s length and blocked flag sit.
+    /// Where the length and the blocked flag that the scripted cost of candidate route `k`
+    /// reads sit. The blocked flag is the box's own (its straight path to its goal) on either
+    /// route, as the scripted level charges it: a detour never drops the penalty, so the cost
+    /// of the second route is never below the first's and an untrained level, like the
+    /// scripted one, takes the first (routing round other boxes made the team deliver less,
+    /// docs/results.md, "warehouse-clutter: the learned level choosing waypoints").
     pub fn route_fields(k: usize) -> (usize, usize) {
         if k == 0 {
             (TO_GOAL, BLOCKED)
         } else {
-            (ALT_TO_GOAL, ALT_BLOCKED)
+            (ALT_TO_GOAL, BLOCKED)
         }
     }
 

@@ -535,8 +535,9 @@ fn the_prior_makes_an_untrained_learned_level_decide_as_the_scripted_one() {
 /// its goal runs through box 1, and the shelf is out of the way, so its first route heads
 /// straight for the goal (blocked) and its second goes round box 1 (open); box 1's two routes
 /// coincide, so its second is masked. Under the prior an untrained level scores each route by
-/// its own length and blocked flag, and the route it picks is the box's sub-goal in the low
-/// level's target block.
+/// its own length (and the box's blocked flag on both), so it takes the first, as the
+/// scripted level does; the route a decision picks is the box's sub-goal in the low level's
+/// target block.
 #[test]
 fn a_learned_level_chooses_each_boxs_route_around_the_other_boxes() {
     use crate::model::{Arch, Encoder, HighLevelActor};
@@ -636,9 +637,10 @@ fn a_learned_level_chooses_each_boxs_route_around_the_other_boxes() {
     let lp = high.log_probs(&obs).unwrap();
     let prior = Prior::of(h.config()).unwrap();
     let c = h.hl_choices();
-    // By hand: the detour adds half its extra length (goal weight 0.5, a small box) and
-    // drops the 2 m blocked penalty.
-    let extra = 0.5 * (second.length - 3.0) - 2.0;
+    // By hand: the detour adds half its extra length (goal weight 0.5, a small box); the
+    // box's blocked penalty applies on either route.
+    let extra = 0.5 * (second.length - 3.0);
+    assert!(extra > 0.0);
     assert!((prior.cost_via(f0, 1) - prior.cost_via(f0, 0) - extra).abs() < 1e-4);
     assert!(
         (lp[1] - lp[0] + 2.0 * extra).abs() < 1e-3,
