@@ -200,9 +200,6 @@ pub trait Scenario: Send + Sync {
     fn memory_len(&self) -> usize;
     /// Fills the reward memory for a freshly reset world.
     fn init_memory(&self, world: &World, memory: &mut [f32]);
-    /// Re-bases the reward memory after the boxes' routes changed (`World::routes`), so that
-    /// the change itself is worth nothing. By default, nothing to re-base.
-    fn rebase_routes(&self, _world: &World, _memory: &mut [f32]) {}
     /// Computes the reward of the step just taken and latches deliveries. `memory` holds what
     /// [`Scenario::init_memory`] or the previous step left and is updated; `per_agent` receives
     /// each robot's own reward.

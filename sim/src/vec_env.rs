@@ -360,25 +360,15 @@ impl VecEnv {
     }
 
     /// Sets the route each box of env `i` is pushed along (a learned high level's choice of
-    /// waypoint, `World::routes`; a box beyond `via`, route 0). R_dist follows the route; a
-    /// box whose route changes has its distance re-based, so the change pays nothing. Cleared
-    /// at every reset.
+    /// waypoint, `World::routes`; a box beyond `via`, route 0). R_dist is the decrease of the
+    /// chosen route's length, so a change of route pays the change in length at the next step
+    /// (the shaping stays a potential: re-based, a detour's progress would be paid and the
+    /// way back free). Cleared at every reset.
     pub fn set_routes(&mut self, i: usize, via: &[u8]) {
-        let k = self.per_world;
-        let s = &mut self.blocks[i / k].slots[i % k];
-        let want = |b: usize| via.get(b).copied().unwrap_or(0);
-        if s.world
-            .routes
-            .iter()
-            .enumerate()
-            .all(|(b, &r)| r == want(b))
-        {
-            return;
+        let w = &mut self.slot_mut(i).world;
+        for (b, r) in w.routes.iter_mut().enumerate() {
+            *r = via.get(b).copied().unwrap_or(0);
         }
-        for (b, r) in s.world.routes.iter_mut().enumerate() {
-            *r = want(b);
-        }
-        self.scenario.rebase_routes(&s.world, &mut s.prev_dist);
     }
 
     /// Refreshes bookkeeping and observations of env `i` after its world was rebuilt.

@@ -173,8 +173,9 @@ fn robots_observe_the_shelves_they_can_see() {
 
 /// A box on route 1 (`World::routes`, a learned high level's choice) is routed around the
 /// other boxes too: box 0's straight way to its goal runs through box 1, so its route 1 is
-/// longer than its route 0 (the straight line: the shelves are out of the way). Re-basing on
-/// the change means the change itself pays nothing, and R_dist then measures route 1.
+/// longer than its route 0 (the straight line: the shelves are out of the way). R_dist is a
+/// potential on the chosen route's length: the switch to the detour costs its extra length
+/// at the next step, and the switch back pays it back.
 #[test]
 fn a_box_on_its_second_route_is_paid_along_it() {
     use boxpush_sim::scenario::Scenario;
@@ -211,8 +212,14 @@ fn a_box_on_its_second_route_is_paid_along_it() {
         "route 0 is the straight line: {}",
         mem[0]
     );
+    let mut per_agent = vec![0.0; 1];
+    let mut dist_term = |w: &mut boxpush_sim::world::World, mem: &mut [f32]| {
+        s.step_one(w, &[0.0, 0.0]);
+        sc.reward(w, mem, &mut per_agent).components[0]
+    };
+    assert!(dist_term(&mut w, &mut mem).abs() < 1e-3, "nothing moves");
     w.routes[0] = 1;
-    sc.rebase_routes(&w, &mut mem);
+    let detour_cost = dist_term(&mut w, &mut mem);
     let detour = mem[0];
     assert!(detour > 3.05, "route 1 goes round box 1: {detour}");
     assert!(
@@ -220,14 +227,15 @@ fn a_box_on_its_second_route_is_paid_along_it() {
         "box 1 keeps its route: {}",
         mem[1]
     );
-    // Nothing moves: nothing is paid for the change.
-    s.step_one(&mut w, &[0.0, 0.0]);
-    let mut per_agent = vec![0.0; 1];
-    let r = sc.reward(&mut w, &mut mem, &mut per_agent);
-    assert!(r.components[0].abs() < 1e-3, "{:?}", r.components);
-    assert!((mem[0] - detour).abs() < 1e-3);
-    // Back on route 0 the distance is the straight line again.
+    assert!(
+        detour_cost < 0.0,
+        "the detour's extra length is charged: {detour_cost}"
+    );
     w.routes[0] = 0;
-    sc.rebase_routes(&w, &mut mem);
+    let back = dist_term(&mut w, &mut mem);
+    assert!(
+        (back + detour_cost).abs() < 1e-3,
+        "{back} against {detour_cost}"
+    );
     assert!((mem[0] - 3.0).abs() < 1e-3, "{}", mem[0]);
 }

@@ -555,14 +555,6 @@ impl Scenario for BoxPush {
         self.spec.boxes + 2 * self.spec.agents
     }
 
-    fn rebase_routes(&self, w: &World, memory: &mut [f32]) {
-        let mut routes = [NO_ROUTE; MAX_ROUTED];
-        self.routes(w, &mut routes);
-        for (d, r) in memory.iter_mut().zip(&routes).take(self.spec.boxes) {
-            *d = r.length;
-        }
-    }
-
     fn init_memory(&self, w: &World, memory: &mut [f32]) {
         let (boxes, robots) = memory.split_at_mut(self.spec.boxes);
         let (gaps, which) = robots.split_at_mut(self.spec.agents);
