@@ -349,10 +349,9 @@ impl TrainConfig {
             return Self::from_tree(v);
         };
         let mut full = Self::preset_tree(scenario, algo.parse()?)?;
-        // `hierarchy.joint`, a default teacher, the scripted prior and the choice of waypoints
-        // came after the per-robot draws without them: a learned level's config that does not
-        // record them was trained without them (a resumed run would otherwise resolve them to
-        // the current defaults).
+        // `hierarchy.joint`, a default teacher and the scripted prior came after the per-robot
+        // draws without them: a learned level's config that does not record them was trained
+        // without them (a resumed run would otherwise resolve them to the current defaults).
         if let Some(h) = v.get_mut("hierarchy").and_then(|h| h.as_object_mut())
             && h.get("kind").and_then(Value::as_str) == Some("learned")
         {
@@ -360,7 +359,6 @@ impl TrainConfig {
                 ("joint", serde_json::json!(false)),
                 ("teacher_coef", 0.0.into()),
                 ("prior", 0.0.into()),
-                ("choose_waypoints", false.into()),
             ] {
                 if h.get(key).is_none_or(Value::is_null) {
                     h.insert(key.into(), off);

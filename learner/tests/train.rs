@@ -925,7 +925,11 @@ fn a_joint_decision_obeys_the_pairing_rules_and_records_each_robots_own_choice()
         let c = cfg(
             scenario_name,
             "ippo",
-            &["hierarchy.kind=learned", "hierarchy.joint=true"],
+            &[
+                "hierarchy.kind=learned",
+                "hierarchy.joint=true",
+                "hierarchy.choose_waypoints=true",
+            ],
         );
         let (scenario, _) = scenario_for(&c).unwrap();
         let spec = scenario.spec().clone();

@@ -188,8 +188,9 @@ pub struct HierarchyConfig {
     /// route it is pushed along, one of [`ROUTES`] candidate waypoints: the next corner of its
     /// route around the shelves (the scripted level's sub-goal), or the next corner of its
     /// route around the shelves and the other boxes. The chosen waypoint is the box's sub-goal
-    /// until the next decision. `false`, or no shelves: a box, and the first route.
-    #[serde(default = "yes")]
+    /// until the next decision. `false` (the default: it delivered fewer boxes, docs/results.md),
+    /// or no shelves: a box, and the first route.
+    #[serde(default)]
     pub choose_waypoints: bool,
     /// Which box a robot that a decision left without one joins ([`Hierarchy::fill_idle`]),
     /// in the policy (`eval`, `Policy.Act`, export). Unset: `any` (what checkpoints from
@@ -380,7 +381,7 @@ impl Default for HierarchyConfig {
             ent_coef: 0.01,
             prior: 10.0,
             sub_goals: true,
-            choose_waypoints: true,
+            choose_waypoints: false,
             idle: IdleHelp::Any,
             train_idle: IdleHelp::Any,
         }

@@ -627,8 +627,8 @@ mod tests {
     }
 
     /// A learned level that chooses waypoints hands each box's route back in the plan, takes
-    /// it again on the next call, and refuses a route it does not have; choosing boxes only,
-    /// its plans carry no routes.
+    /// it again on the next call, and refuses a route it does not have; choosing boxes only
+    /// (the default), its plans carry no routes.
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn plans_carry_each_boxs_route_and_a_bad_route_is_refused() {
         let act = |svc: PolicySvc, obs: Vec<f32>, plans: Vec<pb::Plan>| async move {
@@ -641,7 +641,12 @@ mod tests {
             }))
             .await
         };
-        let (svc, obs) = served_on("warehouse-clutter", 1, 1, &["hierarchy.kind=learned"]);
+        let (svc, obs) = served_on(
+            "warehouse-clutter",
+            1,
+            1,
+            &["hierarchy.kind=learned", "hierarchy.choose_waypoints=true"],
+        );
         let r = act(svc.clone(), obs[0].clone(), vec![]).await.unwrap();
         let plan = r.into_inner().plans.remove(0);
         assert_eq!(plan.via.len(), 6, "one route per box: {plan:?}");
@@ -659,12 +664,7 @@ mod tests {
             assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e}");
             assert!(e.message().contains("via"), "{e}");
         }
-        let (boxes_only, obs) = served_on(
-            "warehouse-clutter",
-            1,
-            1,
-            &["hierarchy.kind=learned", "hierarchy.choose_waypoints=false"],
-        );
+        let (boxes_only, obs) = served_on("warehouse-clutter", 1, 1, &["hierarchy.kind=learned"]);
         let r = act(boxes_only, obs[0].clone(), vec![]).await.unwrap();
         assert!(r.into_inner().plans[0].via.is_empty());
     }

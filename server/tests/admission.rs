@@ -303,6 +303,7 @@ fn a_route_choice_must_be_one_the_decision_could_make() {
             "rollout.num_envs=2",
             "rollout.num_steps=16",
             "hierarchy.kind=learned",
+            "hierarchy.choose_waypoints=true",
             "hierarchy.decide_every=4",
         ],
     );

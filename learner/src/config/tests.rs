@@ -122,12 +122,12 @@ fn a_saved_config_round_trips_and_an_old_flat_one_migrates() {
     );
 }
 
-/// A learned level's config saved before the joint decision, the default teacher, the
-/// scripted prior and the choice of waypoints resumes without them, on the period it recorded.
+/// A learned level's config saved before the joint decision, the default teacher and the
+/// scripted prior resumes without them, on the period it recorded.
 #[test]
 fn an_old_learned_config_resumes_without_the_keys_it_predates() {
     let c = TrainConfig::resolve(
-        Some("warehouse-clutter"),
+        Some("warehouse"),
         None,
         None,
         &["hierarchy.kind=learned".into()],
@@ -137,14 +137,13 @@ fn an_old_learned_config_resumes_without_the_keys_it_predates() {
         (
             c.hierarchy.joint,
             c.hierarchy.teacher_coef,
-            c.hierarchy.prior,
-            c.hierarchy.choose_waypoints
+            c.hierarchy.prior
         ),
-        (Some(true), Some(1.0), 10.0, true)
+        (Some(true), Some(1.0), 10.0)
     );
     let mut saved = serde_json::to_value(&c).unwrap();
     let h = saved["hierarchy"].as_object_mut().unwrap();
-    for key in ["joint", "teacher_coef", "prior", "choose_waypoints"] {
+    for key in ["joint", "teacher_coef", "prior"] {
         h.remove(key);
     }
     h.insert("decide_every".into(), 100.into());
@@ -154,9 +153,8 @@ fn an_old_learned_config_resumes_without_the_keys_it_predates() {
             old.hierarchy.joint,
             old.hierarchy.teacher_coef,
             old.hierarchy.prior,
-            old.hierarchy.decide_every,
-            old.hierarchy.choose_waypoints
+            old.hierarchy.decide_every
         ),
-        (Some(false), Some(0.0), 0.0, Some(100), false)
+        (Some(false), Some(0.0), 0.0, Some(100))
     );
 }

@@ -552,6 +552,7 @@ fn a_learned_level_chooses_each_boxs_route_around_the_other_boxes() {
         kind: HierarchyKind::Learned,
         prior: 2.0,
         joint: Some(true),
+        choose_waypoints: true,
         ..scripted.cfg.clone()
     };
     let s = scenarios::make::<&str>("warehouse-clutter", &[]).unwrap();
