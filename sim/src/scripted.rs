@@ -181,21 +181,8 @@ impl Heuristic {
             // rotation).
             if len(sub(at, sg.1)) > 0.2 || len(sub(at, sg.0)) < 0.3 || w.t >= sg.2 + 20 {
                 let clearance = crate::scenarios::boxpush::box_clearance(bx.size);
-                let mut obstacles = w.shelves.clone();
-                obstacles.extend(
-                    w.boxes
-                        .iter()
-                        .zip(&w.box_states)
-                        .enumerate()
-                        .filter(|(o, (ob, _))| *o != b && !ob.removed && !ob.delivered)
-                        .map(|(_, (ob, st))| {
-                            let h = ob.size * std::f32::consts::FRAC_1_SQRT_2;
-                            crate::world::Shelf {
-                                centre: st.pos,
-                                half: [h, h],
-                            }
-                        }),
-                );
+                let mut obstacles = Vec::new();
+                w.obstacles_around(b, &mut obstacles);
                 *sg = (
                     crate::plan::waypoint(&obstacles, w.half, at, bx.goal, clearance),
                     at,

@@ -769,6 +769,26 @@ impl Shard {
 }
 
 impl World {
+    /// The shelves, then every box still in the world but `b` as a square that holds any of
+    /// its rotations (half extent side/√2): what a route around the other boxes avoids.
+    pub fn obstacles_around(&self, b: usize, out: &mut Vec<Shelf>) {
+        out.clone_from(&self.shelves);
+        out.extend(
+            self.boxes
+                .iter()
+                .zip(&self.box_states)
+                .enumerate()
+                .filter(|(o, (ob, _))| *o != b && !ob.removed && !ob.delivered)
+                .map(|(_, (ob, st))| {
+                    let h = ob.size * std::f32::consts::FRAC_1_SQRT_2;
+                    Shelf {
+                        centre: st.pos,
+                        half: [h, h],
+                    }
+                }),
+        );
+    }
+
     /// Takes box `b` out of the physics: from the next step on it no longer collides, moves or
     /// is touched. Its last pose stays in `box_states` (for rendering and the frozen
     /// box-to-goal distance).

@@ -419,6 +419,25 @@ fn training_runs_its_own_keep_bonus_and_idle_help_and_the_policy_keeps_its_own()
     assert_eq!(plain.for_training(), plain);
 }
 
+/// A small MLP for the high level's tests.
+fn small_arch() -> crate::model::Arch {
+    crate::model::Arch {
+        graph: false,
+        per_robot: false,
+        encoder: crate::model::Encoder::Mlp,
+        embed_dim: 8,
+        obs_norm: false,
+        hidden: vec![16],
+        agent_id: false,
+        gnn_dim: 8,
+        comm_radius: None,
+        dist: crate::dist::DistKind::Normal,
+        init_log_std: 0.0,
+        max_log_std: 20.0,
+        seed: 0,
+    }
+}
+
 /// With `hierarchy.prior`, an untrained learned level (a network whose every weight is 0)
 /// decides as the scripted level: each choice's logit is −prior × the scripted cost, which for
 /// robot 1 (at (3, 0), on large box 1 at (3, 1) now, its goal 1 m away) is by hand
@@ -426,7 +445,7 @@ fn training_runs_its_own_keep_bonus_and_idle_help_and_the_policy_keeps_its_own()
 /// decision's scores give the scripted assignment.
 #[test]
 fn the_prior_makes_an_untrained_learned_level_decide_as_the_scripted_one() {
-    use crate::model::{Arch, Encoder, HighLevelActor};
+    use crate::model::HighLevelActor;
     use candle_core::{DType, Device};
     let (h4, view) = four_robots_three_boxes();
     let cfg = HierarchyConfig {
@@ -438,21 +457,7 @@ fn the_prior_makes_an_untrained_learned_level_decide_as_the_scripted_one() {
     };
     assert_eq!(cfg.decide_every(), SCRIPTED_DECIDE_EVERY);
     let h = Hierarchy { cfg, ..h4 };
-    let arch = Arch {
-        graph: false,
-        per_robot: false,
-        encoder: Encoder::Mlp,
-        embed_dim: 8,
-        obs_norm: false,
-        hidden: vec![16],
-        agent_id: false,
-        gnn_dim: 8,
-        comm_radius: None,
-        dist: crate::dist::DistKind::Normal,
-        init_log_std: 0.0,
-        max_log_std: 20.0,
-        seed: 0,
-    };
+    let arch = small_arch();
     let vb = candle_nn::VarBuilder::zeros(DType::F32, &Device::Cpu);
     let high = HighLevelActor::new(vb, &arch, &h).unwrap();
     let plan = Plan {
@@ -540,7 +545,7 @@ fn the_prior_makes_an_untrained_learned_level_decide_as_the_scripted_one() {
 /// target block.
 #[test]
 fn a_learned_level_chooses_each_boxs_route_around_the_other_boxes() {
-    use crate::model::{Arch, Encoder, HighLevelActor};
+    use crate::model::HighLevelActor;
     use candle_core::{DType, Device};
     let (scripted, _) = layer("warehouse-clutter");
     assert_eq!(
@@ -618,21 +623,7 @@ fn a_learned_level_chooses_each_boxs_route_around_the_other_boxes() {
     assert!((f0[SUB_X] - 3.0).abs() < 1e-5);
     assert_eq!((f1[0], f1[ALT_OPEN]), (1.0, 0.0));
     // An untrained level under the prior: each route's logit is −prior × its own cost.
-    let arch = Arch {
-        graph: false,
-        per_robot: false,
-        encoder: Encoder::Mlp,
-        embed_dim: 8,
-        obs_norm: false,
-        hidden: vec![16],
-        agent_id: false,
-        gnn_dim: 8,
-        comm_radius: None,
-        dist: crate::dist::DistKind::Normal,
-        init_log_std: 0.0,
-        max_log_std: 20.0,
-        seed: 0,
-    };
+    let arch = small_arch();
     let vb = candle_nn::VarBuilder::zeros(DType::F32, &Device::Cpu);
     let high = HighLevelActor::new(vb, &arch, &h).unwrap();
     let lp = high.log_probs(&obs).unwrap();

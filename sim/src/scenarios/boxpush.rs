@@ -375,21 +375,7 @@ impl BoxPush {
             let (pos, goal) = (w.box_states[b].pos, w.boxes[b].goal);
             *o = if self.cfg.shelves.route && !w.shelves.is_empty() && !w.boxes[b].delivered {
                 let obstacles = if w.routes.get(b).is_some_and(|&r| r == 1) {
-                    around.clone_from(&w.shelves);
-                    around.extend(
-                        w.boxes
-                            .iter()
-                            .zip(&w.box_states)
-                            .enumerate()
-                            .filter(|(o, (ob, _))| *o != b && !ob.removed && !ob.delivered)
-                            .map(|(_, (ob, st))| {
-                                let h = ob.size * std::f32::consts::FRAC_1_SQRT_2;
-                                crate::world::Shelf {
-                                    centre: st.pos,
-                                    half: [h, h],
-                                }
-                            }),
-                    );
+                    w.obstacles_around(b, &mut around);
                     &around[..]
                 } else {
                     &w.shelves[..]
