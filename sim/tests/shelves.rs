@@ -178,7 +178,6 @@ fn robots_observe_the_shelves_they_can_see() {
 /// at the next step, and the switch back pays it back.
 #[test]
 fn a_box_on_its_second_route_is_paid_along_it() {
-    use boxpush_sim::scenario::Scenario;
     let mut cfg = scenarios::preset("warehouse-clutter").unwrap();
     cfg.small_boxes = 2;
     cfg.large_boxes = 0;
