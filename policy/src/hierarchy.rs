@@ -437,8 +437,8 @@ pub mod hl_field {
     /// reads sit. The blocked flag is the box's own (its straight path to its goal) on either
     /// route, as the scripted level charges it: a detour never drops the penalty, so the cost
     /// of the second route is never below the first's and an untrained level, like the
-    /// scripted one, takes the first (routing round other boxes made the team deliver less,
-    /// docs/results.md, "warehouse-clutter: the learned level choosing waypoints").
+    /// scripted one, takes the first (docs/results.md, "warehouse-clutter: the learned level
+    /// choosing waypoints").
     pub fn route_fields(k: usize) -> (usize, usize) {
         if k == 0 {
             (TO_GOAL, BLOCKED)
