@@ -843,13 +843,12 @@ impl Hierarchy {
     /// boxes in view (as squares that hold any rotation, as the `heuristic-waypoints`
     /// controller plans), so that a box can be steered past a jam instead of into it.
     pub fn route_via(&self, view: &TeamView, b: usize, k: usize) -> Route {
-        let base = self.route(view, b);
-        let Some(v) = view.boxes.get(b).copied().flatten() else {
-            return base;
-        };
         if k == 0 || !self.cfg.sub_goals || view.shelves.is_empty() {
-            return base;
+            return self.route(view, b);
         }
+        let Some(v) = view.boxes.get(b).copied().flatten() else {
+            return self.route(view, b);
+        };
         let size = |k: usize| self.sizes.get(k).copied().unwrap_or(0.5);
         let mut obstacles = view.shelves.clone();
         obstacles.extend(
