@@ -93,7 +93,9 @@ impl HighLearner {
         if cfg.hierarchy.kind != boxpush_policy::hierarchy::HierarchyKind::Learned {
             return Ok(None);
         }
-        let h = Hierarchy::new(&cfg.hierarchy, env)?.ok_or_else(|| {
+        // The costs the rollout workers sample with (`for_training`), so that its prior scores
+        // their choices as they did.
+        let h = Hierarchy::new(&cfg.hierarchy.for_training(), env)?.ok_or_else(|| {
             LearnerError::invalid("hierarchy.kind", "a learned hierarchy needs its layer")
         })?;
         let varmap = VarMap::new();

@@ -910,6 +910,90 @@ fn sharded_minibatches_give_the_single_pass_update() {
     }
 }
 
+/// A learned level's prior reads the training costs (`hierarchy.train_blocked_penalty`,
+/// `train_keep_bonus`) in the learner as in the rollout workers: on the same weights and
+/// observations, the learner's high level gives the log-probabilities the workers drew their
+/// choices from (what PPO's ratio divides by), and the served costs give others.
+#[test]
+fn a_learned_levels_prior_reads_the_training_costs_in_the_learner_as_in_the_actors() {
+    use boxpush_learner::high_level::HighLearner;
+    use boxpush_policy::agent::build_agent;
+    use boxpush_policy::dist::ActionDist;
+    use boxpush_policy::hierarchy::HierarchyConfig;
+    use boxpush_policy::model::{HL_ACTOR, HighLevelActor, high_level_spec};
+    use candle_core::{Device, Tensor};
+    let c = cfg(
+        "warehouse",
+        "ippo",
+        &[
+            "hierarchy.kind=learned",
+            "hierarchy.blocked_penalty=4",
+            "hierarchy.train_blocked_penalty=1",
+            "hierarchy.keep_bonus=0",
+            "hierarchy.train_keep_bonus=0.5",
+        ],
+    );
+    let (scenario, _) = scenario_for(&c).unwrap();
+    let spec = scenario.spec().clone();
+    let learner = HighLearner::new(&c, &spec).unwrap().unwrap();
+    // The workers' high level under `h`, on the learner's weights.
+    let worker = |h: &HierarchyConfig| {
+        let (mut vm, agent) = build_agent(&c.arch(), &spec, h).unwrap();
+        for (name, var) in learner.named_vars() {
+            if name.starts_with(HL_ACTOR) {
+                vm.set_one(&name, var.as_tensor()).unwrap();
+            }
+        }
+        let hier = agent.hierarchy().unwrap().clone();
+        let vb = candle_nn::VarBuilder::from_varmap(&vm, candle_core::DType::F32, &Device::Cpu);
+        (
+            HighLevelActor::new(vb.pp(HL_ACTOR), &c.arch(), &hier).unwrap(),
+            hier,
+        )
+    };
+    let (trained, hier) = worker(&c.hierarchy.for_training());
+    let (served, _) = worker(&c.hierarchy);
+    // Four decisions' observations, every float in [0, 1): distances, flags and masks alike.
+    let n = 4 * spec.agents * high_level_spec(&hier).obs_dim;
+    let obs: Vec<f32> = (0..n).map(|i| (i as f32 * 0.618_034).fract()).collect();
+    let obs = Tensor::from_vec(obs, n, &Device::Cpu).unwrap();
+    let log_probs = |a: &HighLevelActor| -> Vec<f32> {
+        match a.dist(&obs).unwrap() {
+            ActionDist::Categorical(d) => d.log_probs().flatten_all().unwrap().to_vec1().unwrap(),
+            _ => unreachable!("the high level is categorical"),
+        }
+    };
+    let (l, t, s) = (
+        log_probs(&learner.actor),
+        log_probs(&trained),
+        log_probs(&served),
+    );
+    let gap = |a: &[f32], b: &[f32]| {
+        a.iter()
+            .zip(b)
+            .filter(|(x, y)| x.is_finite() && y.is_finite())
+            .map(|(x, y)| (x - y).abs())
+            .fold(0f32, f32::max)
+    };
+    let finite = |v: &[f32]| v.iter().filter(|x| x.is_finite()).count();
+    assert!(
+        finite(&l) > l.len() / 4,
+        "most choices masked: {}",
+        finite(&l)
+    );
+    assert_eq!(finite(&l), finite(&t));
+    assert!(
+        gap(&l, &t) < 1e-5,
+        "learner and workers differ by {}",
+        gap(&l, &t)
+    );
+    assert!(
+        gap(&l, &s) > 0.1,
+        "the served costs change nothing: {}",
+        gap(&l, &s)
+    );
+}
+
 /// The joint decision (`hierarchy.joint`), sampled as in training: no small box gets two
 /// robots, a large box none or exactly two, nothing is forced, and each robot's recorded
 /// log-probability is its own categorical's at the choice the solver gave it (what PPO's ratio

@@ -117,10 +117,11 @@ pub struct HierarchyConfig {
     pub decide_every: Option<u32>,
     /// Scripted: metres of cost saved by keeping a robot on its current box (hysteresis).
     pub keep_bonus: f32,
-    /// Scripted, training only: the keep bonus of the rollout workers that collect training
-    /// data (unset: `keep_bonus`). The policy itself (`eval`, `Policy.Act`, export) always
-    /// uses `keep_bonus`: held longer on one box, the low level learns its pushes from longer
-    /// stretches, and served, the team re-solves its assignment afresh.
+    /// Training only: the keep bonus while training (unset: `keep_bonus`), as
+    /// `train_blocked_penalty` is for the blocked penalty. The policy itself (`eval`,
+    /// `Policy.Act`, export) always uses `keep_bonus`: held longer on one box, the low level
+    /// learns its pushes from longer stretches, and served, the team re-solves its assignment
+    /// afresh.
     #[serde(default)]
     pub train_keep_bonus: Option<f32>,
     /// Scripted: weight of a box's distance to its goal in the cost of working on it, so that
@@ -130,6 +131,12 @@ pub struct HierarchyConfig {
     /// another box, so that clear boxes go first and blocked ones wait until deliveries (which
     /// leave the world) clear the way.
     pub blocked_penalty: f32,
+    /// Training only: the blocked penalty of the scripted cost while training (unset:
+    /// `blocked_penalty`), in the rollout workers that collect training data and, for a learned
+    /// level's prior, in the learner that scores their choices. The policy itself (`eval`,
+    /// `Policy.Act`, export) always uses `blocked_penalty`.
+    #[serde(default)]
+    pub train_blocked_penalty: Option<f32>,
     /// Scripted: metres of cost added to each robot put on a large box, so that small boxes
     /// (one robot each, a skill learned much sooner) go first and pairs form once they are
     /// done.
@@ -337,18 +344,15 @@ impl HierarchyConfig {
         self.kind == HierarchyKind::Learned && self.joint == Some(true)
     }
 
-    /// The settings rollout workers collecting training data run: `train_keep_bonus`, where
-    /// set, in place of `keep_bonus` (a scripted level's only), and `train_idle` in place of
-    /// `idle`.
+    /// The settings a run trains with: `train_keep_bonus` and `train_blocked_penalty`, where
+    /// set, in place of `keep_bonus` and `blocked_penalty`, and `train_idle` in place of
+    /// `idle`. The rollout workers that collect training data and the learner that scores a
+    /// learned level's choices (its prior reads the same costs) both take these, so the two
+    /// agree; the policy as served takes the config as it is.
     pub fn for_training(&self) -> Self {
-        // A learned level's prior reads `keep_bonus` both when its actors sample and when the
-        // learner scores what they chose: the two must agree.
-        let keep_bonus = match self.kind {
-            HierarchyKind::Learned => self.keep_bonus,
-            _ => self.train_keep_bonus.unwrap_or(self.keep_bonus),
-        };
         Self {
-            keep_bonus,
+            keep_bonus: self.train_keep_bonus.unwrap_or(self.keep_bonus),
+            blocked_penalty: self.train_blocked_penalty.unwrap_or(self.blocked_penalty),
             idle: self.train_idle,
             ..self.clone()
         }
@@ -372,6 +376,7 @@ impl Default for HierarchyConfig {
             train_keep_bonus: None,
             goal_weight: 0.5,
             blocked_penalty: 2.0,
+            train_blocked_penalty: None,
             large_penalty: 0.0,
             pair_large: true,
             joint: None,

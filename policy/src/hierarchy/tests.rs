@@ -395,20 +395,30 @@ fn around_shelves_the_target_block_holds_the_sub_goal() {
 }
 
 #[test]
-fn training_runs_its_own_keep_bonus_and_idle_help_and_the_policy_keeps_its_own() {
+fn training_runs_its_own_costs_and_idle_help_and_the_policy_keeps_its_own() {
     let served = HierarchyConfig {
         kind: HierarchyKind::Scripted,
         keep_bonus: 0.0,
         train_keep_bonus: Some(0.5),
+        blocked_penalty: 4.0,
+        train_blocked_penalty: Some(2.0),
         idle: IdleHelp::Large,
         train_idle: IdleHelp::Any,
         ..HierarchyConfig::default()
     };
     let training = served.for_training();
-    assert_eq!(training.keep_bonus, 0.5);
+    assert_eq!((training.keep_bonus, training.blocked_penalty), (0.5, 2.0));
     assert_eq!(training.idle, IdleHelp::Any);
     assert_eq!(training.goal_weight, served.goal_weight);
     assert_eq!((served.keep_bonus, served.idle), (0.0, IdleHelp::Large));
+    assert_eq!(served.blocked_penalty, 4.0);
+    // A learned level trains its prior on the same costs.
+    let learned = HierarchyConfig {
+        kind: HierarchyKind::Learned,
+        ..served.clone()
+    }
+    .for_training();
+    assert_eq!((learned.keep_bonus, learned.blocked_penalty), (0.5, 2.0));
     // Unset, training runs the policy's own keep bonus.
     let plain = HierarchyConfig {
         keep_bonus: 0.3,
