@@ -701,3 +701,55 @@ fn bench_grpc_measures_every_row_it_reports() {
         "{ingest:?}"
     );
 }
+
+/// The pids of a process's children (Linux).
+fn children_of(pid: u32) -> Vec<u32> {
+    std::fs::read_dir(format!("/proc/{pid}/task"))
+        .unwrap()
+        .filter_map(|t| std::fs::read_to_string(t.ok()?.path().join("children")).ok())
+        .flat_map(|s| {
+            s.split_whitespace()
+                .filter_map(|p| p.parse().ok())
+                .collect::<Vec<u32>>()
+        })
+        .collect()
+}
+
+/// True once a process has exited (gone, or a zombie nobody has reaped yet).
+fn exited(pid: u32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .map(|s| {
+            s.rsplit(')')
+                .next()
+                .unwrap_or("")
+                .trim_start()
+                .starts_with('Z')
+        })
+        .unwrap_or(true)
+}
+
+/// `kill -9` of `train --actors` leaves nothing running: its learner and actors get SIGTERM
+/// from the kernel, and the learner checkpoints on its way out, as it does on Ctrl-C.
+#[test]
+fn train_killed_with_sigkill_takes_its_learner_and_actors_with_it() {
+    let dir = tmp("kill-train");
+    let run = dir.join("run");
+    let mut args = vec!["train", "--actors", "2", "--run-dir", run.to_str().unwrap()];
+    args.extend_from_slice(FAST);
+    let mut train = spawn(&args, &dir.join("train.log"));
+    wait_until(60, "a few updates", || metrics(&dir).len() >= 3);
+    let kids = children_of(train.child.id());
+    assert_eq!(kids.len(), 3, "a learner and two actors: {kids:?}");
+    train.kill9();
+    wait_until(60, "the learner and actors to exit", || {
+        kids.iter().all(|&k| exited(k))
+    });
+    let ckpts = std::fs::read_dir(run.join("checkpoints"))
+        .map(|d| d.count())
+        .unwrap_or(0);
+    assert!(
+        ckpts > 0,
+        "the learner checkpoints on SIGTERM: {}",
+        train.log_text()
+    );
+}

@@ -4,8 +4,10 @@
 //! learner child loads that file as it is (`learner --config-json`), and the actors receive
 //! it from the learner when they register. No process rebuilds the config from flags.
 //!
-//! The parent restarts an actor that dies, and on Ctrl-C or SIGTERM stops them all (actors
-//! flush their partial chunk, the learner checkpoints). The cluster is guarded by a random
+//! The parent restarts an actor that dies, and stops the cluster with an error when one fails
+//! again and again right after starting. On Ctrl-C or SIGTERM it stops them all (actors flush
+//! their partial chunk, the learner checkpoints); if the parent itself dies, its children get
+//! SIGTERM and do the same. The cluster is guarded by a random
 //! bearer token of its own, handed to the children in their environment (not on their command
 //! lines, which `ps` shows) and written to `<run>/token` (mode 0600) for other local clients.
 
@@ -48,15 +50,50 @@ pub fn actor_envs(num_envs: usize, group_size: usize, actors: usize) -> Option<u
         .then_some(n)
 }
 
-fn free_port() -> Result<SocketAddr> {
+/// `n` free loopback ports, distinct from each other and from `taken`: every listener is held
+/// until all are chosen, since the kernel may hand a just-released port out again (two
+/// children told the same port would leave one failing to bind, and restarted, forever).
+fn free_ports(n: usize, taken: &[SocketAddr]) -> Result<Vec<SocketAddr>> {
     let err = |source| ServerError::Listen {
         addr: "127.0.0.1:0".into(),
         source,
     };
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .map_err(err)?
-        .local_addr()
-        .map_err(err)
+    let mut held = Vec::with_capacity(n);
+    let mut addrs = Vec::with_capacity(n);
+    while addrs.len() < n {
+        let l = std::net::TcpListener::bind("127.0.0.1:0").map_err(err)?;
+        let a = l.local_addr().map_err(err)?;
+        held.push(l);
+        if !taken.iter().any(|t| t.port() == a.port()) {
+            addrs.push(a);
+        }
+    }
+    Ok(addrs)
+}
+
+/// Consecutive failures of an actor, each within [`QUICK_FAILURE`] of its start, after which
+/// the cluster stops: a fault that restarting does not fix (a port it cannot bind, a bad
+/// binary) is reported instead of retried forever.
+const MAX_QUICK_FAILURES: u32 = 5;
+const QUICK_FAILURE: Duration = Duration::from_secs(10);
+
+/// One actor's run of failures right after starting.
+#[derive(Clone, Copy, Debug, Default)]
+struct Restarts {
+    quick: u32,
+}
+
+impl Restarts {
+    /// Records a failure of an actor that lived `lived`; true when the cluster should give up.
+    /// A failure after a longer life starts the count again.
+    fn failed(&mut self, lived: Duration) -> bool {
+        self.quick = if lived < QUICK_FAILURE {
+            self.quick + 1
+        } else {
+            1
+        };
+        self.quick >= MAX_QUICK_FAILURES
+    }
 }
 
 fn child_err(process: &str) -> impl Fn(std::io::Error) -> ServerError + '_ {
@@ -68,17 +105,15 @@ fn child_err(process: &str) -> impl Fn(std::io::Error) -> ServerError + '_ {
 
 /// Runs the cluster until the learner exits (the budget is spent) or a signal stops it.
 pub fn train_cluster(cfg: &TrainConfig, opts: ClusterOptions) -> Result<()> {
-    let listen = match opts.listen {
-        Some(l) => l,
-        None => free_port()?,
-    };
-    let metrics = match opts.metrics_listen {
-        Some(m) => m,
-        None => free_port()?,
-    };
-    let actor_metrics: Vec<SocketAddr> = (0..opts.actors)
-        .map(|_| free_port())
-        .collect::<Result<_>>()?;
+    let given: Vec<SocketAddr> = [opts.listen, opts.metrics_listen]
+        .into_iter()
+        .flatten()
+        .collect();
+    let mut ports = free_ports(2 + opts.actors, &given)?.into_iter();
+    let mut next = || ports.next().expect("free_ports returns as many as asked");
+    let listen = opts.listen.unwrap_or_else(&mut next);
+    let metrics = opts.metrics_listen.unwrap_or_else(&mut next);
+    let actor_metrics: Vec<SocketAddr> = (0..opts.actors).map(|_| next()).collect();
     let exe = std::env::current_exe().map_err(child_err("boxpush"))?;
     let config = boxpush_learner::records::write_config(&opts.run_dir, cfg)?;
     let token = uuid::Uuid::new_v4().simple().to_string();
@@ -114,11 +149,7 @@ pub fn train_cluster(cfg: &TrainConfig, opts: ClusterOptions) -> Result<()> {
         .build()
         .map_err(child_err("tokio runtime"))?;
     rt.block_on(async move {
-        let mut learner = Command::new(&exe)
-            .args(&largs)
-            .env("BOXPUSH_TOKEN", &token)
-            .env_remove("BOXPUSH_TOKEN_FILE")
-            .kill_on_drop(true)
+        let mut learner = child(Command::new(&exe).args(&largs), &token)
             .spawn()
             .map_err(child_err("learner"))?;
         // Actors started before the learner listens log "learner unreachable" warnings that
@@ -133,16 +164,16 @@ pub fn train_cluster(cfg: &TrainConfig, opts: ClusterOptions) -> Result<()> {
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
         let spawn_actor = |i: usize| -> Result<Child> {
-            Command::new(&exe)
-                .args(["actor", "--learner", &url, "--id", &format!("actor-{i}")])
-                .args(["--metrics-listen", &actor_metrics[i].to_string()])
-                .args(envs.iter().flat_map(|n| ["--envs".to_string(), n.to_string()]))
-                .env("RAYON_NUM_THREADS", "1")
-                .env("BOXPUSH_TOKEN", &token)
-                .env_remove("BOXPUSH_TOKEN_FILE")
-                .kill_on_drop(true)
-                .spawn()
-                .map_err(child_err("actor"))
+            child(
+                Command::new(&exe)
+                    .args(["actor", "--learner", &url, "--id", &format!("actor-{i}")])
+                    .args(["--metrics-listen", &actor_metrics[i].to_string()])
+                    .args(envs.iter().flat_map(|n| ["--envs".to_string(), n.to_string()]))
+                    .env("RAYON_NUM_THREADS", "1"),
+                &token,
+            )
+            .spawn()
+            .map_err(child_err("actor"))
         };
         let mut children: Vec<Child> = (0..opts.actors).map(spawn_actor).collect::<Result<_>>()?;
         eprintln!(
@@ -164,6 +195,9 @@ pub fn train_cluster(cfg: &TrainConfig, opts: ClusterOptions) -> Result<()> {
         );
         let mut interrupted = false;
         let mut finished = vec![false; children.len()];
+        let mut started = vec![std::time::Instant::now(); children.len()];
+        let mut restarts = vec![Restarts::default(); children.len()];
+        let mut gave_up: Option<ServerError> = None;
         let status = loop {
             tokio::select! {
                 st = learner.wait() => break st.map_err(child_err("learner"))?,
@@ -184,8 +218,25 @@ pub fn train_cluster(cfg: &TrainConfig, opts: ClusterOptions) -> Result<()> {
                             // failure is restarted while the learner lives.
                             Ok(Some(st)) if st.success() => finished[i] = true,
                             Ok(Some(st)) => {
+                                if restarts[i].failed(started[i].elapsed()) {
+                                    tracing::error!(actor = i, status = %st, "actor keeps failing; stopping the cluster");
+                                    gave_up = Some(ServerError::Child {
+                                        process: format!("actor-{i}"),
+                                        reason: format!(
+                                            "failed {MAX_QUICK_FAILURES} times in a row, each within \
+                                             {}s of its start (last: {st}); its log is above",
+                                            QUICK_FAILURE.as_secs()
+                                        ),
+                                    });
+                                    interrupted = true;
+                                    for c in children.iter().chain(std::iter::once(&learner)) {
+                                        terminate(c);
+                                    }
+                                    break;
+                                }
                                 tracing::warn!(actor = i, status = %st, "actor died; restarting it");
                                 *c = spawn_actor(i)?;
+                                started[i] = std::time::Instant::now();
                             }
                             _ => {}
                         }
@@ -204,6 +255,9 @@ pub fn train_cluster(cfg: &TrainConfig, opts: ClusterOptions) -> Result<()> {
                 let _ = tokio::time::timeout(Duration::from_secs(10), c.wait()).await;
             }
         }
+        if let Some(e) = gave_up {
+            return Err(e);
+        }
         if !status.success() && !interrupted {
             return Err(ServerError::Child {
                 process: "learner".into(),
@@ -214,6 +268,30 @@ pub fn train_cluster(cfg: &TrainConfig, opts: ClusterOptions) -> Result<()> {
     })
 }
 
+/// A child of the cluster: it gets the cluster's token in its environment, is killed if its
+/// `Child` is dropped, and gets SIGTERM if this process dies, however it dies (a `kill -9` of
+/// `train` would otherwise leave an orphaned learner holding its port and its run folder).
+#[allow(unsafe_code)]
+fn child<'a>(cmd: &'a mut Command, token: &str) -> &'a mut Command {
+    let parent = nix::unistd::getpid();
+    cmd.env("BOXPUSH_TOKEN", token)
+        .env_remove("BOXPUSH_TOKEN_FILE")
+        .kill_on_drop(true);
+    // SAFETY: the closure runs between fork and exec and makes only async-signal-safe
+    // system calls (prctl, getppid), allocating nothing.
+    unsafe {
+        cmd.pre_exec(move || {
+            nix::sys::prctl::set_pdeathsig(Signal::SIGTERM)?;
+            // The parent may have died before the death signal was armed.
+            if nix::unistd::getppid() != parent {
+                return Err(std::io::Error::other("the parent exited"));
+            }
+            Ok(())
+        });
+    }
+    cmd
+}
+
 fn terminate(c: &Child) {
     if let Some(pid) = c.id() {
         let _ = kill(Pid::from_raw(pid as i32), Signal::SIGTERM);
@@ -222,7 +300,45 @@ fn terminate(c: &Child) {
 
 #[cfg(test)]
 mod tests {
-    use super::actor_envs;
+    use std::time::Duration;
+
+    use super::{Restarts, actor_envs, free_ports};
+
+    #[test]
+    fn an_actor_that_fails_five_times_right_after_starting_stops_the_cluster() {
+        let quick = Duration::from_secs(1);
+        let long = Duration::from_secs(60);
+        let mut r = Restarts::default();
+        for _ in 0..4 {
+            assert!(!r.failed(quick));
+        }
+        assert!(r.failed(quick), "the fifth quick failure in a row");
+        let mut r = Restarts::default();
+        for _ in 0..4 {
+            assert!(!r.failed(quick));
+        }
+        assert!(
+            !r.failed(long),
+            "a failure after a long life starts the count again"
+        );
+        for _ in 0..3 {
+            assert!(!r.failed(quick));
+        }
+        assert!(r.failed(quick));
+    }
+
+    #[test]
+    fn free_ports_are_distinct_and_avoid_the_given_ones() {
+        let given: Vec<std::net::SocketAddr> = free_ports(2, &[]).expect("two ports");
+        for _ in 0..200 {
+            let p = free_ports(6, &given).expect("six ports");
+            let mut ports: Vec<u16> = p.iter().map(|a| a.port()).collect();
+            assert!(ports.iter().all(|q| given.iter().all(|g| g.port() != *q)));
+            ports.sort_unstable();
+            ports.dedup();
+            assert_eq!(ports.len(), 6);
+        }
+    }
 
     #[test]
     fn envs_split_evenly_and_keep_groups_whole() {

@@ -43,12 +43,23 @@ pub fn tmp(name: &str) -> PathBuf {
     d
 }
 
+/// A free loopback port, never one this test process handed out before: the kernel may give a
+/// just-released port out again, and two servers of one test told the same port would leave
+/// one of them failing to bind.
 pub fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
+    static GIVEN: std::sync::Mutex<Vec<u16>> = std::sync::Mutex::new(Vec::new());
+    let mut given = GIVEN.lock().unwrap_or_else(|p| p.into_inner());
+    loop {
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        if !given.contains(&port) {
+            given.push(port);
+            return port;
+        }
+    }
 }
 
 pub fn spawn(args: &[&str], log: &Path) -> Proc {
