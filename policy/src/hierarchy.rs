@@ -861,15 +861,7 @@ impl Hierarchy {
                 .iter()
                 .enumerate()
                 .filter(|&(o, _)| o != b)
-                .filter_map(|(o, ov)| {
-                    ov.map(|ov| {
-                        let h = size(o) * std::f32::consts::FRAC_1_SQRT_2;
-                        Shelf {
-                            centre: ov.pos,
-                            half: [h, h],
-                        }
-                    })
-                }),
+                .filter_map(|(o, ov)| ov.map(|ov| Shelf::square_around(ov.pos, size(o)))),
         );
         boxpush_sim::plan::route(
             &obstacles,

@@ -44,6 +44,16 @@ pub struct Shelf {
 }
 
 impl Shelf {
+    /// A box of side `size` centred on `centre`, as the square that holds it at any rotation
+    /// (half side `size / √2`): an obstacle that planning can treat as a shelf.
+    pub fn square_around(centre: [f32; 2], size: f32) -> Self {
+        let h = size * std::f32::consts::FRAC_1_SQRT_2;
+        Self {
+            centre,
+            half: [h, h],
+        }
+    }
+
     /// Distance from `p` to the shelf (0 inside).
     pub fn distance(&self, p: [f32; 2]) -> f32 {
         let dx = ((p[0] - self.centre[0]).abs() - self.half[0]).max(0.0);
@@ -779,13 +789,7 @@ impl World {
                 .zip(&self.box_states)
                 .enumerate()
                 .filter(|(o, (ob, _))| *o != b && !ob.removed && !ob.delivered)
-                .map(|(_, (ob, st))| {
-                    let h = ob.size * std::f32::consts::FRAC_1_SQRT_2;
-                    Shelf {
-                        centre: st.pos,
-                        half: [h, h],
-                    }
-                }),
+                .map(|(_, (ob, st))| Shelf::square_around(st.pos, ob.size)),
         );
     }
 
