@@ -583,27 +583,28 @@ fn cluster_lags(name: &str, extra: &[&str]) -> Vec<f64> {
 fn cluster_metrics(name: &str, extra: &[&str]) -> Vec<serde_json::Value> {
     let dir = tmp(name);
     let run = dir.join("run");
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_boxpush"))
-        .args([
-            "train",
-            "--actors",
-            "2",
-            "--quiet",
-            "--run-dir",
-            run.to_str().unwrap(),
-            "--scenario",
-            "push-one",
-            "--set",
-            "rollout.num_envs=8",
-            "--set",
-            "rollout.num_steps=32",
-            "--set",
-            "run.total_timesteps=12800",
-        ])
-        .args(extra)
-        .env("RAYON_NUM_THREADS", "1")
-        .output()
-        .unwrap();
+    let out = output_within(
+        std::process::Command::new(env!("CARGO_BIN_EXE_boxpush"))
+            .args([
+                "train",
+                "--actors",
+                "2",
+                "--quiet",
+                "--run-dir",
+                run.to_str().unwrap(),
+                "--scenario",
+                "push-one",
+                "--set",
+                "rollout.num_envs=8",
+                "--set",
+                "rollout.num_steps=32",
+                "--set",
+                "run.total_timesteps=12800",
+            ])
+            .args(extra)
+            .env("RAYON_NUM_THREADS", "1"),
+        300,
+    );
     assert!(
         out.status.success(),
         "{}",

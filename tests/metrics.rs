@@ -219,8 +219,8 @@ fn learner_and_actor_serve_every_series_in_the_prometheus_text_format() {
 fn train_with_actors_prints_where_metrics_are_served() {
     let dir = tmp("metrics-train");
     let run = dir.join("run");
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_boxpush"))
-        .args([
+    let out = output_within(
+        std::process::Command::new(env!("CARGO_BIN_EXE_boxpush")).args([
             "train",
             "--actors",
             "1",
@@ -236,9 +236,9 @@ fn train_with_actors_prints_where_metrics_are_served() {
             "rollout.num_steps=32",
             "--set",
             "run.total_timesteps=1024",
-        ])
-        .output()
-        .unwrap();
+        ]),
+        300,
+    );
     let text = format!(
         "{}{}",
         String::from_utf8_lossy(&out.stdout),
