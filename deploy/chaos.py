@@ -103,7 +103,8 @@ class Cluster:
             PORT=str(self.port),
             BOXPUSH_TOKEN=a.token,
         )
-        self.dc = compose_bin() + ["-p", self.project, "-f", os.path.join(HERE, "docker-compose.yml")]
+        self.dc = compose_bin() + ["-p", self.project, "-f", os.path.join(HERE, "docker-compose.yml"),
+                                   "-f", os.path.join(HERE, "docker-compose.soak.yml")]
         self.out = out
 
     def run(self, *args, check=True):
