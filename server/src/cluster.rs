@@ -77,23 +77,43 @@ fn free_ports(n: usize, taken: &[SocketAddr]) -> Result<Vec<SocketAddr>> {
 const MAX_QUICK_FAILURES: u32 = 5;
 const QUICK_FAILURE: Duration = Duration::from_secs(10);
 
-/// One actor's run of failures right after starting.
-#[derive(Clone, Copy, Debug, Default)]
-struct Restarts {
+/// One supervised actor: its process, when that process started, and its run of failures
+/// right after starting.
+struct Supervised {
+    child: Child,
+    started: std::time::Instant,
     quick: u32,
+    /// Exited 0: the run is complete (or it was stopped); never restarted.
+    finished: bool,
 }
 
-impl Restarts {
-    /// Records a failure of an actor that lived `lived`; true when the cluster should give up.
-    /// A failure after a longer life starts the count again.
-    fn failed(&mut self, lived: Duration) -> bool {
-        self.quick = if lived < QUICK_FAILURE {
-            self.quick + 1
-        } else {
-            1
-        };
+impl Supervised {
+    fn new(child: Child) -> Self {
+        Self {
+            child,
+            started: std::time::Instant::now(),
+            quick: 0,
+            finished: false,
+        }
+    }
+
+    /// Records a failure of the current process; true when the cluster should give up.
+    fn failed(&mut self) -> bool {
+        self.quick = quick_failures(self.quick, self.started.elapsed());
         self.quick >= MAX_QUICK_FAILURES
     }
+
+    /// The restarted process replaces the failed one; the run of failures goes on.
+    fn restarted(&mut self, child: Child) {
+        self.child = child;
+        self.started = std::time::Instant::now();
+    }
+}
+
+/// The run of quick failures after one more failure of a process that lived `lived`: a
+/// failure after a longer life starts the count again.
+fn quick_failures(before: u32, lived: Duration) -> u32 {
+    if lived < QUICK_FAILURE { before + 1 } else { 1 }
 }
 
 fn child_err(process: &str) -> impl Fn(std::io::Error) -> ServerError + '_ {
@@ -175,7 +195,9 @@ pub fn train_cluster(cfg: &TrainConfig, opts: ClusterOptions) -> Result<()> {
             .spawn()
             .map_err(child_err("actor"))
         };
-        let mut children: Vec<Child> = (0..opts.actors).map(spawn_actor).collect::<Result<_>>()?;
+        let mut actors: Vec<Supervised> = (0..opts.actors)
+            .map(|i| spawn_actor(i).map(Supervised::new))
+            .collect::<Result<_>>()?;
         eprintln!(
             "learner on {listen} with {} actors (Ctrl-C stops all)",
             opts.actors
@@ -194,31 +216,32 @@ pub fn train_cluster(cfg: &TrainConfig, opts: ClusterOptions) -> Result<()> {
             token_file.display()
         );
         let mut interrupted = false;
-        let mut finished = vec![false; children.len()];
-        let mut started = vec![std::time::Instant::now(); children.len()];
-        let mut restarts = vec![Restarts::default(); children.len()];
         let mut gave_up: Option<ServerError> = None;
+        let stop_all = |actors: &[Supervised], learner: &Child| {
+            for a in actors {
+                terminate(&a.child);
+            }
+            terminate(learner);
+        };
         let status = loop {
             tokio::select! {
                 st = learner.wait() => break st.map_err(child_err("learner"))?,
                 _ = shutdown_signal(), if !interrupted => {
                     interrupted = true;
                     eprintln!("stopping: actors flush, learner checkpoints");
-                    for c in children.iter().chain(std::iter::once(&learner)) {
-                        terminate(c);
-                    }
+                    stop_all(&actors, &learner);
                 }
-                _ = tokio::time::sleep(Duration::from_millis(500)) => {
-                    for (i, c) in children.iter_mut().enumerate() {
-                        if finished[i] || interrupted {
+                _ = tokio::time::sleep(Duration::from_millis(500)), if !interrupted => {
+                    for (i, a) in actors.iter_mut().enumerate() {
+                        if a.finished {
                             continue;
                         }
-                        match c.try_wait() {
+                        match a.child.try_wait() {
                             // Exit 0: the run is complete (or the actor was stopped); a
                             // failure is restarted while the learner lives.
-                            Ok(Some(st)) if st.success() => finished[i] = true,
+                            Ok(Some(st)) if st.success() => a.finished = true,
                             Ok(Some(st)) => {
-                                if restarts[i].failed(started[i].elapsed()) {
+                                if a.failed() {
                                     tracing::error!(actor = i, status = %st, "actor keeps failing; stopping the cluster");
                                     gave_up = Some(ServerError::Child {
                                         process: format!("actor-{i}"),
@@ -228,25 +251,24 @@ pub fn train_cluster(cfg: &TrainConfig, opts: ClusterOptions) -> Result<()> {
                                             QUICK_FAILURE.as_secs()
                                         ),
                                     });
-                                    interrupted = true;
-                                    for c in children.iter().chain(std::iter::once(&learner)) {
-                                        terminate(c);
-                                    }
                                     break;
                                 }
                                 tracing::warn!(actor = i, status = %st, "actor died; restarting it");
-                                *c = spawn_actor(i)?;
-                                started[i] = std::time::Instant::now();
+                                a.restarted(spawn_actor(i)?);
                             }
                             _ => {}
                         }
+                    }
+                    if gave_up.is_some() {
+                        interrupted = true;
+                        stop_all(&actors, &learner);
                     }
                 }
             }
         };
         // Actors that heard the run is complete exit by themselves; give them a moment, then
         // stop the rest.
-        for c in children.iter_mut() {
+        for c in actors.iter_mut().map(|a| &mut a.child) {
             if tokio::time::timeout(Duration::from_secs(10), c.wait())
                 .await
                 .is_err()
@@ -302,29 +324,29 @@ fn terminate(c: &Child) {
 mod tests {
     use std::time::Duration;
 
-    use super::{Restarts, actor_envs, free_ports};
+    use super::{MAX_QUICK_FAILURES, actor_envs, free_ports, quick_failures};
 
     #[test]
     fn an_actor_that_fails_five_times_right_after_starting_stops_the_cluster() {
         let quick = Duration::from_secs(1);
         let long = Duration::from_secs(60);
-        let mut r = Restarts::default();
-        for _ in 0..4 {
-            assert!(!r.failed(quick));
-        }
-        assert!(r.failed(quick), "the fifth quick failure in a row");
-        let mut r = Restarts::default();
-        for _ in 0..4 {
-            assert!(!r.failed(quick));
-        }
-        assert!(
-            !r.failed(long),
-            "a failure after a long life starts the count again"
+        // The runs of quick failures after each failure, by hand: 1, 2, 3, 4, 5 (the fifth
+        // gives up); a long life in between starts again at 1.
+        let run = |lives: &[Duration]| {
+            lives
+                .iter()
+                .scan(0, |n, &l| {
+                    *n = quick_failures(*n, l);
+                    Some(*n)
+                })
+                .collect::<Vec<u32>>()
+        };
+        assert_eq!(run(&[quick; 5]), [1, 2, 3, 4, 5]);
+        assert_eq!(
+            run(&[quick, quick, quick, quick, long, quick, quick, quick, quick]),
+            [1, 2, 3, 4, 1, 2, 3, 4, 5]
         );
-        for _ in 0..3 {
-            assert!(!r.failed(quick));
-        }
-        assert!(r.failed(quick));
+        assert_eq!(MAX_QUICK_FAILURES, 5);
     }
 
     #[test]
