@@ -8,8 +8,10 @@ Run it through deploy/chaos.sh, which builds what it needs. The faults:
   partition_actor  one actor off the network for 5-30 s (docker network disconnect/connect)
   pause            one container (learner or actor) paused for 3-10 s (docker pause/unpause)
   restart_all      every container restarted at once (SIGTERM, then start)
-A kill is a SIGKILL of the container's process from the host, as a crash would be (`docker
-kill` counts as a manual stop, which restart policies leave stopped). Nothing is restarted by
+`--faults AT:KIND,...` replaces the seeded schedule with the faults given (seconds into the
+soak), to replay a sequence that a soak failed on. A kill is a SIGKILL of the container's
+process from the host, as a crash would be (`docker kill` counts as a manual stop, which
+restart policies leave stopped). Nothing is restarted by
 hand: recovery is the restart policy's and the processes' own. A killed container that is not
 running again within 60 s is started by hand and counted in `hand_restarts`.
 
@@ -199,6 +201,22 @@ def schedule(rng, minutes):
     return list(zip(times, kinds))
 
 
+def parse_faults(text, minutes):
+    """`--faults`: AT:KIND pairs, in the order of AT, each within the soak."""
+    plan = []
+    for item in text.split(","):
+        at, sep, kind = item.strip().partition(":")
+        try:
+            at = float(at)
+        except ValueError:
+            at = None
+        if not sep or at is None or kind not in KINDS or not 0 <= at < minutes * 60:
+            sys.exit(f"--faults: {item!r} is not AT:KIND with AT in [0, {minutes * 60:g}) s "
+                     f"and KIND one of {', '.join(KINDS)}")
+        plan.append((at, kind))
+    return sorted(plan)
+
+
 def main():
     # SIGTERM (an aborted soak) runs the `finally` that takes the cluster down.
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
@@ -210,6 +228,9 @@ def main():
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--out", default=None)
     p.add_argument("--steps", type=int, default=10**12, help="the learner's step budget")
+    p.add_argument("--faults", default=None, metavar="AT:KIND,...",
+                   help="these faults instead of the seeded schedule, e.g. 30:kill_learner,33.6:restart_all "
+                        "(AT in seconds into the soak): replays one sequence that a soak failed on")
     p.add_argument("--check", action="store_true", help="exit 1 unless the soak's invariants hold")
     p.add_argument("--min-eval", type=float, default=0.9, help="with --check: the least eval success")
     # The static binary (.ci/test, build-image.sh) or a plain release build.
@@ -222,8 +243,14 @@ def main():
     os.makedirs(out, exist_ok=True)
     rng = random.Random(a.seed)
     c = Cluster(a, out)
-    plan = schedule(rng, a.minutes)
+    plan = parse_faults(a.faults, a.minutes) if a.faults else schedule(rng, a.minutes)
     faults = []
+    # Every container's start, signal and exit, as the daemon saw them (which signal ended a
+    # learner, and when, is what tells a crash from a graceful stop).
+    events = subprocess.Popen(
+        ["docker", "events", "--format", "{{json .}}", "--filter",
+         f"label=com.docker.compose.project={c.project}"],
+        stdout=open(os.path.join(out, "docker-events.jsonl"), "w"), stderr=subprocess.DEVNULL)
     try:
         c.run("up", "-d", "--scale", f"actor={a.actors}")
         deadline = time.time() + 120
@@ -268,6 +295,7 @@ def main():
         sh("docker", "cp", f"{c.ids('learner')[0]}:/runs/compose", run)
     finally:
         c.run("down", "-v", check=False)
+        events.terminate()
     report = account(a, out, faults, logs)
     with open(os.path.join(out, "chaos-report.json"), "w") as f:
         json.dump(report, f, indent=2)
@@ -293,22 +321,31 @@ def account(a, out, faults, logs):
             rows = [json.loads(l) for l in f if l.strip()]
     trained = [(r["actor"], r["session"], int(r["chunk"])) for r in rows]
     trained_set = set(trained)
-    # Learner processes: each one starts with "listening on"; one that a kill_learner fault
-    # ended is a crash.
-    starts, versions, updates = [], [], []
+    # Learner processes: the daemon's events give each one's start and exit code (the log's
+    # "listening on" lines where there are no events). One that a kill_learner fault ended is
+    # a crash; one that exited non-zero otherwise (SIGKILLed after a stop's grace period, a
+    # panic) is a crash too, and one the verdict fails.
+    log_starts, versions, updates = [], [], []
     for ts, rec, raw in json_lines(logs["learner"]):
         if rec is None:
             if raw.startswith("listening on"):
-                starts.append(ts)
+                log_starts.append(ts)
             continue
         f = rec.get("fields", {})
         if f.get("message") == "weights published" and "version" in f:
             versions.append(int(f["version"]))
         if f.get("message") == "update done" and "update" in f:
             updates.append(ts)
+    ev_starts, dies = learner_events(os.path.join(out, "docker-events.jsonl"))
+    starts = ev_starts or log_starts
     kills = [f.get("killed", f["wall"]) for f in faults if f["kind"] == "kill_learner"]
+    t0 = faults[0]["wall"] - faults[0]["at_s"] if faults else 0.0
+    unexpected = [{"at_s": round(t - t0, 2), "exit_code": code, "signal_before": sig}
+                  for t, code, sig in dies
+                  if code != 0 and not any(k - 1 <= t <= k + 10 for k in kills)]
+    crashes = sorted(kills + [t0 + u["at_s"] for u in unexpected])
     crash_windows = []
-    for k in kills:
+    for k in crashes:
         # The killed process lived from its start to the next process's start: acks logged a
         # moment after the kill (in flight when the signal landed) are still the killed
         # process's.
@@ -326,7 +363,6 @@ def account(a, out, faults, logs):
         else:
             in_crash.append(key)
             per_crash[(hit, key[0])] = per_crash.get((hit, key[0]), 0) + 1
-    t0 = faults[0]["wall"] - faults[0]["at_s"] if faults else 0.0
     outside_set = set(outside)
     lost_rows = [{"actor": k[0], "session": k[1], "chunk": k[2],
                   "acked_at_s": round(acked[k][0] - t0, 2), "in_learner_crash": k not in outside_set}
@@ -360,7 +396,8 @@ def account(a, out, faults, logs):
         "acked_not_trained_in_learner_crashes": len(in_crash),
         "acked_not_trained_outside_learner_crashes": len(outside),
         "lost": lost_rows,
-        "learner_crashes": len(kills),
+        "learner_crashes": len(crashes),
+        "learner_exits_not_injected": unexpected,
         "hand_restarts": sum(1 for f in faults if f.get("hand_restart")),
         "max_lost_per_actor_per_crash": max(per_crash.values(), default=0),
         "trained_twice": len(trained) - len(trained_set),
@@ -371,6 +408,33 @@ def account(a, out, faults, logs):
     }
 
 
+def learner_events(path):
+    """The learner container's starts (times) and exits (time, exit code, the last signal the
+    daemon sent it before) from `docker events` JSON lines."""
+    starts, dies, signal_sent = [], [], None
+    try:
+        lines = open(path).read().splitlines()
+    except OSError:
+        return [], []
+    for line in lines:
+        try:
+            e = json.loads(line)
+        except ValueError:
+            continue
+        attrs = e.get("Actor", {}).get("Attributes", {})
+        if e.get("Type") != "container" or attrs.get("com.docker.compose.service") != "learner":
+            continue
+        t, action = e["timeNano"] / 1e9, e.get("Action", "")
+        if action == "start":
+            starts.append(t)
+            signal_sent = None
+        elif action == "kill":
+            signal_sent = int(attrs.get("signal", 0))
+        elif action == "die":
+            dies.append((t, int(attrs.get("exitCode", 0)), signal_sent))
+    return starts, dies
+
+
 def verdict(r, a):
     problems = []
     if r["trained_twice"]:
@@ -379,6 +443,9 @@ def verdict(r, a):
         problems.append(f"{r['acked_not_trained_outside_learner_crashes']} acknowledged chunks lost outside learner crashes")
     if r["max_lost_per_actor_per_crash"] > 2:
         problems.append(f"a learner crash lost {r['max_lost_per_actor_per_crash']} chunks of one actor (> 2)")
+    for u in r["learner_exits_not_injected"]:
+        problems.append(f"the learner exited with {u['exit_code']} at {u['at_s']} s, not killed by a fault "
+                        f"(the signal before it: {u['signal_before']})")
     if r["hand_restarts"]:
         problems.append(f"{r['hand_restarts']} killed containers had to be started by hand")
     if not r["versions_strictly_increasing"]:
