@@ -322,11 +322,8 @@ fn core_loop(
     }
     // Nothing acked may be lost: stop the queue (senders now fail, so later chunks are not
     // acked), take what is in it, and train it with the partial batch.
-    rx.close();
     let mut batch = fill.drain();
-    while let Ok(a) = rx.try_recv() {
-        batch.push(a);
-    }
+    batch.extend(close_and_drain(&mut rx, handle));
     if !batch.is_empty() {
         let n = batch.len();
         let wait_ms = wait_started.elapsed().as_secs_f64() * 1e3;
@@ -344,6 +341,19 @@ fn core_loop(
         publish_final(&weights);
     }
     Ok((summary, complete, discarded))
+}
+
+/// Closes the queue and takes everything in it, including a chunk whose sender had its slot
+/// before the close and puts it in after: that chunk is acked as accepted, so it must be
+/// trained. `try_recv` would report such a queue empty and lose it; `recv` returns `None`
+/// only once every slot taken before the close is filled or given back.
+fn close_and_drain<T>(rx: &mut mpsc::Receiver<T>, handle: &tokio::runtime::Handle) -> Vec<T> {
+    rx.close();
+    let mut out = Vec::new();
+    while let Some(a) = handle.block_on(rx.recv()) {
+        out.push(a);
+    }
+    out
 }
 
 /// How long a held chunk (below) waits for the other actors' chunks before it is trained
@@ -572,6 +582,31 @@ mod tests {
             .iter()
             .map(|a| (a.session.clone(), a.traj.policy_version))
             .collect()
+    }
+
+    /// A chunk whose sender took its slot before the close and puts it in after (acked as
+    /// accepted once it is in) is drained, not lost; a sender still waiting for a slot fails.
+    #[test]
+    fn the_drain_takes_a_chunk_sent_through_a_slot_taken_before_the_close()
+    -> std::result::Result<(), Box<dyn std::error::Error>> {
+        let rt = tokio::runtime::Runtime::new()?;
+        let (tx, mut rx) = mpsc::channel::<u64>(2);
+        rt.block_on(tx.send(1))?;
+        let slot = rt.block_on(tx.clone().reserve_owned())?;
+        let late = std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(200));
+            drop(slot.send(2));
+        });
+        let waiting = rt.spawn({
+            let tx = tx.clone();
+            async move { tx.send(3).await }
+        });
+        let drained = close_and_drain(&mut rx, rt.handle());
+        late.join().map_err(|_| "the late sender panicked")?;
+        assert_eq!(drained, [1, 2]);
+        assert!(rt.block_on(waiting)?.is_err(), "no slot after the close");
+        assert!(tx.try_send(4).is_err());
+        Ok(())
     }
 
     #[test]
