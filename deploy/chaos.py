@@ -22,7 +22,11 @@ The account (DIR/chaos-report.json):
                     trained, written before the update's checkpoint, trimmed on resume to what
                     the checkpoint holds)
   acked_not_trained acknowledged, never trained; those acknowledged by a learner process that
-                    was then killed with kill -9 are acked_not_trained_in_learner_crashes
+                    then crashed are acked_not_trained_in_learner_crashes
+  learner_exits_not_injected  learner exits with a non-zero code that no kill_learner fault
+                    caused (from docker-events.jsonl): crashes all the same, and --check fails
+  trained_not_acked trained, but the actor never logged the ack (it was killed or cut off
+                    before the ack arrived): not a loss
   trained_twice     ledger rows naming the same (actor, session, chunk) twice
   versions_strictly_increasing  the weight versions the learner published, across restarts
   eval_success      deterministic eval of the final checkpoint (100 episodes)
@@ -393,6 +397,8 @@ def account(a, out, faults, logs):
         "acked_chunks": len(acked),
         "trained_chunks": len(trained),
         "acked_not_trained": len(lost),
+        # Trained, but the actor never logged the ack (killed or cut off before it arrived).
+        "trained_not_acked": len(trained_set - set(acked)),
         "acked_not_trained_in_learner_crashes": len(in_crash),
         "acked_not_trained_outside_learner_crashes": len(outside),
         "lost": lost_rows,
