@@ -11,9 +11,9 @@ Run it through deploy/chaos.sh, which builds what it needs. The faults:
 `--faults AT:KIND,...` replaces the seeded schedule with the faults given (seconds into the
 soak), to replay a sequence that a soak failed on. A kill is a SIGKILL of the container's
 process from the host, as a crash would be (`docker kill` counts as a manual stop, which
-restart policies leave stopped). Nothing is restarted by
-hand: recovery is the restart policy's and the processes' own. A killed container that is not
-running again within 60 s is started by hand and counted in `hand_restarts`.
+restart policies leave stopped). Nothing is restarted by hand: recovery is the restart
+policy's and the processes' own. A killed container that is not running again within 60 s is
+started by hand and counted in `hand_restarts`.
 
 The account (DIR/chaos-report.json):
   acked_chunks      chunks the actors logged as acknowledged ("chunk acked", per actor and
@@ -251,10 +251,11 @@ def main():
     faults = []
     # Every container's start, signal and exit, as the daemon saw them (which signal ended a
     # learner, and when, is what tells a crash from a graceful stop).
+    events_log = open(os.path.join(out, "docker-events.jsonl"), "w")
     events = subprocess.Popen(
         ["docker", "events", "--format", "{{json .}}", "--filter",
          f"label=com.docker.compose.project={c.project}"],
-        stdout=open(os.path.join(out, "docker-events.jsonl"), "w"), stderr=subprocess.DEVNULL)
+        stdout=events_log, stderr=subprocess.DEVNULL)
     try:
         c.run("up", "-d", "--scale", f"actor={a.actors}")
         deadline = time.time() + 120
@@ -300,6 +301,8 @@ def main():
     finally:
         c.run("down", "-v", check=False)
         events.terminate()
+        events.wait()
+        events_log.close()
     report = account(a, out, faults, logs)
     with open(os.path.join(out, "chaos-report.json"), "w") as f:
         json.dump(report, f, indent=2)
@@ -344,10 +347,11 @@ def account(a, out, faults, logs):
     starts = ev_starts or log_starts
     kills = [f.get("killed", f["wall"]) for f in faults if f["kind"] == "kill_learner"]
     t0 = faults[0]["wall"] - faults[0]["at_s"] if faults else 0.0
+    not_injected = [(t, code, sig) for t, code, sig in dies
+                    if code != 0 and not any(k - 1 <= t <= k + 10 for k in kills)]
     unexpected = [{"at_s": round(t - t0, 2), "exit_code": code, "signal_before": sig}
-                  for t, code, sig in dies
-                  if code != 0 and not any(k - 1 <= t <= k + 10 for k in kills)]
-    crashes = sorted(kills + [t0 + u["at_s"] for u in unexpected])
+                  for t, code, sig in not_injected]
+    crashes = sorted(kills + [t for t, _, _ in not_injected])
     crash_windows = []
     for k in crashes:
         # The killed process lived from its start to the next process's start: acks logged a
