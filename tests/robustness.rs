@@ -94,6 +94,7 @@ async fn a_thousand_hostile_chunks_cannot_stop_or_corrupt_training() {
                     last_obs: vec![0.0],
                     forced: vec![],
                     rewards: vec![],
+                    robot_rewards: vec![],
                     teacher: vec![],
                 })
             }

@@ -7,7 +7,8 @@
 //! delivery, when a box is lost from view, and every `decide_every` steps) and holds until
 //! the next one: each is an *option* whose reward is the discounted task reward it collected
 //! ([`semi_mdp_gae`]): the team reward without the low level's shaping terms
-//! (`hierarchy.high_reward = task`; `team` keeps them). The approach shaping re-bases when a
+//! (`hierarchy.high_reward = task`; `team` keeps them), or each robot's own share of it, the
+//! task terms of the box it was sent to (`target`). The approach shaping re-bases when a
 //! robot's box changes, so a high level paid with it learned to switch boxes for the reward
 //! (docs/results.md). A lone choice of a large box brings a partner
 //! (`hierarchy.pair_large`, [`Hierarchy::pair_up`]); the partner's overridden choice is masked
@@ -35,6 +36,28 @@ use crate::ppo::PhaseTimes;
 use crate::ppo::update::{
     Epochs, Minibatch, Objective, advantage_moments, normalize_with, run_epochs,
 };
+
+/// The rewards of robot `robot` in env `env` over `steps` steps: from `[T, E, N]` where
+/// `per_robot`, else from `[T, E]`, shared by the env's `n` robots.
+fn option_rewards(
+    reward: &[f32],
+    per_robot: bool,
+    steps: usize,
+    envs: usize,
+    n: usize,
+    env: usize,
+    robot: usize,
+) -> Vec<f32> {
+    (0..steps)
+        .map(|s| {
+            if per_robot {
+                reward[(s * envs + env) * n + robot]
+            } else {
+                reward[s * envs + env]
+            }
+        })
+        .collect()
+}
 
 /// Variable prefix of the high level's critic.
 pub const HL_CRITIC: &str = "hl.critic";
@@ -172,9 +195,10 @@ impl HighLearner {
             )?;
             let e_n = t.envs;
             // A chunk with decisions carries the task reward whenever the config asks for it
-            // (admission refuses one that does not).
-            let reward = match cfg.hierarchy.high_reward {
-                HighReward::Task if h.rewards.len() == t.rewards.len() => &h.rewards,
+            // (admission refuses one that does not). `per_robot`: one value per robot and
+            // step (`[T, E, N]`), else one per step shared by the env's robots (`[T, E]`).
+            let (reward, per_robot) = match cfg.hierarchy.high_reward {
+                HighReward::Task if h.rewards.len() == t.rewards.len() => (&h.rewards, false),
                 HighReward::Task => {
                     return Err(LearnerError::shape(
                         "high.rewards (hierarchy.high_reward = task)",
@@ -182,7 +206,17 @@ impl HighLearner {
                         h.rewards.len(),
                     ));
                 }
-                HighReward::Team => &t.rewards,
+                HighReward::Target if h.robot_rewards.len() == t.rewards.len() * n => {
+                    (&h.robot_rewards, true)
+                }
+                HighReward::Target => {
+                    return Err(LearnerError::shape(
+                        "high.robot_rewards (hierarchy.high_reward = target)",
+                        t.rewards.len() * n,
+                        h.robot_rewards.len(),
+                    ));
+                }
+                HighReward::Team => (&t.rewards, false),
             };
             let mut adv = vec![0f32; d * n];
             let mut ret = vec![0f32; d * n];
@@ -194,12 +228,12 @@ impl HighLearner {
                     continue;
                 }
                 let steps: Vec<usize> = ks.iter().map(|&k| h.rows[k] as usize / e_n).collect();
-                let rewards: Vec<f32> = (0..t.steps).map(|s| reward[s * e_n + env]).collect();
                 let done: Vec<bool> = (0..t.steps)
                     .map(|s| t.terminated[s * e_n + env] || t.truncated[s * e_n + env])
                     .collect();
                 option_steps += t.steps - steps[0];
                 for robot in 0..n {
+                    let rewards = option_rewards(reward, per_robot, t.steps, e_n, n, env, robot);
                     let vals: Vec<f32> = ks.iter().map(|&k| v[k * n + robot]).collect();
                     let (a, r) = semi_mdp_gae(
                         &rewards,
@@ -426,5 +460,22 @@ impl Objective for HighObjective<'_> {
             terms: vec![scalars[1], scalars[2], scalars[3], scalars[4], sur.clipfrac],
             approx_kl: sur.approx_kl,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::option_rewards;
+
+    /// By hand: 2 steps, 2 envs, 3 robots. Row-major `[T, E, N]` puts step s, env e, robot r
+    /// at (s·2 + e)·3 + r; shared `[T, E]` puts step s, env e at s·2 + e.
+    #[test]
+    fn each_robot_reads_its_own_rewards_or_the_envs() {
+        let per: Vec<f32> = (0..12).map(|i| i as f32).collect();
+        assert_eq!(option_rewards(&per, true, 2, 2, 3, 1, 2), [5.0, 11.0]);
+        assert_eq!(option_rewards(&per, true, 2, 2, 3, 0, 1), [1.0, 7.0]);
+        let shared = [10.0, 20.0, 30.0, 40.0];
+        assert_eq!(option_rewards(&shared, false, 2, 2, 3, 1, 2), [20.0, 40.0]);
+        assert_eq!(option_rewards(&shared, false, 2, 2, 3, 0, 0), [10.0, 30.0]);
     }
 }

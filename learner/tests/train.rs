@@ -242,6 +242,7 @@ fn a_team_paid_high_level_trains_without_the_task_reward() {
     let good = collect(&c, &learner, &mut worker, &mut link).remove(0);
     assert!(!good.high.rows.is_empty(), "the chunk holds decisions");
     assert_eq!(good.high.rewards.len(), good.rewards.len());
+    let good_len = good.rewards.len();
     let mut none = good;
     none.high.rewards.clear();
     let team = cfg(
@@ -249,8 +250,18 @@ fn a_team_paid_high_level_trains_without_the_task_reward() {
         "ippo",
         &[set[0], set[1], set[2], "hierarchy.high_reward=team"],
     );
-    let mut team_learner = Learner::new(team, spec).unwrap();
-    let (s, _) = team_learner.update(&[none]).unwrap();
+    let mut team_learner = Learner::new(team, spec.clone()).unwrap();
+    let (s, _) = team_learner.update(&[none.clone()]).unwrap();
+    assert!(s.refused.is_none() && s.high.unwrap().decisions > 0);
+    // Paid per robot, the update trains on each robot's share, which every chunk carries.
+    let target = cfg(
+        "warehouse",
+        "ippo",
+        &[set[0], set[1], set[2], "hierarchy.high_reward=target"],
+    );
+    assert_eq!(none.high.robot_rewards.len(), good_len * none.agents);
+    let mut target_learner = Learner::new(target, spec).unwrap();
+    let (s, _) = target_learner.update(&[none]).unwrap();
     assert!(s.refused.is_none() && s.high.unwrap().decisions > 0);
 }
 

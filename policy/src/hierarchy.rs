@@ -298,6 +298,11 @@ pub enum HighReward {
     /// changes, so a high level paid with it learns to switch boxes for the reward.
     #[default]
     Task,
+    /// Each robot's own share of the task reward: the progress, cooperation and delivery
+    /// terms of the box it was sent to, and the time cost; a robot sent to no box pays the
+    /// time cost only. Each choice is credited with what its own box did, not with the other
+    /// robots' boxes (the credit the low level learns from, `env.reward.credit = target`).
+    Target,
     /// The team reward with every shaping term.
     Team,
 }

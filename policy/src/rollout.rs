@@ -212,6 +212,7 @@ impl Collector {
                         .iter()
                         .map(boxpush_sim::scenario::task_reward),
                 );
+                t.high.robot_rewards.extend_from_slice(&self.env.agent_task);
             }
             t.agent_rewards.extend_from_slice(&self.env.agent_reward);
             t.terminated.extend_from_slice(&self.env.terminated);

@@ -339,6 +339,7 @@ pub fn check(full_name: &str, bytes: &[u8]) -> Result<(), BoundError> {
                 "high.last_obs",
                 "high.forced",
                 "high.rewards",
+                "high.robot_rewards",
                 "high.teacher",
             ] {
                 too_many(full_name, f, nested(f), high)?;

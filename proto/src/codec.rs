@@ -303,6 +303,7 @@ mod tests {
                 last_obs: f(12, 0.2),
                 forced: vec![false, true, false, false],
                 rewards: f(6, 0.3),
+                robot_rewards: f(12, 0.1),
                 teacher: vec![1.0, 2.0, 0.0, 1.0],
             }),
         }

@@ -58,6 +58,7 @@ pub fn chunk_from_owned(t: Trajectory, session: &str, chunk_id: u64) -> pb::Traj
             last_obs: t.high.last_obs,
             forced: t.high.forced,
             rewards: t.high.rewards,
+            robot_rewards: t.high.robot_rewards,
             teacher: t.high.teacher,
         }),
         episodes: t
@@ -156,6 +157,7 @@ impl TryFrom<pb::TrajectoryChunk> for Trajectory {
                     last_obs: h.last_obs,
                     forced: h.forced,
                     rewards: h.rewards,
+                    robot_rewards: h.robot_rewards,
                     teacher: h.teacher,
                 })
                 .unwrap_or_default(),
@@ -244,6 +246,7 @@ mod tests {
                 last_obs: vec![0.25],
                 forced: vec![true],
                 rewards: Vec::new(),
+                robot_rewards: vec![0.25],
                 teacher: vec![0.0],
             },
         };

@@ -288,6 +288,7 @@ fn structure(t: &Trajectory) -> Result<(), String> {
         // Optional arrays: empty, or their full shape.
         for (name, got, want) in [
             ("high.rewards", h.rewards.len(), steps * e),
+            ("high.robot_rewards", h.robot_rewards.len(), steps * e * n),
             ("high.forced", h.forced.len(), d * n),
             ("high.teacher", h.teacher.len(), d * n),
         ] {
@@ -306,6 +307,7 @@ fn structure(t: &Trajectory) -> Result<(), String> {
             ("high.logp", &h.logp),
             ("high.last_obs", &h.last_obs),
             ("high.rewards", &h.rewards),
+            ("high.robot_rewards", &h.robot_rewards),
             ("high.teacher", &h.teacher),
         ] {
             if let Some(i) = first_where(v, |x| !x.is_finite()) {
@@ -416,15 +418,20 @@ impl ChunkRules {
             ));
         }
         let decisions = !t.high.rows.is_empty();
-        if self.hierarchy == HierarchyKind::Learned
-            && self.high_reward == HighReward::Task
-            && decisions
-            && t.high.rewards.is_empty()
-        {
+        let learned = self.hierarchy == HierarchyKind::Learned && decisions;
+        if learned && self.high_reward == HighReward::Task && t.high.rewards.is_empty() {
             return Err(
                 "high.rewards is empty: this run trains its high level on the task reward \
                  (hierarchy.high_reward = task), which every chunk with high-level decisions must \
                  carry (an actor built before the task reward sends none)"
+                    .into(),
+            );
+        }
+        if learned && self.high_reward == HighReward::Target && t.high.robot_rewards.is_empty() {
+            return Err(
+                "high.robot_rewards is empty: this run pays each robot's high-level choice with \
+                 its own share of the task reward (hierarchy.high_reward = target), which every \
+                 chunk with high-level decisions must carry (an actor built before it sends none)"
                     .into(),
             );
         }
@@ -507,6 +514,7 @@ impl ChunkRules {
         over("high.obs", &h.obs, b.max_abs_obs)?;
         over("high.last_obs", &h.last_obs, b.max_abs_obs)?;
         over("high.rewards", &h.rewards, b.max_abs_reward)?;
+        over("high.robot_rewards", &h.robot_rewards, b.max_abs_reward)?;
         let (routes, per_box) = (self.routes, hl_per_box(self.routes));
         let choices = (self.boxes * routes + 1) as f32;
         let own = h.dim.saturating_sub(self.boxes * per_box);

@@ -111,6 +111,39 @@ fn a_learned_high_levels_chunk_must_carry_the_reward_it_trains_on() {
     );
     let (team_rules, _, _) = rules_and_chunk(&team);
     team_rules.check(&none, None).unwrap();
+    // Paid per robot: the chunk must carry each robot's share, in its full [T, E, N] shape,
+    // finite and within the reward bound.
+    let target = cfg(
+        "warehouse",
+        &[set[0], set[1], set[2], "hierarchy.high_reward=target"],
+    );
+    let (target_rules, good, _) = rules_and_chunk(&target);
+    assert_eq!(good.high.robot_rewards.len(), 8 * 2 * good.agents);
+    target_rules.check(&good, None).unwrap();
+    let mut none = good.clone();
+    none.high.robot_rewards.clear();
+    let (why, msg) = refused(&target_rules, &none, None);
+    assert_eq!(why, RejectReason::Shape);
+    assert!(
+        msg.contains("high.robot_rewards") && msg.contains("target"),
+        "{msg}"
+    );
+    rules.check(&none, None).unwrap();
+    let mut short = good.clone();
+    short.high.robot_rewards.pop();
+    let (why, msg) = refused(&target_rules, &short, None);
+    assert_eq!(why, RejectReason::Malformed);
+    assert!(msg.contains("high.robot_rewards has"), "{msg}");
+    let mut nan = good.clone();
+    nan.high.robot_rewards[3] = f32::NAN;
+    let (why, msg) = refused(&target_rules, &nan, None);
+    assert_eq!(why, RejectReason::Malformed);
+    assert!(msg.contains("high.robot_rewards[3]"), "{msg}");
+    let mut huge = good;
+    huge.high.robot_rewards[0] = 1e6;
+    let (why, msg) = refused(&target_rules, &huge, None);
+    assert_eq!(why, RejectReason::Bounds);
+    assert!(msg.contains("high.robot_rewards"), "{msg}");
 }
 
 /// With a teacher, a chunk without its choices, with a teacher choice that is no choice, or

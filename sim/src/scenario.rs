@@ -202,12 +202,16 @@ pub trait Scenario: Send + Sync {
     fn init_memory(&self, world: &World, memory: &mut [f32]);
     /// Computes the reward of the step just taken and latches deliveries. `memory` holds what
     /// [`Scenario::init_memory`] or the previous step left and is updated; `per_agent` receives
-    /// each robot's own reward.
+    /// each robot's own reward, and `per_agent_task` each robot's share of the task reward: the
+    /// task terms (box progress, cooperation, delivery) of the box it was sent to, and the time
+    /// cost (what a learned high level pays each robot's choice with,
+    /// `hierarchy.high_reward = target`).
     fn reward(
         &self,
         world: &mut World,
         memory: &mut [f32],
         per_agent: &mut [f32],
+        per_agent_task: &mut [f32],
     ) -> RewardBreakdown;
     /// True once the task is complete (every box delivered).
     fn terminated(&self, world: &World) -> bool;

@@ -105,6 +105,12 @@ pub struct HighLevelSteps {
     /// paid the task reward refuses a chunk with decisions and none of these.
     #[serde(default)]
     pub rewards: Vec<f32>,
+    /// `[T, E, N]`, or empty: each robot's share of the task reward at every step (its target
+    /// box's task terms and the time cost; [`crate::Scenario::reward`]). A learner paying each
+    /// robot's choice with its own share (`hierarchy.high_reward = target`) refuses a chunk
+    /// with decisions and none of these.
+    #[serde(default)]
+    pub robot_rewards: Vec<f32>,
     /// `[D, N]`, or empty: the scripted assigner's choice for each robot at each decision (a
     /// box index, or the number of boxes for none), the imitation target of
     /// `hierarchy.teacher_coef`. A learner with a teacher refuses a chunk with decisions and

@@ -117,6 +117,7 @@ struct Out<'a> {
     state: &'a mut [f32],
     reward: &'a mut f32,
     agent_reward: &'a mut [f32],
+    agent_task: &'a mut [f32],
     components: &'a mut [f32; NUM_COMPONENTS],
     terminated: &'a mut bool,
     truncated: &'a mut bool,
@@ -142,6 +143,9 @@ pub struct VecEnv {
     pub reward: Vec<f32>,
     /// Per-agent rewards `[B, N]`.
     pub agent_reward: Vec<f32>,
+    /// Each agent's share of the task reward `[B, N]` (its target box's task terms and the
+    /// time cost; [`Scenario::reward`]).
+    pub agent_task: Vec<f32>,
     /// Reward components of the last step `[B]`.
     pub components: Vec<[f32; NUM_COMPONENTS]>,
     /// Episode ended because the task was done.
@@ -230,6 +234,7 @@ impl VecEnv {
             state: vec![0.0; b * spec.state_dim],
             reward: vec![0.0; b],
             agent_reward: vec![0.0; b * n],
+            agent_task: vec![0.0; b * n],
             components: vec![[0.0; NUM_COMPONENTS]; b],
             terminated: vec![false; b],
             truncated: vec![false; b],
@@ -426,7 +431,11 @@ impl VecEnv {
             .chunks_mut(n * od)
             .zip(self.state.chunks_mut(sd))
             .zip(self.reward.iter_mut())
-            .zip(self.agent_reward.chunks_mut(n))
+            .zip(
+                self.agent_reward
+                    .chunks_mut(n)
+                    .zip(self.agent_task.chunks_mut(n)),
+            )
             .zip(self.components.iter_mut())
             .zip(self.terminated.iter_mut())
             .zip(self.truncated.iter_mut())
@@ -436,7 +445,10 @@ impl VecEnv {
                 |(
                     (
                         (
-                            (((((obs, state), reward), agent_reward), components), terminated),
+                            (
+                                ((((obs, state), reward), (agent_reward, agent_task)), components),
+                                terminated,
+                            ),
                             truncated,
                         ),
                         final_obs,
@@ -447,6 +459,7 @@ impl VecEnv {
                     state,
                     reward,
                     agent_reward,
+                    agent_task,
                     components,
                     terminated,
                     truncated,
@@ -559,6 +572,7 @@ fn step_block(
         if !**w {
             *o.reward = 0.0;
             o.agent_reward.fill(0.0);
+            o.agent_task.fill(0.0);
             *o.components = [0.0; NUM_COMPONENTS];
             continue;
         }
@@ -578,7 +592,7 @@ fn finish_one(
 ) -> Option<EpisodeStats> {
     let spec = scenario.spec();
     let (n, od, sd) = (spec.agents, spec.obs_dim, spec.state_dim);
-    let r = scenario.reward(&mut s.world, &mut s.prev_dist, o.agent_reward);
+    let r = scenario.reward(&mut s.world, &mut s.prev_dist, o.agent_reward, o.agent_task);
     *o.reward = r.team;
     *o.components = r.components;
     s.ret += r.team;

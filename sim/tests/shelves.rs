@@ -211,10 +211,10 @@ fn a_box_on_its_second_route_is_paid_along_it() {
         "route 0 is the straight line: {}",
         mem[0]
     );
-    let mut per_agent = vec![0.0; 1];
+    let (mut per_agent, mut task) = (vec![0.0; 1], vec![0.0; 1]);
     let mut dist_term = |w: &mut boxpush_sim::world::World, mem: &mut [f32]| {
         s.step_one(w, &[0.0, 0.0]);
-        sc.reward(w, mem, &mut per_agent).components[0]
+        sc.reward(w, mem, &mut per_agent, &mut task).components[0]
     };
     assert!(dist_term(&mut w, &mut mem).abs() < 1e-3, "nothing moves");
     w.routes[0] = 1;

@@ -49,6 +49,10 @@
 //! `team`: the team reward. `own`: the shared terms (dist, coop, goal, time) plus the robot's
 //! own explore and approach terms. `target`: the dist, coop and goal terms of the robot's
 //! target box, its own explore and approach terms, and the time cost.
+//!
+//! Each robot's share of the task reward (what a learned high level may pay its choices
+//! with): the dist, coop and goal terms of its target box and the time cost, without shaping,
+//! whatever the credit; a robot with no target box pays the time cost only.
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -557,7 +561,13 @@ impl Scenario for BoxPush {
         }
     }
 
-    fn reward(&self, w: &mut World, memory: &mut [f32], per_agent: &mut [f32]) -> RewardBreakdown {
+    fn reward(
+        &self,
+        w: &mut World,
+        memory: &mut [f32],
+        per_agent: &mut [f32],
+        per_agent_task: &mut [f32],
+    ) -> RewardBreakdown {
         let rw = &self.cfg.reward;
         let m = self.spec.boxes;
         let (prev_dist, robots) = memory.split_at_mut(m);
@@ -598,7 +608,11 @@ impl Scenario for BoxPush {
         let shared = rw.dist * dist + rw.coop * coop + rw.goal * goal - rw.time;
         let mut ap = [(0.0f32, None); 32];
         approach_gaps(w, &routes, rw.approach_to, &mut ap);
-        for (i, slot) in per_agent.iter_mut().enumerate() {
+        for (i, (slot, task)) in per_agent
+            .iter_mut()
+            .zip(per_agent_task.iter_mut())
+            .enumerate()
+        {
             let (now, f) = ap[i];
             // Potential-based: progress toward the same box as last step; when the focus box
             // changes (a delivery, a new assignment) the potential is re-based, with no reward
@@ -621,6 +635,12 @@ impl Scenario for BoxPush {
             };
             explore_total += explore;
             let own_shaping = rw.explore * explore + rw.approach * approach;
+            // The robot's share of the task: its box's terms whatever the low level's credit; a
+            // robot sent to no box moves none, and pays the time cost only.
+            *task = match target {
+                Some(b) if b < box_terms.len() => box_terms[b] - rw.time,
+                _ => -rw.time,
+            };
             *slot = match (rw.credit, target) {
                 (Credit::Team, _) => 0.0, // filled below, once the team total is known
                 (Credit::Target, Some(b)) if b < box_terms.len() => {
@@ -724,6 +744,39 @@ mod tests {
         w.robot_states[0].pos = [-x0, 0.0];
         approach_gaps(&w, &routes, ApproachTo::PushPointAround, &mut out);
         assert!((out[0].0 - (x0 - back)).abs() < 1e-4, "{out:?}");
+    }
+
+    /// By hand: box 0 moves 0.5 m toward its goal and box 1 0.3 m. Robot 0, sent to box 0,
+    /// gets box 0's progress and the time cost as its share of the task; robot 1, sent to no
+    /// box, the time cost only; the team's dist term holds both boxes' progress.
+    #[test]
+    fn each_robot_is_paid_its_own_box_of_the_task() {
+        let mut cfg = crate::scenarios::preset("warehouse").unwrap();
+        cfg.agents = 2;
+        cfg.small_boxes = 2;
+        cfg.large_boxes = 0;
+        let layout = Layout {
+            robots: vec![([-2.0, -2.0], 0.0), ([2.0, -2.0], 0.0)],
+            boxes: vec![([0.0, 0.0], 0.0), ([0.0, 1.5], 0.0)],
+            goals: vec![[2.0, 0.0], [-2.0, 1.5]],
+            shelves: vec![],
+        };
+        let sc = BoxPush::new("warehouse", cfg.clone()).unwrap();
+        let (_, mut w) = Shard::single(&cfg, &layout);
+        w.targets = vec![Some(0), None];
+        let mut mem = vec![0.0; sc.memory_len()];
+        sc.init_memory(&w, &mut mem);
+        w.box_states[0].pos = [0.5, 0.0];
+        w.box_states[1].pos = [-0.3, 1.5];
+        let (mut per_agent, mut task) = ([0.0f32; 2], [0.0f32; 2]);
+        let r = sc.reward(&mut w, &mut mem, &mut per_agent, &mut task);
+        let rw = &cfg.reward;
+        assert!((r.components[0] - rw.dist * 0.8).abs() < 1e-4, "{r:?}");
+        assert!(
+            (task[0] - (rw.dist * 0.5 - rw.time)).abs() < 1e-4,
+            "{task:?}"
+        );
+        assert!((task[1] + rw.time).abs() < 1e-6, "{task:?}");
     }
 
     /// By hand, on the warehouse's 6 m floor (walls at ±3 m), small boxes (side 0.4 m) and
