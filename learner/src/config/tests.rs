@@ -12,11 +12,11 @@ fn presets_keep_the_documented_defaults() {
     assert_eq!(wh.model.dist, DistKind::Beta);
     assert_eq!(wh.hierarchy.kind, HierarchyKind::Scripted);
     assert_eq!(wh.hierarchy.decide_every, Some(25));
-    assert_eq!((wh.ppo.update_epochs, wh.ppo.learning_rate), (2, 1e-3));
+    assert_eq!((wh.ppo.update_epochs, wh.ppo.learning_rate), (1, 1e-3));
     assert!(wh.ppo.anneal_lr);
     assert_eq!(
         (wh.run.total_timesteps, wh.run.max_wall_secs),
-        (60_000_000, 840.0)
+        (150_000_000, 840.0)
     );
     assert_eq!(wh.hierarchy.keep_bonus, 0.0);
     assert_eq!(
@@ -26,7 +26,7 @@ fn presets_keep_the_documented_defaults() {
     let het = TrainConfig::preset("warehouse-het", Algo::Mappo).unwrap();
     assert_eq!(
         (het.model.dist, het.hierarchy.kind, het.run.total_timesteps),
-        (DistKind::Beta, HierarchyKind::Scripted, 60_000_000)
+        (DistKind::Beta, HierarchyKind::Scripted, 150_000_000)
     );
     let pl = TrainConfig::preset("pair-large", Algo::Mappo).unwrap();
     assert_eq!((pl.ppo.ent_coef, pl.run.total_timesteps), (0.01, 5_000_000));
@@ -50,7 +50,7 @@ fn presets_keep_the_documented_defaults() {
             gw.rollout.group_size,
             gw.ppo.learning_rate
         ),
-        (60_000_000, 8, 1e-3)
+        (150_000_000, 8, 1e-3)
     );
     let po = TrainConfig::preset("push-one", Algo::Ippo).unwrap();
     assert_eq!(
