@@ -36,6 +36,10 @@ pub struct StudyArgs {
     /// Cap every cell's step budget (smoke tests of a whole study).
     #[arg(long)]
     pub max_steps: Option<u64>,
+    /// `key=value` given to every cell after the file's `set` (as for `train --set`;
+    /// repeatable). Recorded in the output's study.json.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
 }
 
 /// A study file.
@@ -53,6 +57,9 @@ pub struct Study {
     pub dists: Vec<DistKind>,
     /// Seeds.
     pub seeds: Vec<u64>,
+    /// Overrides (`key=value` as for `train --set`) given to every cell, before its set's.
+    #[serde(default)]
+    pub set: Vec<String>,
     /// Named override sets (`key=value` as for `train --set`); default: one empty set "base".
     #[serde(default)]
     pub overrides: BTreeMap<String, Vec<String>>,
@@ -222,6 +229,7 @@ fn cell_sets(study: &Study, c: &Cell) -> Vec<String> {
     if let Some(d) = c.dist {
         set.push(format!("model.dist={d}"));
     }
+    set.extend(study.set.iter().cloned());
     set.extend(
         study
             .overrides
@@ -306,7 +314,8 @@ fn write_json(path: &Path, v: &impl Serialize) -> Result<()> {
 
 /// Runs `boxpush study`.
 pub fn study(a: StudyArgs) -> Result<()> {
-    let study = Study::load(&a.config)?;
+    let mut study = Study::load(&a.config)?;
+    study.set.extend(a.set.iter().cloned());
     let out = a
         .out
         .clone()
@@ -539,7 +548,7 @@ fn summarise(
     let mut out = Vec::new();
     for ((scenario, algo, dist, ovr), rs) in &groups {
         let mut g = json!({
-            "scenario": scenario, "algo": algo, "dist": dist, "overrides": ovr,
+            "scenario": scenario, "algo": algo, "dist": dist, "overrides": ovr, "set": study.set,
             "override_sets": study.overrides.get(ovr).cloned().unwrap_or_default(),
             "seeds": rs.iter().map(|r| r.0.seed).collect::<Vec<_>>(),
             "env_steps": rs.iter().map(|r| r.1.env_steps).collect::<Vec<_>>(),
@@ -848,6 +857,71 @@ mod tests {
         assert_eq!(stats(&[0.2, 0.4, 0.6]), s, "seeded bootstrap");
         let one = stats(&[0.5]);
         assert_eq!((one.sd, one.ci95), (0.0, [0.5, 0.5]));
+    }
+
+    #[test]
+    fn study_wide_sets_come_before_each_cells_set() {
+        let study: Study = toml::from_str(
+            r#"
+            name = "t"
+            scenarios = ["warehouse"]
+            algos = ["ippo"]
+            seeds = [4]
+            set = ["ppo.update_epochs=2", "ppo.learning_rate=3e-4"]
+            [budget]
+            steps = 1000
+            [overrides]
+            a = ["ppo.learning_rate=1e-3"]
+            "#,
+        )
+        .expect("a study file");
+        let cells = study.cells(None);
+        assert_eq!(cells.len(), 1);
+        assert_eq!(
+            cell_sets(&study, &cells[0]),
+            [
+                "seed=4",
+                "run.total_timesteps=1000",
+                "run.max_wall_secs=0",
+                "ppo.update_epochs=2",
+                "ppo.learning_rate=3e-4",
+                "ppo.learning_rate=1e-3",
+            ]
+        );
+        // The cell's set wins over the study's: the last `--set` of a key is the one kept.
+        let cfg = cell_config(&study, &cells[0]).expect("the cell's config");
+        assert_eq!(cfg.ppo.update_epochs, 2);
+        assert_eq!(cfg.ppo.learning_rate, 1e-3);
+        let bad: Study = toml::from_str(
+            r#"
+            name = "t"
+            scenarios = ["warehouse"]
+            algos = ["ippo"]
+            seeds = [1]
+            set = ["ppo.no_such_key=1"]
+            [budget]
+            steps = 1000
+            "#,
+        )
+        .expect("a study file");
+        assert!(check_configs(&bad, &bad.cells(None)).is_err());
+    }
+
+    #[test]
+    fn every_study_file_resolves_every_cell() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("studies");
+        let mut n = 0;
+        for e in std::fs::read_dir(&dir).expect("the studies folder") {
+            let path = e.expect("a folder entry").path();
+            if path.extension().is_some_and(|x| x == "toml") {
+                let study =
+                    Study::load(&path).unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
+                check_configs(&study, &study.cells(None))
+                    .unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
+                n += 1;
+            }
+        }
+        assert!(n >= 10, "found {n} study files in {}", dir.display());
     }
 
     #[test]
