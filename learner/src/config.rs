@@ -371,9 +371,14 @@ impl TrainConfig {
 
     /// The config a merged key tree describes, with its defaults made explicit, validated.
     fn from_tree(tree: Value) -> Result<Self> {
-        let mut cfg: Self = serde_json::from_value(tree).map_err(|e| LearnerError::BadValue {
-            key: "config".into(),
-            reason: e.to_string(),
+        // A value of the wrong type is reported under its own key (`hierarchy.prior`), not
+        // the whole config's.
+        let mut cfg: Self = serde_path_to_error::deserialize(tree).map_err(|e| {
+            let key = e.path().to_string();
+            LearnerError::BadValue {
+                key: if key == "." { "config".into() } else { key },
+                reason: e.into_inner().to_string(),
+            }
         })?;
         // The run's config.json records the period it used, whatever later defaults become.
         cfg.hierarchy.decide_every = Some(cfg.hierarchy.decide_every());

@@ -479,6 +479,20 @@ fn config_errors_name_the_valid_choices() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("agents"), "{e}");
+    // A value of the wrong type names its key, from --set and from a file alike.
+    let e = TrainConfig::resolve(None, None, None, &["env.arena.width=wide".into()])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("`env.arena.width`") && e.contains("wide"), "{e}");
+    let e = TrainConfig::resolve(
+        None,
+        None,
+        Some(("t.toml", "[ppo]\nlearning_rate = \"fast\"\n")),
+        &[],
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("`ppo.learning_rate`"), "{e}");
     // A TOML file and --set compose, --set winning; a file's old flat key still works.
     let c = TrainConfig::resolve(
         None,
