@@ -484,6 +484,12 @@ impl TrainConfig {
                 format!("must be a number > 0, got {}", h.teacher_frac),
             );
         }
+        if !(h.lr_scale.is_finite() && h.lr_scale > 0.0) {
+            return bad(
+                "hierarchy.lr_scale",
+                format!("must be a number > 0, got {}", h.lr_scale),
+            );
+        }
         if h.teacher_weight() > 0.0 && h.kind != HierarchyKind::Learned {
             return bad(
                 "hierarchy.teacher_coef",

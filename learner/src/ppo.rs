@@ -281,7 +281,8 @@ impl Learner {
                 let teacher = self.cfg.hierarchy.teacher_coef_at(self.progress());
                 if let Some(h) = self.high.as_mut() {
                     let seed = crate::nets::derive_seed(self.cfg.seed ^ 0x4819, self.updates);
-                    s.high = Some(h.update(batch, &self.cfg, seed, teacher, s.learning_rate)?);
+                    let lr = s.learning_rate * f64::from(self.cfg.hierarchy.lr_scale);
+                    s.high = Some(h.update(batch, &self.cfg, seed, teacher, lr)?);
                 }
                 if self.reference.is_some()
                     && self

@@ -226,7 +226,7 @@ fn non_finite_updates_are_refused_and_the_weights_kept() {
 }
 
 /// A run paid with the team reward does not need the task reward's array: the update trains
-/// on a chunk whose decisions carry none.
+/// on a chunk whose decisions carry none. `hierarchy.lr_scale` scales the high level's step.
 #[test]
 fn a_team_paid_high_level_trains_without_the_task_reward() {
     let set = [
@@ -260,9 +260,31 @@ fn a_team_paid_high_level_trains_without_the_task_reward() {
         &[set[0], set[1], set[2], "hierarchy.high_reward=target"],
     );
     assert_eq!(none.high.robot_rewards.len(), good_len * none.agents);
-    let mut target_learner = Learner::new(target, spec).unwrap();
-    let (s, _) = target_learner.update(&[none]).unwrap();
+    let mut target_learner = Learner::new(target, spec.clone()).unwrap();
+    let (s, _) = target_learner.update(std::slice::from_ref(&none)).unwrap();
     assert!(s.refused.is_none() && s.high.unwrap().decisions > 0);
+    // `hierarchy.lr_scale` sets the high level's step as a multiple of the low level's.
+    let scaled = cfg(
+        "warehouse",
+        "ippo",
+        &[
+            set[0],
+            set[1],
+            set[2],
+            "hierarchy.high_reward=target",
+            "hierarchy.lr_scale=0.25",
+        ],
+    );
+    let mut scaled_learner = Learner::new(scaled, spec).unwrap();
+    let (s, _) = scaled_learner.update(&[none]).unwrap();
+    let high = s.high.expect("the high level updated");
+    assert!(s.learning_rate > 0.0);
+    assert!(
+        (high.learning_rate - 0.25 * s.learning_rate).abs() < 1e-12,
+        "{} against {}",
+        high.learning_rate,
+        s.learning_rate
+    );
 }
 
 /// With a teacher (`hierarchy.teacher_coef`), every decision carries the scripted assigner's
@@ -823,6 +845,14 @@ fn warehouse_defaults_are_the_documented_ones() {
             "teacher",
         ),
         (vec!["hierarchy.joint=true"], "joint"),
+        (
+            vec!["hierarchy.kind=learned", "hierarchy.lr_scale=0"],
+            "lr_scale",
+        ),
+        (
+            vec!["hierarchy.kind=learned", "hierarchy.lr_scale=nan"],
+            "lr_scale",
+        ),
     ] {
         let set: Vec<String> = bad.iter().map(|s| s.to_string()).collect();
         let e = TrainConfig::resolve(Some("warehouse"), None, None, &set);

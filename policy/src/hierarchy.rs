@@ -176,6 +176,10 @@ pub struct HierarchyConfig {
     /// Learned, training only: the entropy bonus of the high level's choices.
     #[serde(default = "hundredth")]
     pub ent_coef: f32,
+    /// Learned, training only: the high level's step size as a multiple of the low level's
+    /// (which it follows through the same annealing).
+    #[serde(default = "one")]
+    pub lr_scale: f32,
     /// Learned: logits per metre of the scripted level's cost. Each choice's logit is the
     /// network's output minus `prior` × the scripted cost of that robot working on that box
     /// ([`Hierarchy::prior_cost`]: the same distance, route length, keep bonus and penalties
@@ -389,6 +393,7 @@ impl Default for HierarchyConfig {
             teacher_coef: None,
             teacher_frac: 1.0,
             ent_coef: 0.01,
+            lr_scale: 1.0,
             prior: 10.0,
             sub_goals: true,
             choose_waypoints: false,
