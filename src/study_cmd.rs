@@ -589,7 +589,7 @@ fn fmt_stats(s: &Value) -> String {
 
 fn markdown(study: &Study, summary: &Value, a: &StudyArgs, out: &Path) -> String {
     let mut md = format!(
-        "# Study `{}`\n\nReproduce: `boxpush study --config {}{}`\n\n\
+        "# Study `{}`\n\nReproduce: `boxpush study --config {}{}{}`\n\n\
          Each cell: deterministic eval, {} episodes, eval seed 0. Cells: mean ± sd over seeds \
          [95 % bootstrap CI of the mean] and the interquartile mean.\n",
         study.name,
@@ -597,6 +597,10 @@ fn markdown(study: &Study, summary: &Value, a: &StudyArgs, out: &Path) -> String
         a.max_steps
             .map(|m| format!(" --max-steps {m}"))
             .unwrap_or_default(),
+        a.set
+            .iter()
+            .map(|kv| format!(" --set {kv}"))
+            .collect::<String>(),
         study.eval_episodes
     );
     let groups = summary["groups"].as_array().cloned().unwrap_or_default();
