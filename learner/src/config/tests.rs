@@ -19,6 +19,23 @@ fn presets_keep_the_documented_defaults() {
         (150_000_000, 840.0)
     );
     assert_eq!(wh.hierarchy.keep_bonus, 0.0);
+    // The low level's entropy bonus is the warehouse's own: not the critic-less algorithms',
+    // nor the floors that extend it.
+    assert_eq!(wh.ppo.ent_coef, 0.005);
+    assert_eq!(
+        TrainConfig::preset("warehouse", Algo::Grpo)
+            .unwrap()
+            .ppo
+            .ent_coef,
+        0.0
+    );
+    for s in ["warehouse-het", "warehouse-clutter"] {
+        assert_eq!(
+            TrainConfig::preset(s, Algo::Ippo).unwrap().ppo.ent_coef,
+            0.0,
+            "{s}"
+        );
+    }
     assert_eq!(
         (wh.hierarchy.idle, wh.hierarchy.train_idle),
         (IdleHelp::Large, IdleHelp::Any)
